@@ -1,0 +1,200 @@
+"""The camera-multiplex: K weak-perspective hypotheses per instance, their softmin weights, pruning (SPEC 2-3).
+
+Cameras are NDC cameras of each instance's square crop (conventions in :mod:`deformable.cameras`).
+Updates are on the rotation manifold: a step ``omega`` (axis-angle, camera axes) is left-multiplied,
+``q <- exp(omega) (x) q``, as the reference's offsets are (SPEC 1.5), but without their +-30 degree bound so
+hypotheses can travel as far as the losses ask.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from deformable.cameras import flip_camera, multiplex_grid, project, rotation_error_deg
+from deformable.rasterizer import soft_rasterize
+
+__all__ = [
+    "Multiplex",
+    "softmin_weights",
+    "axis_angle_to_quat",
+    "render_hypotheses",
+    "moment_matched_scale_translation",
+]
+
+
+@dataclass
+class Multiplex:
+    """Per-instance camera hypotheses.
+
+    Attributes:
+        s: (N, K) scales; t: (N, K, 2) translations; q: (N, K, 4) rotations (NDC cameras of the crop).
+        mask_loss, pixel_loss: (N, K) the latest per-hypothesis losses (detached).
+        weights: (N, K) softmin weights p_k.
+        poor_rounds: (N, K) consecutive checks a hypothesis has been poor (for restarts).
+    """
+
+    s: torch.Tensor
+    t: torch.Tensor
+    q: torch.Tensor
+    mask_loss: torch.Tensor
+    pixel_loss: torch.Tensor
+    weights: torch.Tensor
+    poor_rounds: torch.Tensor
+
+    @property
+    def n(self) -> int:
+        return self.s.shape[0]
+
+    @property
+    def k(self) -> int:
+        return self.s.shape[1]
+
+    @classmethod
+    def from_grid(cls, n: int, n_az: int, n_el: int, elevation: float | None, s: torch.Tensor, t: torch.Tensor,
+                  dtype=torch.float32, device=None) -> "Multiplex":
+        """Grid rotations for every instance with the given (N, K) scales and (N, K, 2) translations."""
+        q = multiplex_grid(n_az, n_el, elevation, dtype=dtype, device=device)
+        k = q.shape[0]
+        z = torch.zeros(n, k, dtype=dtype, device=device)
+        return cls(s=s.clone(), t=t.clone(), q=q.expand(n, -1, -1).clone(), mask_loss=z.clone(), pixel_loss=z.clone(),
+                   weights=torch.full((n, k), 1.0 / k, dtype=dtype, device=device),
+                   poor_rounds=torch.zeros(n, k, dtype=torch.long, device=device))
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def best(self) -> torch.Tensor:
+        """(N,) index of the highest-weight hypothesis per instance."""
+        return self.weights.argmax(dim=1)
+
+    def best_cameras(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(N,), (N, 2), (N, 4): the best hypothesis of every instance."""
+        b = self.best()
+        i = torch.arange(self.n, device=b.device)
+        return self.s[i, b], self.t[i, b], self.q[i, b]
+
+    def prune(self, keep: int) -> "Multiplex":
+        """Keep the ``keep`` highest-weight hypotheses per instance (SPEC 2.3), weights renormalised."""
+        if keep >= self.k:
+            return self
+        idx = self.weights.topk(keep, dim=1).indices
+
+        def take(x: torch.Tensor) -> torch.Tensor:
+            ix = idx.view(idx.shape + (1,) * (x.dim() - 2)).expand(idx.shape + x.shape[2:])
+            return x.gather(1, ix)
+
+        w = take(self.weights)
+        return Multiplex(s=take(self.s), t=take(self.t), q=take(self.q), mask_loss=take(self.mask_loss),
+                         pixel_loss=take(self.pixel_loss), weights=w / w.sum(1, keepdim=True),
+                         poor_rounds=take(self.poor_rounds))
+
+    def pairwise_angles(self) -> torch.Tensor:
+        """(N, K, K) rotation angles in degrees between the hypotheses of each instance."""
+        return rotation_error_deg(self.q[:, :, None, :], self.q[:, None, :, :])
+
+
+def softmin_weights(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None, peakiness: float = 20.0) -> torch.Tensor:
+    """Softmin weights of SPEC 3 over the last dimension, from detached losses.
+
+    Each loss is min-max normalised over the hypotheses, the two are averaged 0.5/0.5, normalised again and
+    passed through ``softmax(-peakiness * r)``: the temperature adapts to the spread of the losses.
+
+    Args:
+        mask_loss: (..., K); pixel_loss: (..., K) or None (mask only, U-CMR-noTex).
+    Returns:
+        (..., K) weights summing to 1.
+    """
+    def normalise(x: torch.Tensor, eps: float) -> torch.Tensor:
+        lo = x.min(dim=-1, keepdim=True).values
+        hi = x.max(dim=-1, keepdim=True).values
+        return (x - lo) / (hi - lo + eps)
+
+    c = normalise(mask_loss.detach(), 1e-4)
+    if pixel_loss is not None:
+        c = 0.5 * c + 0.5 * normalise(pixel_loss.detach(), 1e-4)
+    r = normalise(c, 1e-6)
+    return torch.softmax(-peakiness * r, dim=-1)
+
+
+def axis_angle_to_quat(omega: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions of axis-angle vectors, smooth at zero.
+
+    Args:
+        omega: (..., 3) radians.
+    Returns:
+        (..., 4)
+    """
+    theta2 = omega.pow(2).sum(-1, keepdim=True)
+    theta = (theta2 + 1e-24).sqrt()
+    half = 0.5 * theta
+    # sin(theta/2)/theta with its series near zero so gradients at omega = 0 are exact (= 1/2).
+    k = torch.where(theta2 < 1e-8, 0.5 - theta2 / 48.0, torch.sin(half) / theta)
+    return torch.cat((torch.cos(half), k * omega), dim=-1)
+
+
+def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
+                      image_size: int, sigma: float, gamma: float, face_textures: torch.Tensor | None = None,
+                      flip: bool = False):
+    """Render every instance under each of its hypotheses.
+
+    Args:
+        verts: (B, V, 3) object-frame shapes, or (B, K, V, 3) one per hypothesis.
+        faces: (F, 3)
+        s: (B, K), t: (B, K, 2), q: (B, K, 4) NDC cameras.
+        face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
+        flip: render with the reflection cameras of SPEC 1.6 (the mirrored image of the mirrored object).
+    Returns:
+        alpha (B, K, S, S) and rgb (B, K, S, S, 3) or None.
+    """
+    B, K = s.shape
+    s_, t_, q_ = s.reshape(-1), t.reshape(-1, 2), q.reshape(-1, 4)
+    if flip:
+        s_, t_, q_ = flip_camera(s_, t_, q_)
+    V = verts.shape[-2]
+    v = (verts if verts.dim() == 4 else verts[:, None]).expand(B, K, V, 3).reshape(B * K, V, 3)
+    proj = project(v, s_, t_, q_)
+    tex = None
+    if face_textures is not None:
+        ft = face_textures if face_textures.dim() == 5 else face_textures[:, None]
+        tex = ft.expand(B, K, *ft.shape[2:]).reshape(B * K, *ft.shape[2:])
+    out = soft_rasterize(proj, faces, image_size, sigma=sigma, gamma=gamma, face_textures=tex)
+    S = image_size
+    alpha = out.alpha.reshape(B, K, S, S)
+    rgb = None if out.rgb is None else out.rgb.reshape(B, K, S, S, -1)
+    return alpha, rgb
+
+
+@torch.no_grad()
+def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q: torch.Tensor, masks: torch.Tensor,
+                                     image_size: int = 64, sigma: float = 1e-3):
+    """Scale and translation of each hypothesis from the mask's area and centroid.
+
+    Each rotation's silhouette is rendered once at a reference scale; its area grows with ``s^2`` and its
+    centroid moves with ``t``, so matching the mask's zeroth and first moments gives (s, t) in closed form.
+
+    Args:
+        verts: (V, 3) one shape; faces: (F, 3); q: (K, 4) rotations; masks: (N, S, S) target masks (any S).
+    Returns:
+        s (N, K), t (N, K, 2)
+    """
+    K = q.shape[0]
+    s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
+    proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=verts.dtype), q)
+    alpha = soft_rasterize(proj, faces, image_size, sigma=sigma).alpha        # (K, S0, S0)
+    area_k, cen_k = _moments(alpha)
+    area_m, cen_m = _moments(masks.to(verts.dtype))
+    ratio = (area_m[:, None] / area_k[None].clamp_min(1e-8)).sqrt()            # (N, K)
+    s = s0 * ratio
+    t = cen_m[:, None, :] - ratio[..., None] * cen_k[None]
+    return s, t
+
+
+def _moments(img: torch.Tensor):
+    """Area (NDC^2) and centroid (NDC) of (N, S, S) soft images."""
+    S = img.shape[-1]
+    c = (2 * torch.arange(S, dtype=img.dtype, device=img.device) + 1 - S) / S
+    m0 = img.sum(dim=(-2, -1))
+    cx = (img.sum(dim=-2) * c).sum(-1) / m0.clamp_min(1e-8)
+    cy = (img.sum(dim=-1) * c).sum(-1) / m0.clamp_min(1e-8)
+    return m0 * (2.0 / S) ** 2, torch.stack((cx, cy), dim=-1)

@@ -1,0 +1,399 @@
+"""The alternating collection optimiser: camera-multiplexes, morphable model and textures, fitted jointly.
+
+Stages (SPEC 2, paper 3; a classical optimiser in the style of Cashman & Fitzgibbon, no network):
+
+1. **Multiplex initialisation.** Every instance gets the K grid rotations with scale and translation matched to
+   its mask's moments, then all hypotheses descend the silhouette loss of the template, coarse to fine.
+2. **Alternation**, per round and pass over the collection in mini-batches of instances:
+   (a) every hypothesis descends its *own* loss ``w_mask L_mask,k + w_pixel L_pixel,k``;
+   (b) the instance's coefficients, residual and texture code descend the softmin-weighted expected loss
+       ``sum_k p_k L_k`` plus regularisers;
+   (c) the shared model (mean shape, shape basis, texture mean and basis) descends the sum over instances.
+   (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
+   unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
+   The shape basis grows by one mode every ``grow_every`` rounds from the principal direction of the residuals.
+3. **Restarts**: hypotheses that collapse onto a better one or stay poor are re-seeded by an nlopt global
+   search over the viewing sphere away from the other hypotheses (:mod:`fitter.restarts`).
+4. **Pruning** K -> ``prune_to`` by p_k after ``prune_round`` rounds, then the full resolution and the
+   flip-camera texture loss (SPEC 1.6).
+
+Per-instance state is only touched a mini-batch at a time, so memory does not grow with the collection beyond
+that state, and the shared gradients are plain sums over instances (what a sharded run would all-reduce).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from deformable.cameras import quat_mul, quat_normalize, rotation_error_deg
+from deformable.laplacian import graph_laplacian, to_torch_sparse
+from deformable.template import Template
+from deformable.uv import face_texel_uv, sample_face_textures
+from fitter.config import FitConfig
+from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
+from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures
+from fitter.multiplex import (Multiplex, axis_angle_to_quat, moment_matched_scale_translation, render_hypotheses,
+                              softmin_weights)
+from fitter.preprocess import PreparedBatch
+from fitter.row_adam import RowAdam
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FitState", "CollectionFitter"]
+
+
+def _progress(iterable, enabled: bool, **kw):
+    if not enabled:
+        return iterable
+    from tqdm.auto import tqdm
+    return tqdm(iterable, **kw)
+
+
+@dataclass
+class FitState:
+    """Everything a checkpoint holds: enough to resume a run bit-for-bit."""
+
+    round: int                                 # rounds completed (0 = only initialised)
+    model: MorphableModel
+    instances: InstanceState
+    multiplex: Multiplex
+    history: list[dict] = field(default_factory=list)
+    restarts: list[dict] = field(default_factory=list)
+    optim: dict = field(default_factory=dict)  # optimiser states
+
+
+class CollectionFitter:
+    """Fits a prepared collection.
+
+    Args:
+        template: the category template (mean-shape initialisation, symmetry, UV sphere).
+        data: the instances' crops at the fitting resolution ``config.size``.
+        config: all weights and schedules.
+        gt_ndc: optional (N, 4) ground-truth rotations in the crop frame, used for logging only.
+    """
+
+    def __init__(self, template: Template, data: PreparedBatch, config: FitConfig, device: str | torch.device = "cpu",
+                 progress: bool = True, gt_q: torch.Tensor | None = None):
+        self.cfg = config
+        self.device = torch.device(device)
+        self.dtype = torch.float32
+        self.progress = progress
+        self.template = template
+        self.sym = template.symmetry
+        self.faces = torch.as_tensor(template.faces, dtype=torch.long, device=self.device)
+        self.template_free = torch.as_tensor(template.free_verts(), dtype=self.dtype, device=self.device)
+        self.L = to_torch_sparse(graph_laplacian(template.faces, len(template.verts)), self.dtype, self.device)
+        sphere = torch.as_tensor(template.sphere, dtype=self.dtype, device=self.device)
+        self.texel_uv = face_texel_uv(sphere, self.faces, config.texels)
+        self.data = data.to(self.device)
+        self._sizes: dict[int, PreparedBatch] = {data.size: self.data}
+        self.gt_q = None if gt_q is None else gt_q.to(self.device, self.dtype)
+        self.n = len(data.ids)
+
+    # ------------------------------------------------------------------------------------------------------------
+    # data and shapes
+    # ------------------------------------------------------------------------------------------------------------
+    def at_size(self, size: int) -> PreparedBatch:
+        if size not in self._sizes:
+            self._sizes[size] = self.data.at_size(size)
+        return self._sizes[size]
+
+    def sigma(self, size: int) -> float:
+        """The blur is fixed in pixels, so it scales with the NDC size of a pixel."""
+        return self.cfg.sigma * (128.0 / size) ** 2
+
+    def full_verts(self, free: torch.Tensor) -> torch.Tensor:
+        return self.sym.to_full(free)
+
+    # ------------------------------------------------------------------------------------------------------------
+    # initial state
+    # ------------------------------------------------------------------------------------------------------------
+    def initial_state(self, model: MorphableModel | None = None) -> FitState:
+        """Template mean shape (or a given learned model), zero codes, moment-matched grid multiplexes."""
+        cfg = self.cfg
+        g = torch.Generator().manual_seed(cfg.seed)
+        d = self.data
+        m = d.masks[..., None]
+        mean_colour = (d.images.permute(0, 2, 3, 1) * m).sum(dim=(0, 1, 2)) / m.sum().clamp_min(1.0)
+        if model is None:
+            model = MorphableModel.from_template(self.template_free, cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
+                                                 mean_colour.cpu(), generator=g).to(self.device)
+        inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
+        n_az, n_el = cfg.grid
+        from deformable.cameras import multiplex_grid
+        q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
+        s, t = moment_matched_scale_translation(self.full_verts(self.template_free), self.faces, q,
+                                                self.at_size(64).masks)
+        mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
+        return FitState(round=0, model=model, instances=inst, multiplex=mp)
+
+    def _camera_optimisers(self, K: int, lr_rot: float) -> dict[str, RowAdam]:
+        cfg, kw = self.cfg, dict(dtype=self.dtype, device=self.device)
+        return {
+            "rot": RowAdam((self.n, K, 3), lr_rot, **kw),
+            "trans": RowAdam((self.n, K, 2), cfg.lr_cam_trans, **kw),
+            "scale": RowAdam((self.n, K), cfg.lr_cam_scale, **kw),
+        }
+
+    def _instance_optimisers(self, state: FitState) -> dict[str, RowAdam]:
+        cfg, kw = self.cfg, dict(dtype=self.dtype, device=self.device)
+        opt = {
+            "coef": RowAdam(tuple(state.instances.coef.shape), cfg.lr_coef, **kw),
+            "residual": RowAdam(tuple(state.instances.residual.shape), cfg.lr_residual, **kw),
+            "tex_code": RowAdam(tuple(state.instances.tex_code.shape), cfg.lr_tex_code, **kw),
+        }
+        if state.instances.tex_free is not None:
+            opt["tex_free"] = RowAdam(tuple(state.instances.tex_free.shape), cfg.lr_tex, **kw)
+        return opt
+
+    def _shared_optimiser(self, model: MorphableModel) -> torch.optim.Adam:
+        cfg = self.cfg
+        for x in model.tensors().values():
+            x.requires_grad_(True)
+        return torch.optim.Adam([
+            {"params": [model.mean], "lr": cfg.lr_mean},
+            {"params": [model.basis], "lr": cfg.lr_basis},
+            {"params": [model.tex_mean, model.tex_basis], "lr": cfg.lr_tex},
+        ])
+
+    # ------------------------------------------------------------------------------------------------------------
+    # camera steps
+    # ------------------------------------------------------------------------------------------------------------
+    @staticmethod
+    def _apply_camera_update(mp: Multiplex, rows: torch.Tensor, d_rot, d_trans, d_scale) -> None:
+        mp.q[rows] = quat_normalize(quat_mul(axis_angle_to_quat(d_rot), mp.q[rows]))
+        mp.t[rows] = mp.t[rows] + d_trans
+        mp.s[rows] = mp.s[rows] * torch.exp(d_scale)
+
+    def _camera_offsets(self, B: int, K: int):
+        kw = dict(dtype=self.dtype, device=self.device, requires_grad=True)
+        return torch.zeros(B, K, 3, **kw), torch.zeros(B, K, 2, **kw), torch.zeros(B, K, **kw)
+
+    def _batches(self, n_per_batch: int, seed: int) -> list[torch.Tensor]:
+        g = torch.Generator().manual_seed(seed)
+        perm = torch.randperm(self.n, generator=g).to(self.device)
+        return list(perm.split(max(1, n_per_batch)))
+
+    def initialise_multiplex(self, state: FitState) -> None:
+        """Stage A: all hypotheses descend the template's silhouette loss, coarse to fine."""
+        cfg, mp = self.cfg, state.multiplex
+        verts = self.full_verts(self.template_free)
+        K = mp.k
+        opt = self._camera_optimisers(K, cfg.lr_init_rot)
+        per_batch = max(1, cfg.batch_renders // K)
+        for size, steps in zip(cfg.init_sizes, cfg.init_steps):
+            d = self.at_size(size)
+            for step in _progress(range(steps), self.progress, desc=f"multiplex init {size}px", leave=False):
+                for rows in self._batches(per_batch, cfg.seed * 7919 + step + 1000 * size):
+                    d_rot, d_trans, d_scale = self._camera_offsets(len(rows), K)
+                    q = quat_mul(axis_angle_to_quat(d_rot), mp.q[rows])
+                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), self.faces,
+                                                 mp.s[rows] * torch.exp(d_scale), mp.t[rows] + d_trans, q, size,
+                                                 self.sigma(size), cfg.gamma)
+                    lm = mask_loss(alpha, d.masks[rows, None], d.dts[rows, None])
+                    lm.sum().backward()
+                    with torch.no_grad():
+                        self._apply_camera_update(mp, rows, opt["rot"].update(rows, d_rot.grad),
+                                                  opt["trans"].update(rows, d_trans.grad),
+                                                  opt["scale"].update(rows, d_scale.grad))
+                        mp.mask_loss[rows] = lm.detach()
+        mp.pixel_loss.zero_()
+        mp.weights = softmin_weights(mp.mask_loss, None, cfg.softmin_peakiness)
+
+    # ------------------------------------------------------------------------------------------------------------
+    # one pass of the alternation
+    # ------------------------------------------------------------------------------------------------------------
+    def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt) -> dict:
+        cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
+        d = self.at_size(size)
+        K = mp.k
+        per_batch = max(1, cfg.batch_renders // (K * (2 if flip else 1)))
+        use_tex = cfg.texture
+        sums = {"mask": 0.0, "pixel": 0.0, "iou": 0.0}
+        nA = model.n_active
+        for rows in self._batches(per_batch, pass_seed):
+            B = len(rows)
+            coef = inst.coef[rows].clone().requires_grad_(True)
+            residual = inst.residual[rows].clone().requires_grad_(True)
+            code = inst.tex_code[rows].clone().requires_grad_(True)
+            tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
+            d_rot, d_trans, d_scale = self._camera_offsets(B, K)
+
+            free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
+            verts = self.full_verts(free)                                           # (B, V, 3)
+            p = mp.weights[rows]                                                    # (B, K), last pass's, detached
+            s_cam = mp.s[rows] * torch.exp(d_scale)
+            t_cam = mp.t[rows] + d_trans
+            q_cam = quat_mul(axis_angle_to_quat(d_rot), mp.q[rows])
+            # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
+            V = verts.shape[1]
+            v_cam = verts.detach()[:, None].expand(B, K, V, 3)
+            v_shape = verts[:, None].expand(B, K, V, 3)
+            v_mix = v_cam + p[..., None, None] * (v_shape - v_shape.detach())
+            face_tex = None
+            if use_tex:
+                uv = instance_textures(model.tex_mean, model.tex_basis, code, tex_free)
+                ft = sample_face_textures(uv, self.texel_uv)                          # (B, F, TT, 3)
+                ft = ft[:, None].expand(B, K, *ft.shape[1:])
+                face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
+            lm, lp, alpha = self._hypothesis_losses(v_mix, s_cam, t_cam, q_cam, face_tex, d, rows, size, flip)
+            lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
+            reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
+            total = (lk.sum() + reg * B) / self.n
+            total.backward()
+            with torch.no_grad():
+                self._apply_camera_update(mp, rows, cam_opt["rot"].update(rows, d_rot.grad),
+                                          cam_opt["trans"].update(rows, d_trans.grad),
+                                          cam_opt["scale"].update(rows, d_scale.grad))
+                inst.coef[rows] += inst_opt["coef"].update(rows, coef.grad)
+                inst.residual[rows] += inst_opt["residual"].update(rows, residual.grad)
+                if use_tex and tex_free is None:
+                    inst.tex_code[rows] += inst_opt["tex_code"].update(rows, code.grad)
+                if tex_free is not None:
+                    inst.tex_free[rows] += inst_opt["tex_free"].update(rows, tex_free.grad)
+                mp.mask_loss[rows] = lm.detach()
+                mp.pixel_loss[rows] = lp.detach()
+                mp.weights[rows] = softmin_weights(lm.detach(), lp.detach() if use_tex else None,
+                                                   cfg.softmin_peakiness)
+                best = mp.weights[rows].argmax(1)
+                i = torch.arange(B, device=self.device)
+                sums["mask"] += float(lm.detach()[i, best].sum())
+                sums["pixel"] += float(lp.detach()[i, best].sum())
+                sums["iou"] += float(soft_iou(alpha.detach()[i, best], d.masks[rows]).sum())
+        # (c) the shared model: one step on the gradient summed over the whole collection
+        prior = cfg.w_mean_prior * (model.mean - self.template_free).pow(2).sum(-1).mean() \
+            + 1e-3 * model.tex_basis.pow(2).mean()
+        prior.backward()
+        for x in model.tensors().values():
+            if x.grad is not None:
+                torch.nan_to_num_(x.grad, nan=0.0, posinf=0.0, neginf=0.0)
+        if not cfg.freeze_shared:
+            shared_opt.step()
+        shared_opt.zero_grad(set_to_none=True)
+        return {k: v / self.n for k, v in sums.items()}
+
+    def _hypothesis_losses(self, verts, s, t, q, face_tex, d: PreparedBatch, rows, size: int, flip: bool):
+        """Per-hypothesis mask and pixel losses, (B, K) each, and the (B, K, S, S) silhouettes.
+
+        Args:
+            verts: (B, K, V, 3); s: (B, K); t: (B, K, 2); q: (B, K, 4); face_tex: (B, K, F, T*T, 3) or None.
+        """
+        cfg = self.cfg
+        sig = self.sigma(size)
+        alpha, rgb = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex)
+        masks, dts = d.masks[rows, None], d.dts[rows, None]
+        lm = mask_loss(alpha, masks, dts)
+        if face_tex is None:
+            return lm, torch.zeros_like(lm), alpha
+        images = d.images[rows].permute(0, 2, 3, 1)[:, None]                       # (B, 1, S, S, 3)
+        lp = pixel_l1_loss(rgb, images, masks) + cfg.w_ssim * ssim_loss(rgb, images, masks)
+        if flip:
+            _, rgb_f = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex, flip=True)
+            images_f, masks_f = images.flip(-2), masks.flip(-1)
+            lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + cfg.w_ssim * ssim_loss(rgb_f, images_f, masks_f)
+            lp = 0.5 * (lp + lp_f)
+        return lm, lp, alpha
+
+    def _instance_regularisers(self, verts, free, coef, residual, code, model: MorphableModel) -> torch.Tensor:
+        """Per-instance mean of the shape and code priors (SPEC 4.3, 4.5)."""
+        cfg = self.cfg
+        delta = self.full_verts(free - model.mean)
+        reg = cfg.w_glap * laplacian_loss(self.L, verts) + cfg.w_def * deformation_loss(delta) \
+            + cfg.w_residual * deformation_loss(self.full_verts(residual))
+        if coef.shape[1] > 0:
+            reg = reg + cfg.w_coef * coef.pow(2).sum(1).mean()
+        if cfg.texture:
+            reg = reg + cfg.w_tex_code * code.pow(2).sum(1).mean()
+        return reg
+
+    # ------------------------------------------------------------------------------------------------------------
+    # the whole schedule
+    # ------------------------------------------------------------------------------------------------------------
+    def round_size(self, r: int) -> int:
+        return self.cfg.coarse_size if r < self.cfg.prune_round else self.cfg.size
+
+    def fit(self, state: FitState | None = None, on_round=None, initialise: bool = True) -> FitState:
+        """Runs (or resumes) the schedule. ``on_round(state)`` is called after every round (checkpointing).
+
+        A given ``state`` with ``round == 0`` and ``initialise=True`` (e.g. a learned, frozen model from
+        :meth:`initial_state`) still gets the multiplex initialisation; ``initialise=False`` keeps its cameras
+        (amortised initialisation followed by refinement).
+        """
+        cfg = self.cfg
+        if state is None:
+            torch.manual_seed(cfg.seed)
+            state = self.initial_state()
+        if state.round == 0 and not state.history and initialise:
+            t0 = time.time()
+            self.initialise_multiplex(state)
+            state.history.append(self._log_entry(state, -1, cfg.init_sizes[-1], {}, time.time() - t0))
+            if on_round is not None:
+                on_round(state)
+        shared_opt = self._shared_optimiser(state.model)
+        cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot)
+        inst_opt = self._instance_optimisers(state)
+        if state.optim:
+            shared_opt.load_state_dict(state.optim["shared"])
+            for name, o in cam_opt.items():
+                o.load_state_dict(state.optim["cam"][name])
+            for name, o in inst_opt.items():
+                o.load_state_dict(state.optim["inst"][name])
+        from fitter.restarts import restart_hypotheses
+        for r in range(state.round, cfg.rounds):
+            t0 = time.time()
+            if r == cfg.prune_round and state.multiplex.k > cfg.prune_to:
+                state.multiplex = state.multiplex.prune(cfg.prune_to)
+                cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot)
+            size = self.round_size(r)
+            flip = cfg.texture and cfg.flip_texture and r >= cfg.prune_round
+            stats = {}
+            for p in _progress(range(cfg.passes_per_round), self.progress, desc=f"round {r + 1}/{cfg.rounds} {size}px",
+                               leave=False):
+                stats = self._pass(state, size, flip, cfg.seed * 1_000_003 + r * 101 + p, cam_opt, inst_opt,
+                                   shared_opt)
+            info = dict(stats)
+            if r >= 1 and r % cfg.grow_every == 0 and not cfg.freeze_shared:
+                info["basis_explained"] = grow_basis(state.model, state.instances)
+            if cfg.restarts and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0 \
+                    and r < cfg.rounds - 1:
+                events = restart_hypotheses(self, state, size=min(64, size), seed=cfg.seed * 31 + r)
+                for e in events:
+                    e["round"] = r
+                state.restarts.extend(events)
+                info["restarts"] = len(events)
+                for e in events:
+                    cam_opt["rot"].reset(torch.tensor([e["instance"]]), torch.tensor([e["hypothesis"]]))
+            state.round = r + 1
+            state.optim = {"shared": shared_opt.state_dict(),
+                           "cam": {k: o.state_dict() for k, o in cam_opt.items()},
+                           "inst": {k: o.state_dict() for k, o in inst_opt.items()}}
+            state.history.append(self._log_entry(state, r, size, info, time.time() - t0))
+            if on_round is not None:
+                on_round(state)
+        for x in state.model.tensors().values():
+            x.requires_grad_(False)
+        return state
+
+    def _log_entry(self, state: FitState, r: int, size: int, info: dict, seconds: float) -> dict:
+        mp = state.multiplex
+        e = {"round": r, "size": size, "K": mp.k, "n_modes": state.model.n_active, "seconds": round(seconds, 2),
+             "best_weight": float(mp.weights.max(1).values.mean())}
+        e.update({k: (round(v, 6) if isinstance(v, float) else v) for k, v in info.items()})
+        if self.gt_q is not None:
+            _, _, q = mp.best_cameras()
+            err = rotation_error_deg(q, self.gt_q)
+            e["rot_err_mean"] = float(err.mean())
+            e["rot_err_median"] = float(err.median())
+            allerr = rotation_error_deg(mp.q, self.gt_q[:, None])
+            e["rot_err_oracle"] = float(allerr.min(1).values.mean())
+        log.info("round %s: %s", r, json.dumps(e))
+        return e
+

@@ -1,0 +1,858 @@
+"""``RUN/report.html``: a self-contained page of pictures and tables about one fit (issue 3, "Command line and outputs").
+
+The page references PNG files in ``RUN/report/`` by relative path, so the folder can be moved or zipped as is.
+Sections, each present only when its inputs exist (a missing or malformed file is listed under "Notes"):
+
+1. Viewpoints: azimuth-elevation scatter on the viewing sphere (:func:`deformable.cameras.viewpoint_azel`,
+   azimuth in [-180, 180] on x, elevation in [-90, 90] on y, as the U-CMR paper's figure) of every multiplex
+   hypothesis (marker size and opacity by its softmin weight p_k), of the best cameras and of the ground truth
+   (the collection's ``cameras.json`` or CUB SfM), with a histogram of the best camera's rotation error.
+2. Curves: every numeric key of ``log.jsonl`` against the round (round -1 is the multiplex initialisation).
+3. Instances: for the first instances, the input crop (with the fitted silhouette's outline), the fitted mesh
+   rendered with its best camera in that crop, and two novel views: the object turned +90 and +180 degrees about
+   its vertical axis (+Z of the template frame) in front of the best camera.
+4. Shape modes: the mean of the fitted instance shapes and +-2 standard deviations along the first three
+   principal components of the full (mirrored) vertices, from a fixed three-quarter view.
+5. Tables: ``metrics.json``, ``summary.json``, ``restarts.json`` counts, ``skipped.json`` and ``config.json``.
+
+Shapes come from ``model/model.npz`` (exact: ``mirror(mean + coef @ basis + residual)``), textures from
+``instances/<id>.png`` (which also holds the free-texture ablation's images), else from the low-rank texture model
+in the npz. Renders use :func:`deformable.rasterizer.soft_rasterize` with a tiny blur (crisp edges) composited over
+white. The best-camera view shows the texture as fitted (no shading, so it is comparable to the input); novel
+views and shape modes add Lambertian shading so that the 3D form reads.
+"""
+from __future__ import annotations
+
+import html
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from deformable.cameras import PixelCamera, base_quaternion, quat_from_axis_angle, quat_from_azelcr, quat_mul, quat_to_matrix
+
+__all__ = [
+    "RunFiles",
+    "FittedShapes",
+    "write_report",
+    "read_run_files",
+    "read_fitted_shapes",
+    "multiplex_azel",
+    "shape_pca",
+    "turn_about_vertical",
+    "frame_ndc_camera",
+    "lambert_shading",
+    "render_meshes",
+    "flatten_table",
+    "curve_groups",
+]
+
+log = logging.getLogger(__name__)
+
+RENDER_SIGMA = 1e-5  # NDC^2: an edge about a fifth of a pixel wide at 128 px, crisp but still anti-aliased
+RENDER_GAMMA = 1e-4
+TEXELS = 4  # per face edge, for sampling the UV textures in the renders
+NOVEL_TURNS_DEG = (90.0, 180.0)
+THREE_QUARTER_AZEL_DEG = (45.0, 20.0)  # grid azimuth, elevation (camera above) of the shape-mode view
+LIGHT_DIR = (-0.35, -0.55, -1.0)  # camera frame, towards the light: upper left, from the viewer's side
+AMBIENT = 0.45
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reading the RUN folder
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class RunFiles:
+    """What a RUN folder holds, each None when absent or unreadable (the reason is in ``notes``).
+
+    Attributes:
+        run_dir: the folder.
+        cameras: id -> best camera (pixel camera of the original image).
+        multiplex: id -> hypotheses ``{"R", "s", "t", "weight", "mask_loss", "pixel_loss"}``.
+        log: one dict per round from ``log.jsonl``.
+        metrics, summary, config: the JSON objects.
+        restarts: the restart events; skipped: the skipped instances.
+        notes: human-readable problems found while reading.
+    """
+
+    run_dir: Path
+    cameras: dict[str, PixelCamera] | None = None
+    multiplex: dict[str, list[dict]] | None = None
+    log: list[dict] | None = None
+    metrics: dict | None = None
+    summary: dict | None = None
+    config: dict | None = None
+    restarts: list | None = None
+    skipped: list | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def _read_json(path: Path, notes: list[str], kind: type | tuple = (dict, list)) -> Any:
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        notes.append(f"{path.name}: unreadable ({e})")
+        return None
+    if not isinstance(data, kind):
+        notes.append(f"{path.name}: unexpected content ({type(data).__name__})")
+        return None
+    return data
+
+
+def read_run_files(run_dir: str | Path) -> RunFiles:
+    """Read the JSON files of a RUN folder without failing on missing or malformed ones."""
+    from fitter.collection import CollectionError, read_cameras_json
+
+    run = Path(run_dir)
+    rf = RunFiles(run_dir=run)
+    if (run / "cameras.json").is_file():
+        try:
+            rf.cameras = read_cameras_json(run / "cameras.json")
+        except CollectionError as e:
+            rf.notes.append(str(e))
+    else:
+        rf.notes.append("cameras.json: missing (no best cameras)")
+    mp = _read_json(run / "multiplex.json", rf.notes, dict)
+    if mp is not None:
+        good = {}
+        for k, hyps in mp.items():
+            if isinstance(hyps, list) and all(isinstance(h, dict) and "R" in h for h in hyps) and hyps:
+                good[str(k)] = hyps
+        if len(good) < len(mp):
+            rf.notes.append(f"multiplex.json: {len(mp) - len(good)} malformed entries ignored")
+        rf.multiplex = good
+    else:
+        rf.notes.append("multiplex.json: missing or unreadable (no multiplex scatter)")
+    if (run / "log.jsonl").is_file():
+        rows, bad = [], 0
+        for line in (run / "log.jsonl").read_text().splitlines():
+            if not line.strip():
+                continue
+            try:
+                e = json.loads(line)
+            except json.JSONDecodeError:
+                bad += 1
+                continue
+            if isinstance(e, dict):
+                rows.append(e)
+        if bad:
+            rf.notes.append(f"log.jsonl: {bad} unreadable lines ignored")
+        rf.log = rows
+    else:
+        rf.notes.append("log.jsonl: missing (no loss curves)")
+    rf.metrics = _read_json(run / "metrics.json", rf.notes, dict)
+    rf.summary = _read_json(run / "summary.json", rf.notes, dict)
+    rf.config = _read_json(run / "config.json", rf.notes, dict)
+    rf.restarts = _read_json(run / "restarts.json", rf.notes, list)
+    rf.skipped = _read_json(run / "skipped.json", rf.notes, list)
+    return rf
+
+
+@dataclass
+class FittedShapes:
+    """The fitted instance meshes of a RUN, rebuilt from ``model/model.npz``.
+
+    Attributes:
+        ids: N instance ids (fitting order).
+        verts: (N, V, 3) float32 full (mirrored) vertices in the template frame.
+        faces: (F, 3) int64.
+        sphere: (V, 3) sphere points of the UV map.
+        tex_mean: (3, H, W) logits, tex_basis: (Mt, 3, H, W), tex_code: (N, Mt): the low-rank texture model.
+    """
+
+    ids: list[str]
+    verts: torch.Tensor
+    faces: torch.Tensor
+    sphere: torch.Tensor
+    tex_mean: torch.Tensor | None
+    tex_basis: torch.Tensor | None
+    tex_code: torch.Tensor | None
+
+    def texture(self, row: int, run_dir: Path) -> torch.Tensor | None:
+        """(3, H, W) UV texture in [0, 1] of one instance: ``instances/<id>.png`` if present, else the npz model."""
+        png = Path(run_dir) / "instances" / f"{self.ids[row]}.png"
+        if png.is_file():
+            from PIL import Image
+            try:
+                a = np.asarray(Image.open(png).convert("RGB"), dtype=np.float32) / 255.0
+                return torch.from_numpy(a).permute(2, 0, 1).contiguous()
+            except OSError:
+                pass
+        if self.tex_mean is None or self.tex_code is None:
+            return None
+        logits = self.tex_mean + torch.einsum("m,mchw->chw", self.tex_code[row], self.tex_basis)
+        return torch.sigmoid(logits)
+
+
+def read_fitted_shapes(run_dir: str | Path) -> FittedShapes:
+    """Rebuild every instance's full vertices from ``model/model.npz`` (:func:`fitter.outputs.load_run_template`).
+
+    Raises:
+        FileNotFoundError / KeyError / ValueError naming the file when it is missing or lacks a key.
+    """
+    from fitter.model import instance_shapes
+    from fitter.outputs import load_run_template
+
+    path = Path(run_dir) / "model" / "model.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing")
+    with np.load(path) as z:
+        need = ("ids", "faces", "sphere", "mean", "basis", "coef", "residual")
+        missing = [k for k in need if k not in z.files]
+        if missing:
+            raise KeyError(f"{path}: lacks {', '.join(missing)}")
+        t = lambda k: torch.as_tensor(z[k], dtype=torch.float32)  # noqa: E731
+        ids = [str(i) for i in z["ids"]]
+        mean, basis, coef, residual = t("mean"), t("basis"), t("coef"), t("residual")
+        nA = min(basis.shape[0], coef.shape[1]) if coef.dim() == 2 else 0
+        tex = [t(k) if k in z.files else None for k in ("tex_mean", "tex_basis", "tex_code")]
+        faces = torch.as_tensor(z["faces"], dtype=torch.long)
+        sphere = t("sphere")
+    sym = load_run_template(run_dir).symmetry
+    free = instance_shapes(mean, basis[:nA], coef[:, :nA], residual)
+    if free.shape[0] != len(ids):
+        raise ValueError(f"{path}: {len(ids)} ids but {free.shape[0]} coefficient rows")
+    return FittedShapes(ids=ids, verts=sym.to_full(free), faces=faces, sphere=sphere,
+                        tex_mean=tex[0], tex_basis=tex[1], tex_code=tex[2])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Pure helpers
+# ----------------------------------------------------------------------------------------------------------------
+def multiplex_azel(multiplex: dict[str, list[dict]], ids: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Viewing-sphere coordinates and weights of every hypothesis.
+
+    Args:
+        multiplex: id -> hypotheses with "R" (3x3) and "weight" (p_k).
+        ids: which instances (default all).
+    Returns:
+        azel (H, 2) degrees (azimuth, elevation) and weights (H,) over all H hypotheses of the instances.
+    """
+    from fitter.metrics import azel_from_rotations
+
+    ids = list(multiplex) if ids is None else [i for i in ids if i in multiplex]
+    Rs = [h["R"] for i in ids for h in multiplex[i]]
+    w = [float(h.get("weight", 1.0 / len(multiplex[i]))) for i in ids for h in multiplex[i]]
+    if not Rs:
+        return np.zeros((0, 2)), np.zeros(0)
+    return azel_from_rotations(np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3)), np.asarray(w, dtype=np.float64)
+
+
+def shape_pca(verts: torch.Tensor, n_modes: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Principal components of a set of shapes with corresponding vertices.
+
+    Args:
+        verts: (N, V, 3).
+        n_modes: how many components at most.
+    Returns:
+        mean (V, 3); directions (k, V, 3), unit Frobenius norm; sd (k,) standard deviations (divisor N - 1) along
+        them, descending; ``k = min(n_modes, N - 1, number of non-zero components)``.
+    """
+    N = verts.shape[0]
+    if N == 0:
+        raise ValueError("shape_pca needs at least one shape")
+    X = verts.reshape(N, -1).double()
+    mean = X.mean(0)
+    if N < 2:
+        return mean.reshape(verts.shape[1:]).to(verts.dtype), verts.new_zeros((0,) + verts.shape[1:]), verts.new_zeros(0)
+    _, S, Vh = torch.linalg.svd(X - mean, full_matrices=False)
+    sd = S / math.sqrt(N - 1)
+    keep = sd > 1e-9 * max(float(sd[0]), 1e-30)
+    k = int(min(n_modes, int(keep.sum())))
+    return (mean.reshape(verts.shape[1:]).to(verts.dtype), Vh[:k].reshape((k,) + verts.shape[1:]).to(verts.dtype),
+            sd[:k].to(verts.dtype))
+
+
+def turn_about_vertical(R: torch.Tensor, degrees: float, axis: int = 2) -> torch.Tensor:
+    """Camera rotations that see the object turned about its own vertical axis: ``R @ R_axis(degrees)``.
+
+    Args:
+        R: (..., 3, 3) camera rotations.
+        degrees: the turn; axis: the object's vertical axis (2 = +Z, the template frame's up).
+    Returns:
+        (..., 3, 3)
+    """
+    ax = [0.0, 0.0, 0.0]
+    ax[axis] = 1.0
+    Rt = quat_to_matrix(quat_from_axis_angle(ax, torch.tensor(math.radians(degrees), dtype=torch.float64)))
+    return R @ Rt.to(R.dtype).to(R.device)
+
+
+def frame_ndc_camera(verts: torch.Tensor, R: torch.Tensor, fill: float = 0.85,
+                     radius: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scale and translation that centre meshes in a square render (for views without a fitted camera).
+
+    Args:
+        verts: (B, V, 3); R: (B, 3, 3).
+        fill: the bounding radius maps to this fraction of the half-image.
+        radius: (B,) bounding radii to use (e.g. shared across shapes so sizes compare); default each mesh's own.
+    Returns:
+        s (B,) and t (B, 2) of the NDC camera ``x = s (R X)_xy + t``, centring the bounding-box centre of the
+        projected mesh.
+    """
+    centre = 0.5 * (verts.amax(1) + verts.amin(1))  # (B, 3)
+    if radius is None:
+        radius = (verts - centre[:, None]).norm(dim=-1).amax(1)
+    s = fill / radius.clamp_min(1e-12)
+    xy = torch.einsum("bij,bvj->bvi", R, verts)[..., :2]
+    c2 = 0.5 * (xy.amax(1) + xy.amin(1))
+    return s, -s[:, None] * c2
+
+
+def lambert_shading(verts_cam: torch.Tensor, faces: torch.Tensor, ambient: float = AMBIENT,
+                    light: Sequence[float] = LIGHT_DIR) -> torch.Tensor:
+    """Per-face two-sided Lambertian brightness for a directional light given in the camera frame.
+
+    Args:
+        verts_cam: (B, V, 3) camera-frame vertices; faces: (F, 3).
+    Returns:
+        (B, F) in [ambient, 1].
+    """
+    tri = verts_cam[:, faces]  # (B, F, 3, 3)
+    n = torch.linalg.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+    L = torch.as_tensor(light, dtype=verts_cam.dtype, device=verts_cam.device)
+    L = L / L.norm()
+    return ambient + (1.0 - ambient) * (n @ L).abs()
+
+
+def render_meshes(verts: torch.Tensor, faces: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor,
+                  size: int, uv_images: torch.Tensor | None = None, sphere: torch.Tensor | None = None,
+                  shade: bool = True, colour: Sequence[float] = (0.72, 0.74, 0.78),
+                  chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Crisp renders over white of meshes seen by NDC cameras.
+
+    Args:
+        verts: (B, V, 3) object-frame vertices; faces: (F, 3) long.
+        R: (B, 3, 3), s: (B,), t: (B, 2): NDC cameras ``x = s (R X)_xy + t``, ``z = s (R X)_z``.
+        size: render side in pixels.
+        uv_images: (B, 3, H, W) UV textures in [0, 1] with ``sphere`` (V, 3) their sphere points; None: ``colour``.
+        shade: multiply by :func:`lambert_shading`.
+    Returns:
+        rgb (B, size, size, 3) float32 in [0, 1] and alpha (B, size, size) float32.
+    """
+    from deformable.rasterizer import soft_rasterize
+    from deformable.uv import face_texel_uv, sample_face_textures
+
+    faces = faces.long()
+    texel_uv = face_texel_uv(sphere.float(), faces, TEXELS) if uv_images is not None else None
+    rgbs, alphas = [], []
+    for a in range(0, verts.shape[0], chunk):
+        b = slice(a, a + chunk)
+        vc = torch.einsum("bij,bvj->bvi", R[b].float(), verts[b].float())
+        ndc = torch.cat((s[b].float()[:, None, None] * vc[..., :2] + t[b].float()[:, None], s[b].float()[:, None, None] * vc[..., 2:]), -1)
+        if uv_images is not None:
+            tex = sample_face_textures(uv_images[b].float(), texel_uv)  # (b, F, T*T, 3)
+        else:
+            tex = torch.as_tensor(colour, dtype=torch.float32).expand(vc.shape[0], faces.shape[0], 1, 3)
+        if shade:
+            tex = tex * lambert_shading(vc, faces)[..., None, None]
+        with torch.no_grad():
+            out = soft_rasterize(ndc, faces, size, sigma=RENDER_SIGMA, gamma=RENDER_GAMMA, face_textures=tex.contiguous())
+        alpha = out.alpha.float().clamp(0, 1)
+        rgb = out.rgb.float()  # (b, S, S, 3), normalised colour (not premultiplied)
+        img = rgb.clamp(0, 1) * alpha[..., None] + (1.0 - alpha[..., None])  # over white
+        rgbs.append(img.clamp(0, 1).cpu().numpy())
+        alphas.append(alpha.cpu().numpy())
+    return np.concatenate(rgbs), np.concatenate(alphas)
+
+
+def flatten_table(d: Any, prefix: str = "") -> list[tuple[str, str]]:
+    """Rows ``(dotted.key, formatted value)`` of a nested JSON object, for the tables."""
+    rows: list[tuple[str, str]] = []
+    if isinstance(d, dict):
+        for k, v in d.items():
+            rows.extend(flatten_table(v, f"{prefix}{k}."))
+        return rows
+    key = prefix[:-1] if prefix.endswith(".") else prefix
+    if isinstance(d, bool) or d is None:
+        return [(key, str(d))]
+    if isinstance(d, float):
+        return [(key, f"{d:.4g}")]
+    if isinstance(d, int):
+        return [(key, str(d))]
+    if isinstance(d, list):
+        if len(d) <= 12 and all(isinstance(x, (int, float, str, bool)) or x is None for x in d):
+            return [(key, ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in d))]
+        text = json.dumps(d)
+        return [(key, text if len(text) <= 200 else text[:200] + f"... ({len(d)} items)")]
+    return [(key, str(d))]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Figures (matplotlib's object API: no global backend state is touched)
+# ----------------------------------------------------------------------------------------------------------------
+def _figure(w: float, h: float):
+    from matplotlib.figure import Figure
+    return Figure(figsize=(w, h), dpi=100)
+
+
+def _azel_axes(ax, title: str) -> None:
+    ax.set_xlim(-180, 180)
+    ax.set_ylim(-90, 90)
+    ax.set_xticks(range(-180, 181, 60))
+    ax.set_yticks(range(-90, 91, 30))
+    ax.set_xlabel("azimuth (deg)")
+    ax.set_ylabel("elevation (deg)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.set_aspect("equal")
+
+
+def _plot_viewpoints(path: Path, hyp: tuple[np.ndarray, np.ndarray] | None, best: np.ndarray | None,
+                     gt: np.ndarray | None, errors: np.ndarray | None) -> None:
+    n = sum(x is not None for x in (hyp, best, gt, errors))
+    cols = 1 if n == 1 else 2
+    nrows = math.ceil(n / cols)
+    fig = _figure(5.2 * cols, 3.1 * nrows)
+    axes = list(fig.subplots(nrows, cols, squeeze=False).ravel())
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    i = 0
+    if hyp is not None:
+        azel, w = hyp
+        rgba = np.zeros((len(w), 4))
+        rgba[:, :3] = (0.12, 0.35, 0.75)
+        rgba[:, 3] = np.clip(0.08 + 0.92 * w, 0.0, 1.0)
+        axes[i].scatter(azel[:, 0], azel[:, 1], s=2 + 40 * np.clip(w, 0, 1), c=rgba, linewidths=0)
+        _azel_axes(axes[i], f"multiplex ({len(w)} hypotheses; size, opacity = p_k)")
+        i += 1
+    if best is not None:
+        axes[i].scatter(best[:, 0], best[:, 1], s=8, c="tab:orange", alpha=0.7, linewidths=0)
+        _azel_axes(axes[i], f"best camera ({len(best)})")
+        i += 1
+    if gt is not None:
+        axes[i].scatter(gt[:, 0], gt[:, 1], s=8, c="tab:green", alpha=0.7, linewidths=0)
+        _azel_axes(axes[i], f"ground truth ({len(gt)})")
+        i += 1
+    if errors is not None:
+        ax = axes[i]
+        ax.hist(errors, bins=np.linspace(0, 180, 37), color="tab:red", alpha=0.8)
+        ax.set_xlim(0, 180)
+        ax.set_xlabel("best-camera rotation error (deg)")
+        ax.set_ylabel("instances")
+        ax.set_title(f"rotation error: mean {errors.mean():.1f}, median {np.median(errors):.1f} deg", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def curve_groups(rows: list[dict]) -> list[list[str]]:
+    """The numeric keys of log rows (except "round"), keys sharing a prefix up to their last "_" in one panel
+    (rot_err_mean, rot_err_median, rot_err_oracle), in order of first appearance."""
+    keys: list[str] = []
+    for e in rows:
+        for k, v in e.items():
+            if k != "round" and k not in keys and _is_number(v):
+                keys.append(k)
+    prefix = {k: k.rsplit("_", 1)[0] if "_" in k else k for k in keys}
+    groups: dict[str, list[str]] = {}
+    for k in keys:
+        p = prefix[k]
+        shared = sum(prefix[j] == p for j in keys) > 1
+        groups.setdefault(p if shared else k, []).append(k)
+    return list(groups.values())
+
+
+def _plot_curves(path: Path, rows: list[dict]) -> bool:
+    groups = curve_groups(rows)
+    if not groups:
+        return False
+    cols = min(4, len(groups))
+    nrows = math.ceil(len(groups) / cols)
+    fig = _figure(3.4 * cols, 2.4 * nrows)
+    axes = fig.subplots(nrows, cols, squeeze=False).ravel()
+    for ax, keys in zip(axes, groups):
+        ys = []
+        for k in keys:
+            pts = [(e.get("round", j), e[k]) for j, e in enumerate(rows) if _is_number(e.get(k))]
+            x, y = np.asarray(pts, dtype=np.float64).T
+            ax.plot(x, y, "o-", ms=3, lw=1.2, label=k)
+            ys.append(y)
+        y = np.concatenate(ys)
+        if np.all(y > 0) and y.max() > 30 * y.min():  # losses spanning decades read better in log
+            ax.set_yscale("log")
+        if len(keys) > 1:
+            ax.legend(fontsize=7)
+        ax.set_title(keys[0] if len(keys) == 1 else keys[0].rsplit("_", 1)[0] + "_*", fontsize=9)
+        ax.set_xlabel("round", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(True, lw=0.3, alpha=0.5)
+    for ax in axes[len(groups):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    return True
+
+
+def _blank(ax, text: str = "") -> None:
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if text:
+        ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=8, color="0.4", transform=ax.transAxes)
+
+
+def _plot_grid(path: Path, rows: list[dict], col_titles: Sequence[str]) -> None:
+    ncol = len(col_titles)
+    fig = _figure(1.9 * ncol, 1.95 * len(rows) + 0.3)
+    axes = fig.subplots(len(rows), ncol, squeeze=False)
+    for r, row in enumerate(rows):
+        for c in range(ncol):
+            ax = axes[r, c]
+            img = row["images"][c]
+            if img is None:
+                missing = row.get("missing", [])
+                _blank(ax, missing[c] if c < len(missing) else "")
+            else:
+                ax.imshow(img, interpolation="nearest")
+                _blank(ax)
+                if c == 0 and row.get("outline") is not None:
+                    ax.contour(row["outline"], levels=[0.5], colors="red", linewidths=0.8)
+            if r == 0:
+                ax.set_title(col_titles[c], fontsize=9)
+        axes[r, 0].set_ylabel(row["label"], fontsize=7)
+    fig.tight_layout(pad=0.3)
+    fig.savefig(path)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Sections
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class _GroundTruth:
+    collection: Any = None
+    cameras: dict[str, PixelCamera] = field(default_factory=dict)
+
+
+def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
+    gt = _GroundTruth()
+    if collection_dir is None:
+        notes.append("no collection given: no inputs and no ground truth")
+        return gt
+    from fitter.collection import CollectionError, load_collection
+    try:
+        hint = None if split in (None, "all") else split
+        try:
+            col = load_collection(collection_dir, split_hint=hint, validate=False)
+        except CollectionError:
+            if hint is None:
+                raise
+            col = load_collection(collection_dir, validate=False)  # the split may be gone: show what is there
+        gt.collection = col
+        gt.cameras = dict(col.cameras)
+    except (CollectionError, OSError) as e:
+        notes.append(f"collection {collection_dir}: {e}")
+    if gt.collection is not None and not gt.cameras:
+        notes.append("the collection has no ground-truth cameras")
+    return gt
+
+
+def _section_viewpoints(out: Path, rf: RunFiles, ids: list[str], gt: _GroundTruth) -> str | None:
+    from fitter.metrics import azel_from_rotations, rotation_errors
+
+    hyp = multiplex_azel(rf.multiplex, ids) if rf.multiplex else None
+    if hyp is not None and len(hyp[1]) == 0:
+        hyp = None
+    best_ids = [i for i in ids if rf.cameras and i in rf.cameras]
+    best = azel_from_rotations(np.stack([rf.cameras[i].R for i in best_ids])) if best_ids else None
+    gt_ids = [i for i in ids if i in gt.cameras]
+    gt_azel = azel_from_rotations(np.stack([gt.cameras[i].R for i in gt_ids])) if gt_ids else None
+    both = [i for i in best_ids if i in gt.cameras]
+    errors = None
+    if both:
+        errors = rotation_errors(np.stack([rf.cameras[i].R for i in both]), np.stack([gt.cameras[i].R for i in both]))
+    if hyp is None and best is None and gt_azel is None:
+        return None
+    _plot_viewpoints(out / "viewpoints.png", hyp, best, gt_azel, errors)
+    return "viewpoints.png"
+
+
+def _input_crop(gt: _GroundTruth, id: str, size: int, padding: float):
+    """(image (S, S, 3), mask (S, S), crop) of one instance, or None when the collection cannot give it."""
+    from fitter.collection import CollectionError
+    from fitter.preprocess import prepare_sample
+
+    if gt.collection is None or id not in gt.collection.image_paths:
+        return None
+    try:
+        s = gt.collection.load(id)
+        img, msk, _, crop = prepare_sample(s.image, s.mask, size=size, padding=padding)
+        return img, msk, crop
+    except (CollectionError, ValueError, OSError) as e:
+        log.warning("report: cannot load input %s: %s", id, e)
+        return None
+
+
+def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt: _GroundTruth,
+                       n_show: int, size: int, notes: list[str]) -> str | None:
+    from fitter.metrics import rotation_errors
+    from fitter.preprocess import square_crop
+
+    if shapes is None:
+        return None
+    padding = float((rf.config or {}).get("padding", 0.05))
+    rows_idx = [r for r, i in enumerate(shapes.ids) if rf.cameras and i in rf.cameras][:n_show]
+    if not rows_idx:
+        notes.append("no instance has a best camera: no render grid")
+        return None
+    try:
+        import deformable.rasterizer  # noqa: F401
+        can_render = True
+    except ImportError as e:
+        can_render = False
+        notes.append(f"renders skipped: deformable.rasterizer is not available ({e})")
+    ids = [shapes.ids[r] for r in rows_idx]
+    verts = shapes.verts[rows_idx]
+    B = len(ids)
+    inputs, R_best, s_best, t_best = [], [], [], []
+    for r, i in zip(rows_idx, ids):
+        cam = rf.cameras[i]
+        got = _input_crop(gt, i, size, padding)
+        if got is not None:
+            crop = got[2]
+        else:  # no input image: frame the projected mesh itself, as the fitter framed the mask
+            p = cam.project(shapes.verts[r].double().numpy())[:, :2]
+            crop = square_crop(np.concatenate((p.min(0), p.max(0))), padding=padding, size=size)
+        s_ndc, t_ndc, _ = crop.camera_to_ndc(cam)
+        inputs.append(got)
+        R_best.append(torch.as_tensor(cam.R, dtype=torch.float32))
+        s_best.append(float(s_ndc))
+        t_best.append(torch.as_tensor(t_ndc, dtype=torch.float32))
+    R_best = torch.stack(R_best)
+    s_best = torch.tensor(s_best)
+    t_best = torch.stack(t_best)
+    uv = [shapes.texture(r, rf.run_dir) for r in rows_idx]
+    textured = all(u is not None for u in uv) and len({tuple(u.shape) for u in uv}) == 1
+    uv_images = torch.stack(uv) if textured else None
+    views = []
+    outlines = [None] * B
+    if can_render:
+        rgb, alpha = render_meshes(verts, shapes.faces, R_best, s_best, t_best, size, uv_images, shapes.sphere,
+                                   shade=not textured)
+        views.append(list(rgb))
+        outlines = list(alpha)
+        for deg in NOVEL_TURNS_DEG:
+            Rn = turn_about_vertical(R_best, deg)
+            s, t = frame_ndc_camera(verts, Rn, fill=0.92)
+            # the best view's scale where it fits, so sizes match across the row; recentre on the object
+            k = torch.minimum(s_best, s) / s
+            s, t = s * k, t * k[:, None]
+            rgb, _ = render_meshes(verts, shapes.faces, Rn, s, t, size, uv_images, shapes.sphere, shade=True)
+            views.append(list(rgb))
+    else:
+        views = [[None] * B for _ in range(1 + len(NOVEL_TURNS_DEG))]
+    errs = {i: float(rotation_errors(rf.cameras[i].R[None], gt.cameras[i].R[None])[0]) for i in ids if i in gt.cameras}
+    rows = []
+    for b, i in enumerate(ids):
+        label = i if len(i) <= 18 else i[:8] + "..." + i[-7:]
+        hyps = (rf.multiplex or {}).get(i)
+        if hyps:
+            label += f"\np={max(float(h.get('weight', 0)) for h in hyps):.2f}"
+        if i in errs:
+            label += f" err {errs[i]:.0f}°"
+        rows.append({
+            "label": label,
+            "images": [None if inputs[b] is None else inputs[b][0]] + [v[b] for v in views],
+            "outline": outlines[b] if inputs[b] is not None else None,
+            "missing": ["no input"] + ["no renderer"] * len(views),
+        })
+    titles = ["input + fitted outline", "best camera"] + [f"turned {d:+.0f}°" for d in NOVEL_TURNS_DEG]
+    _plot_grid(out / "instances.png", rows, titles)
+    return "instances.png"
+
+
+def _section_pca(out: Path, shapes: FittedShapes | None, size: int) -> tuple[str | None, list[float]]:
+    if shapes is None or shapes.verts.shape[0] == 0:
+        return None, []
+    try:
+        import deformable.rasterizer  # noqa: F401
+    except ImportError:
+        return None, []
+    mean, dirs, sd = shape_pca(shapes.verts, 3)
+    # rows: mean alone, then per mode (-2 sd, mean, +2 sd)
+    shapes_list = [mean]
+    for k in range(dirs.shape[0]):
+        for c in (-2.0, 2.0):
+            shapes_list.append(mean + c * sd[k] * dirs[k])
+    V = torch.stack(shapes_list)
+    az, el = (math.radians(a) for a in THREE_QUARTER_AZEL_DEG)
+    q = quat_mul(quat_from_azelcr(torch.tensor(az), torch.tensor(el), torch.tensor(0.0)), base_quaternion())
+    R = quat_to_matrix(q).expand(V.shape[0], 3, 3)
+    centre = 0.5 * (V.amax(1) + V.amin(1))
+    radius = (V - centre[:, None]).norm(dim=-1).amax().expand(V.shape[0])  # one scale: sizes compare
+    s, _ = frame_ndc_camera(V, R, radius=radius)
+    # one translation too (the mean's), so shifts along a mode stay visible
+    xy = torch.einsum("ij,vj->vi", R[0], mean)[:, :2]
+    t = (-s[0] * 0.5 * (xy.amax(0) + xy.amin(0))).expand(V.shape[0], 2)
+    rgb, _ = render_meshes(V, shapes.faces, R, s, t, size, shade=True)
+    k = dirs.shape[0]
+    fig = _figure(2.0 * 3, 2.0 * max(1, k) + 0.3)
+    axes = fig.subplots(max(1, k), 3, squeeze=False)
+    for r in range(max(1, k)):
+        for c, (img_i, title) in enumerate(((1 + 2 * r, "-2 sd"), (0, "mean"), (2 + 2 * r, "+2 sd"))):
+            ax = axes[r, c]
+            if k == 0 and c != 1:
+                _blank(ax, "one instance: no modes")
+                continue
+            ax.imshow(rgb[img_i])
+            _blank(ax)
+            if r == 0:
+                ax.set_title(title, fontsize=9)
+        if k:
+            axes[r, 0].set_ylabel(f"PC{r + 1} (sd {float(sd[r]):.3g})", fontsize=8)
+    fig.tight_layout(pad=0.3)
+    fig.savefig(out / "pca.png")
+    return "pca.png", [float(x) for x in sd]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The page
+# ----------------------------------------------------------------------------------------------------------------
+_CSS = """body{font-family:sans-serif;margin:1.5em;max-width:1400px;color:#222}
+h1{font-size:1.4em}h2{font-size:1.15em;margin-top:1.6em;border-bottom:1px solid #ccc}
+table{border-collapse:collapse;font-size:0.85em;margin:0.5em 0}td,th{border:1px solid #ddd;padding:2px 8px;text-align:left}
+th{background:#f3f3f3}img{max-width:100%;border:1px solid #eee}.note{color:#8a5a00}.small{color:#666;font-size:0.85em}"""
+
+
+def _table(rows: list[tuple[str, str]], head: tuple[str, str] = ("key", "value")) -> str:
+    body = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in rows)
+    return f"<table><tr><th>{html.escape(head[0])}</th><th>{html.escape(head[1])}</th></tr>{body}</table>"
+
+
+def _restart_rows(events: list) -> list[tuple[str, str]]:
+    ev = [e for e in events if isinstance(e, dict)]
+    rows = [("restarts", str(len(ev))), ("improved", str(sum(bool(e.get("improved")) for e in ev)))]
+    reasons: dict[str, int] = {}
+    for e in ev:
+        reasons[str(e.get("reason", "?"))] = reasons.get(str(e.get("reason", "?")), 0) + 1
+    rows += [(f"reason: {k}", str(v)) for k, v in sorted(reasons.items())]
+    drops = [e["loss_before"] - e["loss_after"] for e in ev
+             if isinstance(e.get("loss_before"), (int, float)) and isinstance(e.get("loss_after"), (int, float))]
+    if drops:
+        rows.append(("mean loss drop of the re-seeded hypothesis", f"{np.mean(drops):.4g}"))
+    beat = [e for e in ev if isinstance(e.get("loss_after"), (int, float))
+            and isinstance(e.get("instance_best_before"), (int, float)) and e["loss_after"] < e["instance_best_before"]]
+    if ev:
+        rows.append(("re-seeded hypothesis beat its instance's best", str(len(beat))))
+    return rows
+
+
+def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, split: str | None = None,
+                 max_instances: int = 12, render_size: int = 128) -> Path:
+    """Write ``RUN/report.html`` and its pictures in ``RUN/report/`` (module docstring).
+
+    Args:
+        run_dir: the RUN folder (:mod:`fitter.outputs`).
+        collection_dir: the fitted collection, for the input images and ground-truth cameras; None: without them.
+        split: the fitted split (restricts which instances are shown and compared); None or "all": every fitted one.
+        max_instances: rows of the input / render grid.
+        render_size: pixels of each render and input crop.
+    Returns:
+        The path of ``report.html``.
+    Raises:
+        FileNotFoundError when ``run_dir`` is not a folder. Missing or malformed files inside it only remove their
+        sections (listed under "Notes" on the page).
+    """
+    t0 = time.time()
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise FileNotFoundError(f"{run}: not a RUN folder")
+    out = run / "report"
+    out.mkdir(exist_ok=True)
+    rf = read_run_files(run)
+    notes = rf.notes
+    shapes = None
+    try:
+        shapes = read_fitted_shapes(run)
+    except (OSError, KeyError, ValueError) as e:
+        notes.append(f"model/model.npz: {e} (no renders, no shape modes)")
+    gt = _open_collection(collection_dir, split, notes)
+
+    ids = list(shapes.ids) if shapes is not None else sorted(set(rf.cameras or {}) | set(rf.multiplex or {}))
+    if split not in (None, "all") and gt.collection is not None and split in gt.collection.splits:
+        wanted = set(gt.collection.splits[split])
+        ids = [i for i in ids if i in wanted] or ids
+
+    sections: list[str] = []
+
+    def run_section(title: str, fn, *args):
+        try:
+            return fn(*args)
+        except Exception as e:  # a report must not kill the fit that produced it; the page says what failed
+            log.exception("report section %s failed", title)
+            notes.append(f"section '{title}' failed: {type(e).__name__}: {e}")
+            return None
+
+    def img(name: str | None, caption: str) -> str:
+        if name is None:
+            return ""
+        return f'<p class="small">{html.escape(caption)}</p><img src="report/{html.escape(name)}" alt="{html.escape(name)}">'
+
+    name = run_section("viewpoints", _section_viewpoints, out, rf, ids, gt)
+    if name:
+        sections.append("<h2>Viewpoints</h2>" + img(
+            name, "Viewing-sphere azimuth / elevation (deformable.cameras.viewpoint_azel). Left: every multiplex "
+            "hypothesis, marker size and opacity by its softmin weight p_k; then the best camera per instance, the "
+            "ground truth, and the best camera's geodesic rotation error."))
+    if rf.log:
+        ok = run_section("curves", _plot_curves, out / "curves.png", rf.log)
+        if ok:
+            sections.append("<h2>Curves</h2>" + img("curves.png", "Every numeric key of log.jsonl per round "
+                                                    "(round -1: the multiplex initialisation)."))
+    name = run_section("instances", _section_instances, out, rf, shapes, gt, max_instances, render_size, notes)
+    if name:
+        sections.append("<h2>Instances</h2>" + img(
+            name, f"First {min(max_instances, len(ids))} instances: the input crop with the fitted silhouette's "
+            "outline (red), the fitted mesh from its best camera, and the object turned about its vertical axis. "
+            "Labels: id, best weight p, rotation error against ground truth."))
+    got = run_section("shape modes", _section_pca, out, shapes, render_size)
+    if got and got[0]:
+        sds = ", ".join(f"{x:.3g}" for x in got[1])
+        sections.append("<h2>Shape modes</h2>" + img(
+            got[0], f"Mean of the fitted instance shapes and +-2 sd along the first principal components "
+            f"(sd {sds or 'n/a'}, template units), fixed three-quarter view."))
+
+    tables = []
+    if rf.metrics:
+        tables.append("<h3>metrics.json</h3>" + _table(flatten_table(rf.metrics)))
+    if rf.summary:
+        tables.append("<h3>summary.json</h3>" + _table(flatten_table(rf.summary)))
+    if rf.restarts is not None:
+        tables.append("<h3>restarts.json</h3>" + _table(_restart_rows(rf.restarts)))
+    if rf.skipped:
+        sk = [(str(e.get("id", "?")), str(e.get("reason", ""))) for e in rf.skipped if isinstance(e, dict)]
+        tables.append(f"<h3>skipped.json ({len(sk)})</h3>" + _table(sk[:50], ("id", "reason")))
+    if rf.config:
+        tables.append("<details><summary>config.json</summary>" + _table(flatten_table(rf.config)) + "</details>")
+    if tables:
+        sections.append("<h2>Numbers</h2>" + "".join(tables))
+
+    n_hyp = sorted({len(v) for v in (rf.multiplex or {}).values()})
+    head = [("run", str(run.resolve())), ("collection", str(collection_dir) if collection_dir else "none"),
+            ("split", str(split or "all")), ("instances fitted", str(len(ids))),
+            ("hypotheses per instance", ", ".join(map(str, n_hyp)) or "n/a"),
+            ("ground-truth cameras", str(sum(i in gt.cameras for i in ids)))]
+    note_html = ""
+    if notes:
+        note_html = "<h2>Notes</h2><ul>" + "".join(f'<li class="note">{html.escape(n)}</li>' for n in notes) + "</ul>"
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>cmfit report: {html.escape(run.name)}</title>"
+            f"<style>{_CSS}</style></head><body><h1>cmfit report: {html.escape(run.name)}</h1>"
+            f"{_table(head, ('', ''))}{note_html}{''.join(sections)}"
+            f"<p class='small'>written {time.strftime('%Y-%m-%d %H:%M:%S')} in {time.time() - t0:.1f} s</p>"
+            "</body></html>")
+    path = run / "report.html"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(page)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,131 @@
+"""nlopt global restarts of camera hypotheses that collapse onto a better one or stay poor.
+
+A multiplex only helps while its hypotheses cover different explanations of the image. Gradient refinement
+pulls hypotheses into the same basins, so a hypothesis that has come within ``restart_collapse_deg`` of a
+better one, or whose normalised loss stays above ``restart_poor_r`` for ``restart_patience`` checks, is
+re-seeded by a global search (nlopt's deterministic DIRECT-L) over the viewing sphere: azimuth, elevation
+and a bounded cyclo-rotation, with scale and translation matched to the mask's moments for each candidate
+rotation, and a penalty for landing near the instance's other hypotheses.
+"""
+from __future__ import annotations
+
+import math
+
+import nlopt
+import numpy as np
+import torch
+
+from deformable.cameras import base_quaternion, quat_from_azelcr, quat_mul, rotation_error_deg
+from deformable.uv import sample_face_textures
+from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
+from fitter.model import instance_shapes, instance_textures
+from fitter.multiplex import moment_matched_scale_translation, render_hypotheses
+
+__all__ = ["restart_candidates", "restart_hypotheses"]
+
+
+def _normalised_losses(mp, use_texture: bool) -> torch.Tensor:
+    def norm(x):
+        lo, hi = x.min(1, keepdim=True).values, x.max(1, keepdim=True).values
+        return (x - lo) / (hi - lo + 1e-8)
+    c = norm(mp.mask_loss)
+    if use_texture:
+        c = 0.5 * c + 0.5 * norm(mp.pixel_loss)
+    return norm(c)
+
+
+@torch.no_grad()
+def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, use_texture: bool):
+    """Which hypothesis of each instance to re-seed, if any.
+
+    Updates ``mp.poor_rounds``. At most one hypothesis per instance per check (the worst offender) keeps the
+    search cost bounded.
+
+    Returns:
+        list of (instance, hypothesis, reason).
+    """
+    r = _normalised_losses(mp, use_texture)                           # (N, K), 0 = best
+    ang = mp.pairwise_angles()                                        # (N, K, K)
+    better = r[:, None, :] < r[:, :, None]                            # [n, k, j]: j better than k
+    collapsed = ((ang < collapse_deg) & better).any(-1)               # (N, K)
+    poor = r > poor_r
+    mp.poor_rounds = torch.where(poor, mp.poor_rounds + 1, torch.zeros_like(mp.poor_rounds))
+    stale = mp.poor_rounds >= patience
+    out = []
+    for n in range(mp.n):
+        if collapsed[n].any():
+            k = int(torch.where(collapsed[n], r[n], torch.full_like(r[n], -1)).argmax())
+            out.append((n, k, "collapsed"))
+        elif stale[n].any():
+            k = int(torch.where(stale[n], r[n], torch.full_like(r[n], -1)).argmax())
+            out.append((n, k, "poor"))
+    return out
+
+
+@torch.no_grad()
+def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
+    """Re-seed collapsed or poor hypotheses with an nlopt global search; returns one event per restart."""
+    cfg, mp, model, inst = fitter.cfg, state.multiplex, state.model, state.instances
+    todo = restart_candidates(mp, cfg.restart_collapse_deg, cfg.restart_poor_r, cfg.restart_patience, cfg.texture)
+    if not todo:
+        return []
+    d = fitter.at_size(size)
+    sigma = fitter.sigma(size)
+    qbase = base_quaternion(fitter.dtype, fitter.device)
+    events = []
+    nA = model.n_active
+    for n, k, reason in todo:
+        rows = torch.tensor([n], device=fitter.device)
+        free = instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows])
+        verts = fitter.full_verts(free)                                # (1, V, 3)
+        face_tex = None
+        if cfg.texture:
+            tex_free = None if inst.tex_free is None else inst.tex_free[rows]
+            uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
+            face_tex = sample_face_textures(uv, fitter.texel_uv)      # (1, F, TT, 3)
+        others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
+        mask, dt, image = d.masks[n], d.dts[n], d.images[n].permute(1, 2, 0)
+
+        def loss_of(x: np.ndarray):
+            az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)
+            q = quat_mul(quat_from_azelcr(az, el, cr), qbase)[None]  # (1, 4)
+            s, t = moment_matched_scale_translation(verts[0], fitter.faces, q, mask[None], image_size=size)
+            alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex)
+            lm = mask_loss(alpha[0, 0], mask, dt)
+            val = cfg.w_mask * lm
+            if rgb is not None:
+                lp = pixel_l1_loss(rgb[0, 0], image, mask) + cfg.w_ssim * ssim_loss(rgb[0, 0], image, mask)
+                val = val + cfg.w_pixel * lp
+            near = rotation_error_deg(q, others) if others.shape[0] else torch.zeros(1)
+            repel = torch.relu(1.0 - near / (2.0 * cfg.restart_collapse_deg)).pow(2).sum()
+            return float(val), float(repel), q[0], s[0, 0], t[0, 0]
+
+        best = {"f": math.inf}
+
+        def objective(x, grad):
+            val, repel, q, s, t = loss_of(x)
+            f = val * (1.0 + repel)
+            if f < best["f"]:
+                best.update(f=f, val=val, q=q, s=s, t=t)
+            return f
+
+        nlopt.srand(int(seed * 1009 + n * 17 + k))
+        opt = nlopt.opt(nlopt.GN_DIRECT_L, 3)
+        opt.set_lower_bounds([-math.pi, -math.pi / 2, -math.pi / 6])
+        opt.set_upper_bounds([math.pi, math.pi / 2, math.pi / 6])
+        opt.set_min_objective(objective)
+        opt.set_maxeval(cfg.restart_max_evals)
+        try:
+            opt.optimize([0.0, 0.0, 0.0])
+        except (nlopt.RoundoffLimited, RuntimeError):
+            pass  # keep the best point found so far
+        if not math.isfinite(best["f"]):
+            continue
+        before = float(cfg.w_mask * mp.mask_loss[n, k] + (cfg.w_pixel * mp.pixel_loss[n, k] if cfg.texture else 0.0))
+        best_before = float((cfg.w_mask * mp.mask_loss[n] + (cfg.w_pixel * mp.pixel_loss[n] if cfg.texture else 0.0)).min())
+        mp.q[n, k], mp.s[n, k], mp.t[n, k] = best["q"], best["s"], best["t"]
+        mp.poor_rounds[n, k] = 0
+        events.append({"instance": n, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
+                       "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),
+                       "improved": best["val"] < before})
+    return events

@@ -1,0 +1,265 @@
+"""Training samples for f and g: the fitted instances of a RUN, their crops, and augmentation with exact cameras.
+
+Targets (distillation) come from a fit RUN through its documented outputs (:mod:`fitter.outputs`): the best
+camera of every instance (``cameras.json``, original-image pixels) and its shape coefficients, residual and texture
+codes (``model/model.npz``).
+
+Augmentation (SPEC 1.6, 1.7)
+----------------------------
+Each instance is cropped once, around its mask as :func:`fitter.preprocess.square_crop` does, into a *base crop*
+that is ``1 + margin`` times larger than the nominal window, at the same pixel size. A sample's window is the
+nominal one scaled by ``a ~ exp(U(-log(1 + scale), log(1 + scale)))`` and shifted by ``U(-jitter, jitter)`` times its
+side, a :class:`~deformable.cameras.CropTransform` of the original image, resampled bilinearly from the base crop.
+Because a crop is a similarity of the image plane, the target camera of the sample is exactly
+``window.camera_to_ndc(fitted pixel camera)`` (SPEC 1.7 with the crop affine carried instead of an SfM anchor).
+
+Mirroring flips the crop left-right, which is the image of the object mirrored in its symmetry plane; the target
+camera becomes the flip camera (SPEC 1.6: ``t_x -> -t_x``, ``q -> (w, x, -y, -z)``). The fitted shapes are symmetric,
+so the shape targets (coefficients and free-vertex residual) are unchanged. The mirrored texture is the left-right
+flip of the UV image (:mod:`deformable.uv`); its target codes are the least-squares codes of that flipped image in
+the model's texture basis (:func:`mirrored_code_map`, exact when the basis span is closed under mirroring), and the
+UV-space loss compares with the flipped image itself.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from deformable.cameras import CropTransform, PixelCamera, flip_camera
+from fitter.collection import Collection, CollectionError, read_cameras_json
+from fitter.model import InstanceState, MorphableModel
+from fitter.preprocess import crop_image, square_crop
+
+__all__ = ["Augmentation", "RunTargets", "load_targets", "mirrored_code_map", "CropBank", "SampleBatch",
+           "sample_windows", "target_cameras"]
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Random crop framing and mirroring.
+
+    Attributes:
+        scale: window side multiplied by ``exp(U(-log(1 + scale), log(1 + scale)))``.
+        jitter: window centre moved by ``U(-jitter, jitter)`` times the nominal side, in x and y independently.
+        mirror: probability of a horizontal flip.
+    """
+
+    scale: float = 0.1
+    jitter: float = 0.05
+    mirror: float = 0.5
+
+    def __post_init__(self):
+        if self.scale < 0 or self.jitter < 0 or not 0 <= self.mirror <= 1:
+            raise ValueError(f"Augmentation needs scale, jitter >= 0 and mirror in [0, 1], got {self}")
+
+    @property
+    def reach(self) -> float:
+        """Largest distance from the nominal centre to a window edge, in nominal sides."""
+        return 0.5 * (1.0 + self.scale) + self.jitter
+
+
+NO_AUGMENTATION = Augmentation(0.0, 0.0, 0.0)
+
+
+@dataclass
+class RunTargets:
+    """What f and g are distilled from, for the fitted instances of a RUN.
+
+    Attributes:
+        ids: N instance ids (the RUN's order).
+        cameras: N fitted best cameras (original-image pixels).
+        instances: coefficients (N, M), residuals (N, P+L, 3) and texture codes (N, Mt).
+    """
+
+    ids: list[str]
+    cameras: list[PixelCamera]
+    instances: InstanceState
+
+
+def load_targets(run_dir: str | Path, device="cpu") -> tuple[MorphableModel, RunTargets]:
+    """The learned model and the per-instance targets of a fit RUN.
+
+    Raises:
+        ValueError naming the file when the RUN lacks ``model/model.npz`` or ``cameras.json`` or they disagree.
+    """
+    from fitter.outputs import load_run_model
+
+    run = Path(run_dir)
+    for need in (run / "model" / "model.npz", run / "cameras.json"):
+        if not need.is_file():
+            raise ValueError(f"{need}: missing; {run} is not a finished fit RUN (run scripts/fit_collection.py)")
+    model, ids, inst = load_run_model(run, device=device)
+    cams = read_cameras_json(run / "cameras.json")
+    missing = [i for i in ids if i not in cams]
+    if missing:
+        raise ValueError(f"{run / 'cameras.json'}: no camera for fitted ids {missing[:5]}")
+    return model, RunTargets(ids=list(ids), cameras=[cams[i] for i in ids], instances=inst)
+
+
+def mirrored_code_map(tex_mean: torch.Tensor, tex_basis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The affine map from a texture code to the code of its mirror image, ``c' = A c + b``.
+
+    ``c'`` minimises ``|| (T_mean + B c') - flip(T_mean + B c) ||`` in logit space, with flip the left-right flip of
+    the UV image (u -> -u, the object's mirror).
+
+    Args:
+        tex_mean: (3, H, W) mean texture logits; tex_basis: (Mt, 3, H, W).
+    Returns:
+        A (Mt, Mt), b (Mt,) in the dtype of ``tex_basis``.
+    """
+    Mt = tex_basis.shape[0]
+    if Mt == 0:
+        return tex_basis.new_zeros(0, 0), tex_basis.new_zeros(0)
+    B = tex_basis.double().reshape(Mt, -1).T                          # (D, Mt)
+    Bf = tex_basis.double().flip(-1).reshape(Mt, -1).T
+    d = (tex_mean.double().flip(-1) - tex_mean.double()).reshape(-1, 1)
+    sol = torch.linalg.lstsq(B, torch.cat((Bf, d), dim=1)).solution  # (Mt, Mt + 1)
+    return sol[:, :Mt].to(tex_basis.dtype), sol[:, Mt].to(tex_basis.dtype)
+
+
+def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: torch.Generator | None = None,
+                   size: int | None = None) -> list[CropTransform]:
+    """Randomly scaled and shifted windows around nominal crops (original-image pixels).
+
+    Args:
+        crops: nominal windows.
+        aug: the augmentation (``scale`` and ``jitter`` are used here).
+        size: output resolution of the windows (default each crop's own).
+    Returns:
+        One :class:`CropTransform` per crop.
+    """
+    n = len(crops)
+    u = torch.rand(n, 3, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    out = []
+    for c, (ua, ux, uy) in zip(crops, u.tolist()):
+        a = math.exp(ua * math.log1p(aug.scale))
+        cx, cy = c.x0 + 0.5 * c.side + ux * aug.jitter * c.side, c.y0 + 0.5 * c.side + uy * aug.jitter * c.side
+        side = c.side * a
+        out.append(CropTransform(x0=cx - 0.5 * side, y0=cy - 0.5 * side, side=side, size=int(size or c.size)))
+    return out
+
+
+def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mirrored: torch.Tensor,
+                   dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """NDC cameras of sample windows, reflected for mirrored samples (SPEC 1.6, 1.7).
+
+    Args:
+        cameras: N pixel cameras of the original images.
+        windows: N windows the samples were cut from.
+        mirrored: (N,) bool, the samples flipped left-right.
+    Returns:
+        s (N,), t (N, 2), q (N, 4).
+    """
+    st = [w.camera_to_ndc(c) for c, w in zip(cameras, windows)]
+    s = torch.tensor([x[0] for x in st], dtype=torch.float64)
+    t = torch.tensor(np.stack([x[1] for x in st]), dtype=torch.float64).reshape(-1, 2)
+    q = torch.tensor(np.stack([x[2] for x in st]), dtype=torch.float64).reshape(-1, 4)
+    fs, ft, fq = flip_camera(s, t, q)
+    m = mirrored.to(torch.bool).cpu()
+    s, t, q = torch.where(m, fs, s), torch.where(m[:, None], ft, t), torch.where(m[:, None], fq, q)
+    return s.to(dtype=dtype, device=device), t.to(dtype=dtype, device=device), q.to(dtype=dtype, device=device)
+
+
+@dataclass
+class SampleBatch:
+    """Augmented samples.
+
+    Attributes:
+        rows: (B,) long indices into the bank's instances.
+        images: (B, 3, S, S) RGB in [0, 1]; masks: (B, S, S) soft masks.
+        windows: B windows of the original images (before mirroring).
+        mirrored: (B,) bool.
+    """
+
+    rows: torch.Tensor
+    images: torch.Tensor
+    masks: torch.Tensor
+    windows: list[CropTransform]
+    mirrored: torch.Tensor
+
+
+class CropBank:
+    """Base crops of instances, held in memory as 8-bit, from which augmented samples are resampled.
+
+    Args:
+        collection: the :class:`~fitter.collection.Collection`.
+        ids: instances to hold.
+        size: sample resolution S.
+        padding: nominal crop padding (as :func:`fitter.preprocess.square_crop`).
+        margin: base crops are ``1 + margin`` times the nominal side (must exceed ``2 * aug.reach - 1``).
+        progress: tqdm bar while cropping.
+    Raises:
+        CollectionError naming the instance when it cannot be decoded or its mask is empty.
+    """
+
+    def __init__(self, collection: Collection, ids: list[str], size: int, padding: float = 0.05, margin: float = 0.35,
+                 progress: bool = False):
+        from tqdm.auto import tqdm
+
+        self.ids = list(ids)
+        self.size, self.padding, self.margin = int(size), float(padding), float(margin)
+        self.base_size = int(math.ceil(self.size * (1.0 + self.margin)))
+        self.nominal: list[CropTransform] = []
+        self.base: list[CropTransform] = []
+        imgs, msks = [], []
+        for i in tqdm(self.ids, desc="cropping", unit="img", disable=not progress):
+            s = collection.load(i)
+            try:
+                c = square_crop(s.mask, padding=self.padding, size=self.size)
+            except ValueError as e:
+                raise CollectionError(f"{collection.mask_paths.get(i, i)}: {e}") from None
+            side = c.side * (1.0 + self.margin)
+            b = CropTransform(c.x0 + 0.5 * c.side - 0.5 * side, c.y0 + 0.5 * c.side - 0.5 * side, side, self.base_size)
+            self.nominal.append(c)
+            self.base.append(b)
+            imgs.append(np.round(np.clip(crop_image(s.image, b, fill=1.0), 0, 1) * 255).astype(np.uint8))
+            msks.append(np.round(np.clip(crop_image(s.mask, b, fill=0.0), 0, 1) * 255).astype(np.uint8))
+        self.images = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()  # (N, 3, Sb, Sb) uint8
+        self.masks = torch.from_numpy(np.stack(msks)).contiguous()                        # (N, Sb, Sb) uint8
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def sample(self, rows: torch.Tensor, aug: Augmentation, generator: torch.Generator | None = None,
+               device=None) -> SampleBatch:
+        """Augmented crops of the given instances.
+
+        Args:
+            rows: (B,) long indices.
+            aug: :class:`Augmentation` (``NO_AUGMENTATION`` gives the nominal crops).
+        Returns:
+            :class:`SampleBatch` on ``device``.
+        """
+        if aug.reach > 0.5 * (1.0 + self.margin) + 1e-9:
+            raise ValueError(f"augmentation reaches {aug.reach:.3f} of the side but the bank's margin covers only "
+                             f"{0.5 * (1 + self.margin):.3f}; raise margin")
+        rows = torch.as_tensor(rows, dtype=torch.long).cpu()
+        windows = sample_windows([self.nominal[r] for r in rows.tolist()], aug, generator, self.size)
+        mirrored = torch.rand(len(rows), generator=generator) < aug.mirror
+        S = self.size
+        # grid of each output pixel centre in the base crop's align_corners=False coordinates: linear in (j + 0.5)
+        coef = []
+        for r, w in zip(rows.tolist(), windows):
+            b = self.base[r]
+            coef.append((2.0 * w.side / (S * b.side), 2.0 * (w.x0 - b.x0) / b.side - 1.0,
+                         2.0 * (w.y0 - b.y0) / b.side - 1.0))
+        c = torch.tensor(coef, dtype=torch.float32)                                   # (B, 3)
+        centres = torch.arange(S, dtype=torch.float32) + 0.5
+        gx = c[:, 0, None] * centres + c[:, 1, None]                                  # (B, S)
+        gy = c[:, 0, None] * centres + c[:, 2, None]
+        grid = torch.stack((gx[:, None, :].expand(-1, S, -1), gy[:, :, None].expand(-1, -1, S)), dim=-1)
+        img = self.images[rows].float() / 255.0
+        msk = self.masks[rows].float()[:, None] / 255.0
+        # white outside the image: resample (1 - image) with zero padding
+        img = 1.0 - F.grid_sample(1.0 - img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        msk = F.grid_sample(msk, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0]
+        flip = mirrored[:, None, None]
+        img = torch.where(flip[:, None], img.flip(-1), img)
+        msk = torch.where(flip, msk.flip(-1), msk)
+        return SampleBatch(rows=rows.to(device), images=img.clamp(0, 1).to(device), masks=msk.clamp(0, 1).to(device),
+                           windows=windows, mirrored=mirrored.to(device))

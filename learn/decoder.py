@@ -1,0 +1,83 @@
+"""From morphable-model codes to meshes, UV textures and soft renders (what f's outputs mean).
+
+    full shape  V = mirror( mean + coef @ basis + residual )                 (B, V, 3), exactly symmetric
+    texture     T = sigmoid( tex_mean + code @ tex_basis [+ residual] )      (B, 3, H, W), UV image in [0, 1]
+
+Renders go through :func:`fitter.multiplex.render_hypotheses` (the fitter's own path, one hypothesis per instance),
+with the fitter's blur: ``sigma`` fixed in pixels, ``fit_sigma * (128 / size)^2`` in NDC.
+"""
+from __future__ import annotations
+
+import torch
+
+from deformable.template import Template
+from deformable.uv import face_texel_uv, sample_face_textures
+from fitter.model import MorphableModel, instance_shapes
+from fitter.multiplex import render_hypotheses
+
+__all__ = ["MeshDecoder"]
+
+
+class MeshDecoder:
+    """Decodes instance codes of one morphable model.
+
+    Args:
+        model: the RUN's learned model (``basis`` holds only its active modes).
+        template: the RUN's template (faces, symmetry, UV sphere).
+        texels: texels per face edge T (the RUN's ``FitConfig.texels``).
+        sigma, gamma: the RUN's rasteriser settings at 128 px (``FitConfig.sigma`` / ``gamma``).
+    """
+
+    def __init__(self, model: MorphableModel, template: Template, texels: int = 4, sigma: float = 1e-4,
+                 gamma: float = 1e-2, device="cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device)
+        self.template = template
+        self.sym = template.symmetry
+        self.faces = torch.as_tensor(template.faces, dtype=torch.long, device=self.device)
+        self.sphere = template.sphere
+        self.texel_uv = face_texel_uv(torch.as_tensor(template.sphere, dtype=torch.float32, device=self.device),
+                                      self.faces, texels)
+        self.sigma0, self.gamma = float(sigma), float(gamma)
+        if model.mean.shape[0] != self.sym.n_free:
+            raise ValueError(f"model has {model.mean.shape[0]} free vertices but the template has {self.sym.n_free}")
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.model.basis.shape[0])
+
+    def sigma(self, size: int) -> float:
+        return self.sigma0 * (128.0 / size) ** 2
+
+    def free_verts(self, coef: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        """(B, M), (B, P+L, 3) -> (B, P+L, 3) free vertices."""
+        m = self.model
+        return instance_shapes(m.mean, m.basis, coef, residual)
+
+    def full_verts(self, coef: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        """(B, M), (B, P+L, 3) -> (B, V, 3) mirror-completed shapes."""
+        return self.sym.to_full(self.free_verts(coef, residual))
+
+    def texture_logits(self, code: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, Mt) codes [+ (B, 3, H, W) logit residual] -> (B, 3, H, W) UV logits."""
+        m = self.model
+        x = m.tex_mean + torch.einsum("bm,mchw->bchw", code, m.tex_basis)
+        return x if residual is None else x + residual
+
+    def textures(self, code: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, Mt) codes -> (B, 3, H, W) UV images in [0, 1]."""
+        return torch.sigmoid(self.texture_logits(code, residual))
+
+    def render(self, verts: torch.Tensor, uv: torch.Tensor | None, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
+               size: int, sigma: float | None = None):
+        """Soft renders of instances under NDC cameras of an ``size`` px crop.
+
+        Args:
+            verts: (B, V, 3); uv: (B, 3, H, W) or None (silhouette only); s: (B,), t: (B, 2), q: (B, 4).
+        Returns:
+            alpha (B, S, S), rgb (B, S, S, 3) or None (black background).
+        """
+        ft = None if uv is None else sample_face_textures(uv, self.texel_uv)
+        alpha, rgb = render_hypotheses(verts, self.faces, s[:, None], t[:, None], q[:, None], size,
+                                       self.sigma(size) if sigma is None else sigma, self.gamma, ft)
+        return alpha[:, 0], None if rgb is None else rgb[:, 0]

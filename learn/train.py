@@ -1,0 +1,363 @@
+"""Training f and g on a fit RUN (distillation plus render losses): what ``scripts/amortize.py`` calls.
+
+Per sample (augmented as :mod:`learn.data`), the objective is
+
+    w_coef |c - c*|^2 / M + w_shape mean_v |V - V*|^2 + w_code |z - z*|^2 / Mt + w_uv mean |T - T*|
+    + w_cam (1 - |q . q*| + mean((s, t) - (s*, t*))^2)                       (SPEC 8.3)
+    + w_mask L_mask(render(V, g(I)), S) + w_pixel L_pixel(render(V, T, g(I)), I)   (SPEC 4.1, 4.2 via fitter.losses)
+
+with starred targets from the RUN (mirrored for mirrored samples), V the mirror-completed vertices and T the UV
+image. Unlike the reference (SPEC 10.1) the encoder is trained, with f and g, end to end; Adam with a cosine-decayed
+learning rate and gradient-norm clipping (100, SPEC 4.8).
+
+Output folder (default ``RUN/amortized/``)::
+
+    weights.pt      {"net_config", "train_config", "state_dict", "epoch", "run"}: what inference loads
+    config.json     TrainConfig, NetConfig and the RUN / collection they were trained on
+    log.jsonl       one line per epoch: losses, rotation error against the targets (and the val split if asked)
+    checkpoint.pt   resumable state, written atomically after every epoch (``resume=True`` continues it)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from deformable.cameras import rotation_error_deg
+from fitter.collection import load_collection
+from fitter.config import FitConfig
+from fitter.losses import mask_loss, pixel_l1_loss
+from fitter.outputs import load_run_template
+from fitter.preprocess import mask_distance_transform
+
+from .data import Augmentation, CropBank, NO_AUGMENTATION, load_targets, mirrored_code_map, target_cameras
+from .decoder import MeshDecoder
+from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
+from .networks import AmortizedNet, NetConfig
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TrainConfig", "find_collection", "train_amortized", "load_amortized_weights", "resize_batch"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything that sets a training run (saved in ``config.json``; a resume must match it except ``epochs``)."""
+
+    epochs: int = 60
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_final_fraction: float = 0.02    # cosine decay to lr * this at the last epoch
+    grad_clip: float = 100.0
+    # --- networks ---
+    size: int = 128                    # crop side fed to the encoder
+    width: int = 64                    # ResNet-18 first-stage width (64 = the standard network)
+    uv_residual: bool = False          # also predict a residual UV image
+    weights: str | None = None         # optional local ResNet-18 weights file
+    # --- data and augmentation ---
+    padding: float = 0.05              # nominal crop padding (as the fitter)
+    aug_scale: float = 0.1
+    aug_jitter: float = 0.05
+    aug_mirror: float = 0.5
+    # --- loss weights ---
+    w_coef: float = 1.0
+    w_shape: float = 10.0
+    w_code: float = 1.0
+    w_uv: float = 1.0
+    w_cam: float = 1.0
+    w_mask: float = 1.0
+    w_pixel: float = 0.5
+    render_size: int = 32              # resolution of the render losses (0 disables them)
+    render_samples: int = 4            # samples of each batch that are rendered (the soft rasteriser dominates
+                                       # the step time on a CPU); 0 = all
+    seed: int = 0
+
+    def augmentation(self) -> Augmentation:
+        return Augmentation(self.aug_scale, self.aug_jitter, self.aug_mirror)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys: {unknown}")
+        return cls(**d)
+
+
+def find_collection(run_dir: str | Path) -> Path | None:
+    """The collection a RUN was fitted on, when the RUN records it (``summary.json`` / ``config.json`` key
+    ``collection``, or ``config.json``'s ``extra.collection``); None otherwise."""
+    run = Path(run_dir)
+    for name in ("summary.json", "config.json"):
+        p = run / name
+        if not p.is_file():
+            continue
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        for c in (d.get("collection"), (d.get("extra") or {}).get("collection") if isinstance(d, dict) else None):
+            if c and Path(c).is_dir():
+                return Path(c)
+    return None
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def resize_batch(images: torch.Tensor, masks: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area-downsample (B, 3, S, S) images and (B, S, S) masks to ``size`` (bilinear when not an integer factor)."""
+    S = images.shape[-1]
+    if size == S:
+        return images, masks
+    if size < S and S % size == 0:
+        return F.avg_pool2d(images, S // size), F.avg_pool2d(masks[:, None], S // size)[:, 0]
+    kw = dict(size=(size, size), mode="bilinear", align_corners=False, antialias=size < S)
+    return F.interpolate(images, **kw), F.interpolate(masks[:, None], **kw)[:, 0]
+
+
+def _distance_transforms(masks: torch.Tensor) -> torch.Tensor:
+    m = masks.detach().cpu().numpy()
+    dts = [mask_distance_transform(x, threshold=min(0.5, max(float(x.max()), 1e-3))) for x in m]
+    return torch.from_numpy(np.stack(dts)).to(masks.device, masks.dtype)
+
+
+class _Objective:
+    """The per-batch loss (module docstring) over one RUN's targets."""
+
+    def __init__(self, cfg: TrainConfig, decoder: MeshDecoder, targets, device):
+        self.cfg, self.dec, self.device = cfg, decoder, device
+        inst = targets.instances
+        self.coef, self.residual, self.code = (x.to(device) for x in (inst.coef, inst.residual, inst.tex_code))
+        m = decoder.model
+        self.A, self.b = mirrored_code_map(m.tex_mean, m.tex_basis)
+        self.cameras = targets.cameras
+
+    def __call__(self, net: AmortizedNet, batch) -> tuple[torch.Tensor, dict]:
+        cfg, dec = self.cfg, self.dec
+        rows, mir = batch.rows, batch.mirrored
+        s_t, t_t, q_t = target_cameras([self.cameras[r] for r in rows.tolist()], batch.windows, mir,
+                                       device=self.device)
+        pred = net(batch.images)
+        coef_t, res_t, code_t = self.coef[rows], self.residual[rows], self.code[rows]
+        code_mt = code_t @ self.A.T + self.b
+        code_t = torch.where(mir[:, None], code_mt, code_t)
+        V = dec.full_verts(pred.coef, pred.residual)
+        with torch.no_grad():
+            V_t = dec.full_verts(coef_t, res_t)
+            uv_t = dec.textures(self.code[rows])
+            uv_t = torch.where(mir[:, None, None, None], uv_t.flip(-1), uv_t)
+        uv = dec.textures(pred.tex_code, pred.tex_residual)
+        terms = {
+            "coef": coefficient_loss(pred.coef, coef_t),
+            "shape": vertex_loss(V, V_t),
+            "code": coefficient_loss(pred.tex_code, code_t),
+            "uv": uv_loss(uv, uv_t),
+            "cam": camera_loss(pred.s, pred.t, pred.q, s_t, t_t, q_t),
+        }
+        total = (cfg.w_coef * terms["coef"] + cfg.w_shape * terms["shape"] + cfg.w_code * terms["code"]
+                 + cfg.w_uv * terms["uv"] + cfg.w_cam * terms["cam"])
+        if cfg.render_size > 0 and (cfg.w_mask > 0 or cfg.w_pixel > 0):
+            # the first render_samples of the (shuffled) batch: an unbiased subsample of the render terms
+            r = slice(0, cfg.render_samples if cfg.render_samples > 0 else len(rows))
+            R = cfg.render_size
+            img_r, msk_r = resize_batch(batch.images[r], batch.masks[r], R)
+            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, pred.s[r], pred.t[r], pred.q[r], R)
+            n_r = alpha.shape[0]
+            pad = total.new_zeros(len(rows) - n_r)
+            scale = len(rows) / n_r  # so the batch mean weighs the rendered samples as the whole batch
+            terms["mask"] = torch.cat((mask_loss(alpha, msk_r, _distance_transforms(msk_r)) * scale, pad))
+            total = total + cfg.w_mask * terms["mask"]
+            if rgb is not None:
+                terms["pixel"] = torch.cat((pixel_l1_loss(rgb, img_r.permute(0, 2, 3, 1), msk_r) * scale, pad))
+                total = total + cfg.w_pixel * terms["pixel"]
+        with torch.no_grad():
+            terms["rot_err"] = rotation_error_deg(pred.q.detach(), q_t)
+        return total.mean(), {k: v.detach() for k, v in terms.items()}
+
+
+def _lr_at(cfg: TrainConfig, epoch: int) -> float:
+    if cfg.epochs <= 1:
+        return cfg.lr
+    f = cfg.lr_final_fraction + (1 - cfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * epoch / (cfg.epochs - 1)))
+    return cfg.lr * f
+
+
+def _batches(n: int, batch_size: int, generator: torch.Generator) -> list[torch.Tensor]:
+    """A shuffled pass; batches of at least 2 (BatchNorm needs two samples in training mode)."""
+    perm = torch.randperm(n, generator=generator)
+    bs = max(2, min(batch_size, n))
+    out = list(perm.split(bs))
+    if len(out) > 1 and len(out[-1]) < 2:
+        out[-2] = torch.cat((out[-2], out[-1]))
+        out.pop()
+    return out
+
+
+@torch.no_grad()
+def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, batch: int = 32) -> dict:
+    """Rotation error of g against ground-truth cameras on un-augmented crops of the bank's instances."""
+    net.eval()
+    errs = []
+    for start in range(0, len(bank), batch):
+        rows = torch.arange(start, min(start + batch, len(bank)))
+        b = bank.sample(rows, NO_AUGMENTATION, device=device)
+        pred = net(b.images)
+        gt = [gt_cams[bank.ids[r]] for r in rows.tolist()]
+        _, _, q_gt = target_cameras(gt, b.windows, b.mirrored, device=device)
+        errs.append(rotation_error_deg(pred.q, q_gt).cpu())
+    net.train()
+    e = torch.cat(errs)
+    return {"rot_err_mean": float(e.mean()), "rot_err_median": float(e.median()), "n": int(e.numel())}
+
+
+def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = None, out_dir: str | Path | None = None,
+                    config: TrainConfig | None = None, device: str = "cpu", resume: bool = False,
+                    progress: bool = True, val_split: str | None = None) -> dict:
+    """Train f and g on a fit RUN and write ``out_dir`` (default ``RUN/amortized``; module docstring).
+
+    Args:
+        run_dir: a finished fit RUN (:mod:`fitter.outputs`).
+        collection_dir: the collection it was fitted on (default: the one the RUN records, see :func:`find_collection`).
+        config: :class:`TrainConfig`.
+        resume: continue from ``out_dir/checkpoint.pt`` (refused when the config differs other than ``epochs``).
+        val_split: a split of the collection with ground-truth cameras to report g's rotation error on each epoch
+            (logged only; never trained on).
+    Returns:
+        Summary dict: epochs, seconds, the last epoch's log entry.
+    """
+    cfg = config or TrainConfig()
+    run = Path(run_dir)
+    out = Path(out_dir) if out_dir is not None else run / "amortized"
+    out.mkdir(parents=True, exist_ok=True)
+    if collection_dir is None:
+        collection_dir = find_collection(run)
+        if collection_dir is None:
+            raise ValueError(f"{run}: the RUN does not record its collection; pass it (--collection)")
+    col = load_collection(collection_dir)
+    dev = torch.device(device)
+    model, targets = load_targets(run)
+    absent = [i for i in targets.ids if i not in col.image_paths]
+    if absent:
+        raise ValueError(f"{collection_dir}: fitted instances of {run} are not in the collection, e.g. {absent[:5]}")
+    fit_cfg = FitConfig.load(run / "config.json") if (run / "config.json").is_file() else FitConfig()
+    template = load_run_template(run)
+    dec = MeshDecoder(model, template, fit_cfg.texels, fit_cfg.sigma, fit_cfg.gamma, device=dev)
+    aug = cfg.augmentation()
+    margin = max(0.35, 2 * aug.reach - 1 + 0.05)
+    bank = CropBank(col, targets.ids, cfg.size, cfg.padding, margin=margin, progress=progress)
+    val_bank = None
+    if val_split is not None:
+        vids = [i for i in col.subset(val_split) if i in col.cameras]
+        if vids:
+            val_bank = CropBank(col, vids, cfg.size, cfg.padding, margin=0.0)
+    s_nominal = [c.camera_to_ndc(cam)[0] for c, cam in zip(bank.nominal, targets.cameras)]
+    net_cfg = NetConfig(n_modes=dec.n_modes, n_free=int(model.mean.shape[0]), n_tex_modes=int(model.tex_basis.shape[0]),
+                        uv_size=tuple(int(v) for v in model.tex_mean.shape[1:]), size=cfg.size, width=cfg.width,
+                        uv_residual=cfg.uv_residual, scale_bias=float(np.mean(s_nominal)), weights=cfg.weights)
+    torch.manual_seed(cfg.seed)
+    net = AmortizedNet(net_cfg).to(dev)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    objective = _Objective(cfg, dec, targets, dev)
+    history: list[dict] = []
+    start_epoch = 0
+    ckpt = out / "checkpoint.pt"
+    if resume and ckpt.is_file():
+        d = torch.load(ckpt, map_location=dev, weights_only=False)
+        saved, now = d["train_config"], cfg.to_json()
+        diff = sorted(k for k in now if k != "epochs" and json.dumps(saved.get(k)) != json.dumps(now[k]))
+        if diff or d["ids"] != targets.ids:
+            what = f"other settings ({', '.join(diff)})" if diff else "other instances"
+            raise ValueError(f"{ckpt}: checkpoint was made with {what}; resume with the same options or use another out")
+        net.load_state_dict(d["state_dict"])
+        opt.load_state_dict(d["optim"])
+        history, start_epoch = d["history"], d["epoch"]
+        torch.set_rng_state(d["rng"])
+        log.info("resuming %s after epoch %d", ckpt, start_epoch)
+    elif resume:
+        log.warning("--resume: no checkpoint at %s, starting afresh", ckpt)
+    (out / "config.json").write_text(json.dumps({"train": cfg.to_json(), "net": net_cfg.to_json(), "run": str(run),
+                                                 "collection": str(collection_dir), "fit_padding": fit_cfg.padding},
+                                                indent=2))
+    from tqdm.auto import tqdm
+
+    t_start = time.time()
+    net.train()
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.time()
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(cfg, epoch)
+        gen = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+        sums: dict[str, float] = {}
+        count = 0
+        batches = _batches(len(bank), cfg.batch_size, gen)
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, disable=not progress)
+        for rows in bar:
+            batch = bank.sample(rows, aug, gen, device=dev)
+            loss, terms = objective(net, batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            opt.step()
+            B = len(rows)
+            count += B
+            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach()) * B
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v.sum())
+            if progress:
+                bar.set_postfix(loss=f"{float(loss):.4f}", rot=f"{float(terms['rot_err'].mean()):.1f}")
+        entry = {"epoch": epoch, "lr": opt.param_groups[0]["lr"], "seconds": round(time.time() - t0, 2)}
+        entry.update({k: round(v / max(count, 1), 6) for k, v in sums.items()})
+        if val_bank is not None:
+            entry["val"] = _evaluate_split(net, val_bank, col.cameras, dev)
+        history.append(entry)
+        log.info("epoch %d: %s", epoch, json.dumps(entry))
+        state = net.state_dict()
+        _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": state,
+                      "epoch": epoch + 1, "run": str(run)}, out / "weights.pt")
+        _atomic_save({"train_config": cfg.to_json(), "ids": targets.ids, "state_dict": state,
+                      "optim": opt.state_dict(), "history": history, "epoch": epoch + 1,
+                      "rng": torch.get_rng_state()}, ckpt)
+        with open(out / "log.jsonl", "w") as f:
+            for e in history:
+                f.write(json.dumps(e) + "\n")
+    if not (out / "weights.pt").is_file():  # zero epochs asked: still leave loadable (untrained) weights
+        _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
+                      "epoch": 0, "run": str(run)}, out / "weights.pt")
+    summary = {"out": str(out), "epochs": cfg.epochs, "instances": len(bank), "seconds": round(time.time() - t_start, 1),
+               "last": history[-1] if history else None}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def load_amortized_weights(path: str | Path, device="cpu") -> tuple[AmortizedNet, dict]:
+    """The trained network of ``weights.pt`` (in eval mode) and the file's metadata.
+
+    Raises:
+        ValueError naming the file when it is missing or not an amortised-network file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no amortised weights (train them with scripts/amortize.py RUN)")
+    try:
+        d = torch.load(path, map_location=device, weights_only=False)
+        net = AmortizedNet(dataclasses.replace(NetConfig.from_json(d["net_config"]), weights=None))
+        net.load_state_dict(d["state_dict"])
+    except (KeyError, TypeError, RuntimeError, EOFError) as e:
+        raise ValueError(f"{path}: not an amortised-network weights file ({type(e).__name__}: {e})") from None
+    return net.to(device).eval(), d

@@ -1,0 +1,149 @@
+"""Glue between amortised predictions and the collection fitter (:mod:`fitter.optimize`).
+
+The fitter's documented entry points are ``CollectionFitter.initial_state(model=...)`` (a fresh grid multiplex per
+instance) and ``fit(state, initialise=...)``. Starting it *from predictions* needs a :class:`~fitter.optimize.FitState`
+whose codes come from f and whose multiplex comes from g; this module builds one:
+
+* :func:`hypotheses_around` turns one predicted camera into K hypotheses: the prediction, its depth-reversed twin
+  (SPEC 1.6 z-flip, the same silhouette for a symmetric shape: the classic weak-perspective ambiguity), then
+  rotations of the prediction about the camera's vertical axis by +-``spread`` degrees, +-2 ``spread``, ...
+* :func:`fit_state_from_cameras` converts original-image pixel cameras into the NDC cameras of the fitter's crops
+  (exact, :class:`deformable.cameras.CropTransform`) and stacks them with given instance codes.
+* :func:`test_time_config` / :func:`refine_config`: the learned model frozen (``freeze_shared``); refinement keeps
+  its K hypotheses (no pruning, no restarts) at the final resolution with the flip-camera texture loss.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+
+from deformable.cameras import PixelCamera, quat_from_axis_angle, quat_to_matrix
+from fitter.config import FitConfig
+from fitter.model import InstanceState, MorphableModel
+from fitter.multiplex import Multiplex
+from fitter.optimize import CollectionFitter, FitState
+
+__all__ = ["zflip_camera", "hypotheses_around", "fit_state_from_cameras", "test_time_config", "refine_config",
+           "refine_instances"]
+
+
+def zflip_camera(cam: PixelCamera) -> PixelCamera:
+    """The depth-reversed twin ``R' = diag(1, 1, -1) R diag(-1, 1, 1)`` (SPEC 1.6): same silhouette for a symmetric
+    object (the projection sees the mirrored object, which is the object), opposite depth order."""
+    R = np.diag([1.0, 1.0, -1.0]) @ np.asarray(cam.R, dtype=np.float64) @ np.diag([-1.0, 1.0, 1.0])
+    return PixelCamera(R, cam.s, np.asarray(cam.t, dtype=np.float64).copy())
+
+
+def hypotheses_around(cam: PixelCamera, k: int, spread: float = 45.0) -> list[PixelCamera]:
+    """K camera hypotheses seeded by one prediction (module docstring for the order).
+
+    Rotations about the camera's own axes leave the projected object centre at ``t``, so s and t are kept.
+
+    Args:
+        cam: the predicted camera (original-image pixels).
+        k: number of hypotheses (>= 1).
+        spread: azimuth step in degrees.
+    Returns:
+        k pixel cameras, the prediction first.
+    """
+    if k < 1:
+        raise ValueError(f"need at least one hypothesis, got {k}")
+    out = [cam]
+    if k > 1:
+        out.append(zflip_camera(cam))
+    step = 1
+    while len(out) < k:
+        for sign in (1.0, -1.0):
+            if len(out) == k:
+                break
+            a = torch.tensor(math.radians(sign * step * spread), dtype=torch.float64)
+            Ry = quat_to_matrix(quat_from_axis_angle((0.0, 1.0, 0.0), a)).numpy()
+            out.append(PixelCamera(Ry @ np.asarray(cam.R, dtype=np.float64), cam.s, np.asarray(cam.t).copy()))
+        step += 1
+    return out
+
+
+def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, cameras: list[list[PixelCamera]],
+                           instances: InstanceState | None = None) -> FitState:
+    """A round-0 :class:`FitState` of the fitter's instances with given hypotheses and codes.
+
+    Args:
+        fitter: its ``data.crops[i]`` is instance i's crop.
+        model: the (learned) morphable model.
+        cameras: per instance, K pixel cameras of its original image (the same K for all).
+        instances: codes (coef (N, M) with M = the model's basis rows, residual, tex_code); zeros when None.
+    Returns:
+        The state, with uniform weights 1/K and zero losses; pass it to ``fitter.fit(state, initialise=False)``.
+    """
+    n = fitter.n
+    if len(cameras) != n:
+        raise ValueError(f"{len(cameras)} camera lists for {n} instances")
+    K = len(cameras[0])
+    if K < 1 or any(len(c) != K for c in cameras):
+        raise ValueError("every instance needs the same number (>= 1) of hypotheses")
+    dt, dev = fitter.dtype, fitter.device
+    s = torch.empty(n, K, dtype=torch.float64)
+    t = torch.empty(n, K, 2, dtype=torch.float64)
+    q = torch.empty(n, K, 4, dtype=torch.float64)
+    for i, (crop, cams) in enumerate(zip(fitter.data.crops, cameras)):
+        for k, c in enumerate(cams):
+            si, ti, qi = crop.camera_to_ndc(c)
+            s[i, k], t[i, k], q[i, k] = si, torch.as_tensor(ti), torch.as_tensor(qi)
+    z = torch.zeros(n, K, dtype=dt, device=dev)
+    mp = Multiplex(s=s.to(dt).to(dev), t=t.to(dt).to(dev), q=q.to(dt).to(dev), mask_loss=z.clone(),
+                   pixel_loss=z.clone(), weights=torch.full((n, K), 1.0 / K, dtype=dt, device=dev),
+                   poor_rounds=torch.zeros(n, K, dtype=torch.long, device=dev))
+    if instances is None:
+        instances = InstanceState.zeros(n, model, free_texture=fitter.cfg.free_texture)
+    M = model.basis.shape[0]
+    if instances.coef.shape != (n, M) or instances.tex_code.shape != (n, model.tex_basis.shape[0]) \
+            or instances.residual.shape != (n, *model.mean.shape):
+        raise ValueError(f"instance codes {tuple(instances.coef.shape)}, {tuple(instances.residual.shape)}, "
+                         f"{tuple(instances.tex_code.shape)} do not fit the model ({n} instances, {M} modes)")
+    inst = InstanceState(coef=instances.coef.to(dt).to(dev).clone(), residual=instances.residual.to(dt).to(dev).clone(),
+                         tex_code=instances.tex_code.to(dt).to(dev).clone(),
+                         tex_free=None if instances.tex_free is None else instances.tex_free.to(dt).to(dev).clone())
+    return FitState(round=0, model=model, instances=inst, multiplex=mp)
+
+
+def test_time_config(base: FitConfig, **overrides) -> FitConfig:
+    """The RUN's schedule on new images with the learned model frozen (method 2 of the comparison)."""
+    return dataclasses.replace(base, freeze_shared=True, **overrides)
+
+
+def refine_config(base: FitConfig, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
+                  **overrides) -> FitConfig:
+    """A short refinement from predictions: the final resolution from the start, K hypotheses kept, no restarts."""
+    kw = dict(freeze_shared=True, rounds=int(rounds), prune_round=0, prune_to=int(hypotheses), restarts=False)
+    if passes is not None:
+        kw["passes_per_round"] = int(passes)
+    kw.update(overrides)
+    return dataclasses.replace(base, **kw)
+
+
+def refine_instances(template, model: MorphableModel, data, base_config: FitConfig, cameras: list[PixelCamera],
+                     instances: InstanceState, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
+                     spread: float = 45.0, device="cpu", progress: bool = False) -> tuple[CollectionFitter, FitState]:
+    """Amortised initialisation + refinement: fit prepared instances starting from predictions, model frozen.
+
+    Args:
+        template: the RUN's template; model: its learned model (copied, never modified).
+        data: :class:`fitter.preprocess.PreparedBatch` of the instances at ``base_config.size``.
+        base_config: the RUN's :class:`FitConfig`.
+        cameras: one predicted pixel camera per instance.
+        instances: predicted codes (coef (N, M), residual (N, P+L, 3), tex_code (N, Mt)).
+        rounds, passes: refinement rounds and passes per round (one gradient step per instance each pass).
+        hypotheses: K hypotheses from :func:`hypotheses_around`.
+    Returns:
+        (fitter, final state).
+    """
+    cfg = refine_config(base_config, rounds=rounds, hypotheses=hypotheses, passes=passes)
+    frozen = MorphableModel(model.mean.detach().clone(), model.basis.detach().clone(), model.basis.shape[0],
+                            model.tex_mean.detach().clone(), model.tex_basis.detach().clone()).to(device)
+    fitter = CollectionFitter(template, data, cfg, device=device, progress=progress)
+    state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, hypotheses, spread) for c in cameras],
+                                   instances)
+    return fitter, fitter.fit(state, initialise=False)

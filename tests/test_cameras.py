@@ -1,0 +1,106 @@
+"""Camera conventions: rotations, projection, reflection camera, crops, multiplex grid."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from deformable.cameras import (CropTransform, PixelCamera, azelcr_from_quat, base_quaternion, flip_camera,
+                                matrix_to_quat, multiplex_grid, project, quat_conjugate, quat_from_azelcr, quat_mul,
+                                quat_to_matrix, random_rotation_quats, rotation_error_deg, viewpoint_azel)
+
+
+def test_quaternion_matrix_round_trip_and_rotation_action():
+    q = random_rotation_quats(200, torch.Generator().manual_seed(0), dtype=torch.float64)
+    R = quat_to_matrix(q)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(200, 3, 3), atol=1e-12)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(200, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(matrix_to_quat(R), q, atol=1e-10)
+    # R X equals q (0, X) q*
+    X = torch.randn(200, 3, dtype=torch.float64)
+    qx = torch.cat((torch.zeros(200, 1, dtype=torch.float64), X), -1)
+    rotated = quat_mul(quat_mul(q, qx), quat_conjugate(q))[:, 1:]
+    assert torch.allclose(rotated, torch.einsum("nij,nj->ni", R, X), atol=1e-12)
+
+
+def test_azelcr_round_trip():
+    g = torch.Generator().manual_seed(1)
+    az = (torch.rand(100, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    el = (torch.rand(100, generator=g, dtype=torch.float64) * 2 - 1) * 1.4
+    cr = (torch.rand(100, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    back = azelcr_from_quat(quat_from_azelcr(az, el, cr))
+    assert torch.allclose(back, torch.stack((az, el, cr), -1), atol=1e-9)
+
+
+def test_base_view_maps_axes_as_documented():
+    R = quat_to_matrix(base_quaternion(torch.float64))
+    up, tail, left = R @ torch.tensor([0, 0, 1.0], dtype=torch.float64), R @ torch.tensor([0, 1.0, 0], dtype=torch.float64), \
+        R @ torch.tensor([1.0, 0, 0], dtype=torch.float64)
+    assert torch.allclose(up, torch.tensor([0, -1.0, 0], dtype=torch.float64), atol=1e-12)   # object up -> image up
+    assert torch.allclose(tail, torch.tensor([0, 0, 1.0], dtype=torch.float64), atol=1e-12)  # tail away from viewer
+    assert torch.allclose(left, torch.tensor([1.0, 0, 0], dtype=torch.float64), atol=1e-12)
+
+
+def test_multiplex_grid_viewing_sphere_coordinates():
+    q = multiplex_grid(8, 5, dtype=torch.float64)
+    assert q.shape == (40, 4)
+    azel = viewpoint_azel(q)
+    az_k = torch.arange(8, dtype=torch.float64).repeat_interleave(5) * 45.0
+    el_k = torch.tensor([-60, -30, 0, 30, 60.0], dtype=torch.float64).repeat(8)
+    expected_az = torch.remainder(-az_k + 180, 360) - 180
+    daz = torch.remainder(azel[:, 0] - expected_az + 180, 360) - 180
+    assert daz.abs().max() < 1e-6
+    assert torch.allclose(azel[:, 1], el_k, atol=1e-6)
+    # positive elevation: the camera is above the object (its direction has +Z in the object frame)
+    R = quat_to_matrix(q)
+    cam_dir = torch.einsum("kji,j->ki", R, torch.tensor([0, 0, -1.0], dtype=torch.float64))
+    assert torch.all(torch.sign(cam_dir[el_k > 0, 2]) > 0)
+    car = multiplex_grid(8, 1, elevation=20.0, dtype=torch.float64)
+    assert torch.allclose(viewpoint_azel(car)[:, 1], torch.full((8,), 20.0, dtype=torch.float64), atol=1e-6)
+
+
+def test_rotation_error_known_angles_and_double_cover():
+    q = random_rotation_quats(10, torch.Generator().manual_seed(2), dtype=torch.float64)
+    assert rotation_error_deg(q, -q).max() < 1e-5
+    r30 = quat_from_azelcr(torch.tensor(math.radians(30.0), dtype=torch.float64), 0.0, 0.0)
+    assert torch.allclose(rotation_error_deg(quat_mul(r30, q), q), torch.full((10,), 30.0, dtype=torch.float64), atol=1e-6)
+
+
+def test_flip_camera_mirrors_the_image_of_the_mirrored_object():
+    g = torch.Generator().manual_seed(3)
+    X = torch.randn(1, 50, 3, generator=g, dtype=torch.float64)
+    q = random_rotation_quats(1, g, dtype=torch.float64)
+    s, t = torch.tensor([0.7], dtype=torch.float64), torch.tensor([[0.1, -0.2]], dtype=torch.float64)
+    M = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    a = project(X, s, t, q)
+    b = project(X * M, *flip_camera(s, t, q))
+    assert torch.allclose(b[..., 0], -a[..., 0], atol=1e-12)   # image mirrored left-right
+    assert torch.allclose(b[..., 1:], a[..., 1:], atol=1e-12)   # rows and depth unchanged
+    cam = PixelCamera(quat_to_matrix(q[0]).numpy(), 3.0, np.array([40.0, 30.0]))
+    pa, pb = cam.project(X[0].numpy()), cam.flipped(100.0).project((X[0] * M).numpy())
+    assert np.allclose(pb[:, 0], 100.0 - pa[:, 0]) and np.allclose(pb[:, 1:], pa[:, 1:])
+
+
+def test_crop_camera_conversion_is_exact():
+    g = torch.Generator().manual_seed(4)
+    q = random_rotation_quats(1, g, dtype=torch.float64)[0]
+    cam = PixelCamera(quat_to_matrix(q).numpy(), 55.0, np.array([140.0, 95.0]))
+    crop = CropTransform(x0=70.0, y0=20.0, side=150.0, size=64)
+    X = np.random.default_rng(0).normal(size=(20, 3))
+    pix = cam.project(X)[:, :2]
+    s, t, qq = crop.camera_to_ndc(cam)
+    ndc = project(torch.as_tensor(X)[None], torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(qq)[None])[0]
+    crop_px = (ndc[:, :2].numpy() + 1.0) * crop.size / 2.0
+    assert np.allclose(crop_px, crop.to_crop(pix), atol=1e-9)
+    back = crop.camera_from_ndc(s, t, qq)
+    assert np.allclose(back.project(X), cam.project(X), atol=1e-9)
+    assert np.allclose(crop.to_original(crop.to_crop(pix)), pix)
+
+
+def test_pixel_camera_json_rejects_nan():
+    cam = PixelCamera(np.eye(3), 2.0, np.array([1.0, 2.0]))
+    assert np.allclose(PixelCamera.from_json(cam.to_json()).R, np.eye(3))
+    bad = cam.to_json()
+    bad["s"] = float("nan")
+    with pytest.raises(ValueError):
+        PixelCamera.from_json(bad)

@@ -1,0 +1,103 @@
+"""Pieces of the collection fitter: softmin weights, losses, basis growth, per-row Adam, manifold steps."""
+import math
+
+import torch
+
+from deformable.cameras import quat_from_axis_angle, rotation_error_deg
+from fitter.losses import mask_loss, pixel_l1_loss, soft_iou, ssim_loss
+from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes
+from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
+from fitter.row_adam import RowAdam
+
+
+def test_softmin_weights_follow_spec_normalisation():
+    m = torch.tensor([[1.0, 2.0, 3.0, 11.0]])
+    p = softmin_weights(m, None, 20.0)
+    assert torch.allclose(p.sum(-1), torch.ones(1))
+    # r = (0, .1, .2, 1) -> weights proportional to exp(-20 r)
+    r = torch.tensor([0.0, 0.1, 0.2, 1.0])
+    assert torch.allclose(p[0], torch.softmax(-20 * r, 0), atol=1e-4)
+    # invariant to loss scale and offset: the temperature adapts to the spread
+    assert torch.allclose(softmin_weights(5 * m + 3, None, 20.0), p, atol=1e-4)
+    # with pixel losses the order can change
+    px = torch.tensor([[4.0, 0.0, 4.0, 4.0]])
+    assert softmin_weights(m, px, 20.0).argmax() == 1
+
+
+def test_mask_loss_and_iou():
+    mask = torch.zeros(8, 8)
+    mask[2:6, 2:6] = 1
+    dt = torch.zeros(8, 8)
+    assert mask_loss(mask, mask, dt) == 0
+    assert soft_iou(mask, mask) == 1
+    off = torch.roll(mask, 2, dims=1)
+    assert mask_loss(off, mask, dt) > 0 and abs(float(soft_iou(off, mask)) - 8 / 24) < 1e-6
+
+
+def test_pixel_losses_zero_for_identical_and_positive_otherwise():
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(2, 16, 16, 3, generator=g)
+    mask = torch.ones(2, 16, 16)
+    assert pixel_l1_loss(img, img, mask).abs().max() < 1e-7
+    assert ssim_loss(img, img, mask).abs().max() < 1e-5
+    other = torch.rand(2, 16, 16, 3, generator=g)
+    assert (pixel_l1_loss(other, img, mask) > 0.1).all() and (ssim_loss(other, img, mask) > 0.5).all()
+
+
+def test_grow_basis_keeps_shapes_and_explains_residuals():
+    g = torch.Generator().manual_seed(1)
+    mean = torch.randn(30, 3, generator=g)
+    model = MorphableModel.from_template(mean, 3, (4, 8), 2, torch.tensor([0.5, 0.5, 0.5]), generator=g)
+    inst = InstanceState.zeros(20, model)
+    direction = torch.randn(30, 3, generator=g)
+    inst.residual = torch.randn(20, 1, 1, generator=g) * direction + 0.01 * torch.randn(20, 30, 3, generator=g)
+    before = instance_shapes(model.mean, model.basis[:0], inst.coef[:, :0], inst.residual)
+    frac = grow_basis(model, inst)
+    after = instance_shapes(model.mean, model.basis[:1], inst.coef[:, :1], inst.residual)
+    assert torch.allclose(before, after, atol=1e-5)
+    assert frac > 0.95 and model.n_active == 1
+    assert abs(float(inst.coef[:, 0].std()) - 1.0) < 1e-4
+
+
+def test_row_adam_matches_torch_adam_on_full_batches_and_freezes_other_rows():
+    g = torch.Generator().manual_seed(2)
+    x0 = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    target = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    ref = x0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([ref], lr=0.1)
+    mine = x0.clone()
+    ra = RowAdam((5, 3), 0.1, dtype=torch.float64)
+    rows = torch.arange(5)
+    for _ in range(10):
+        opt.zero_grad()
+        ((ref - target) ** 2).sum().backward()
+        opt.step()
+        mine[rows] += ra.update(rows, 2 * (mine - target))
+    assert torch.allclose(mine, ref.detach(), atol=1e-10)
+    frozen = mine.clone()
+    mine[torch.tensor([1])] += ra.update(torch.tensor([1]), torch.ones(1, 3, dtype=torch.float64))
+    assert torch.equal(mine[0], frozen[0]) and not torch.equal(mine[1], frozen[1])
+
+
+def test_axis_angle_quaternion_and_its_gradient_at_zero():
+    omega = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+    q = axis_angle_to_quat(omega)
+    ref = quat_from_axis_angle(omega / omega.norm(), omega.norm())
+    assert torch.allclose(q, ref, atol=1e-12)
+    z = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    jac = torch.autograd.functional.jacobian(axis_angle_to_quat, z)
+    expected = torch.cat((torch.zeros(1, 3), 0.5 * torch.eye(3))).to(torch.float64)
+    assert torch.allclose(jac, expected, atol=1e-9)
+
+
+def test_prune_keeps_the_highest_weights():
+    s = torch.ones(2, 6)
+    t = torch.zeros(2, 6, 2)
+    mp = Multiplex.from_grid(2, 3, 2, None, s, t)
+    mp.weights = torch.tensor([[0.1, 0.5, 0.05, 0.2, 0.1, 0.05], [0.3, 0.0, 0.3, 0.1, 0.2, 0.1]])
+    pr = mp.prune(2)
+    assert pr.k == 2
+    assert torch.allclose(pr.weights.sum(1), torch.ones(2))
+    kept = rotation_error_deg(pr.q[0, 0], mp.q[0, 1])
+    assert kept < 1e-3
+    assert math.isclose(float(pr.weights[0, 0]), 0.5 / 0.7, rel_tol=1e-5)

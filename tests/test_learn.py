@@ -1,0 +1,369 @@
+"""Amortisation (learn/): camera loss, augmentation with exact cameras, the networks, training, predict, compare.
+
+Everything runs on a tiny synthetic category built here with the soft rasteriser (an x-symmetric, front/back
+asymmetric blob, 8 instances of 96 x 128 px with known cameras), and a RUN written from its ground truth through
+``fitter.outputs.write_run``, so the tests do not need the fitter to converge.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_azelcr, quat_mul, quat_to_matrix,
+                                random_rotation_quats, rotation_error_deg)
+from deformable.io import load_mesh, save_obj
+from deformable.rasterizer import soft_rasterize
+from deformable.template import icosphere, load_template
+from deformable.uv import face_texel_uv, sample_face_textures, uv_grid_sphere_points
+from fitter.collection import load_collection, write_cameras_json
+from fitter.config import FitConfig
+from fitter.model import InstanceState, MorphableModel
+from learn.data import NO_AUGMENTATION, Augmentation, CropBank, mirrored_code_map, target_cameras
+from learn.encoder import Encoder
+from learn.losses import camera_loss, quaternion_loss
+
+H_IMG, W_IMG = 96, 128
+N_INST, N_TEST = 8, 2
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """These tensors are tiny: on a shared, oversubscribed CPU one thread is several times faster than two."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The tiny synthetic category
+# ----------------------------------------------------------------------------------------------------------------
+def _blob() -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric about x = 0, different front (-y, a raised head) and back (+y, a low tail), top and bottom."""
+    v, f = icosphere(2)
+    x, y, z = v.T
+    head = 0.35 * np.exp(-((y + 0.6) ** 2) / 0.08) * (z > -0.2)
+    return np.stack((0.45 * x, 1.0 * y, 0.35 * z + head), axis=1), f
+
+
+def _render_pixel(verts: np.ndarray, faces: np.ndarray, cam: PixelCamera, hw, uv=None, sphere=None, texels=4):
+    """Near-hard render of a mesh seen by a pixel camera on the (H, W) image: alpha (H, W), rgb (H, W, 3) or None."""
+    H, W = hw
+    S = max(H, W)
+    p = cam.project(verts)
+    ndc = np.concatenate((2.0 * p[:, :2] / S - 1.0, 2.0 * p[:, 2:] / S), axis=1)
+    f = torch.as_tensor(faces, dtype=torch.long)
+    ft = None
+    if uv is not None:
+        tuv = face_texel_uv(torch.as_tensor(sphere, dtype=torch.float32), f, texels)
+        ft = sample_face_textures(torch.as_tensor(uv, dtype=torch.float32).permute(2, 0, 1)[None], tuv)
+    out = soft_rasterize(torch.as_tensor(ndc, dtype=torch.float32)[None], f, S, sigma=1e-6, gamma=1e-4,
+                         face_textures=ft)
+    alpha = out.alpha[0, :H, :W].numpy()
+    rgb = None if out.rgb is None else out.rgb[0, :H, :W].numpy()
+    return alpha, rgb
+
+
+def _toy_model(tmpl) -> MorphableModel:
+    free = torch.as_tensor(tmpl.free_verts(), dtype=torch.float32)
+    basis = torch.stack((free * torch.tensor([0.0, 0.15, 0.0]), free * torch.tensor([0.12, 0.0, 0.12])))
+    Huv, Wuv = 16, 32
+    pts = uv_grid_sphere_points(Huv, Wuv)                                   # (H, W, 3)
+    head = torch.sigmoid(-4.0 * pts[..., 1])                                # -Y (head) bright
+    col = torch.stack((0.2 + 0.7 * head, 0.3 + 0.2 * pts[..., 2], 0.8 - 0.6 * head), dim=0).clamp(0.05, 0.95)
+    tex_mean = torch.logit(col)
+    tex_basis = torch.stack((torch.ones(3, Huv, Wuv) * torch.tensor([1.0, 0.0, -1.0]).view(3, 1, 1),
+                             pts[..., 2].expand(3, -1, -1) * 1.5))
+    return MorphableModel(mean=free, basis=basis, n_active=2, tex_mean=tex_mean, tex_basis=tex_basis)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """A collection with ground truth, and a RUN holding the ground truth as its 'fit'."""
+    from fitter.optimize import CollectionFitter
+    from fitter.outputs import write_run
+    from fitter.preprocess import prepare
+    from learn.decoder import MeshDecoder
+    from learn.warmstart import fit_state_from_cameras
+
+    root = tmp_path_factory.mktemp("learn")
+    coll, run = root / "coll", root / "run"
+    for d in ("images", "masks", "gt"):
+        (coll / d).mkdir(parents=True)
+    v, f = _blob()
+    save_obj(root / "blob.obj", v, f)
+    tmpl = load_template(root / "blob.obj")
+    assert not tmpl.homogenised
+    save_obj(coll / "template.obj", tmpl.verts, tmpl.faces)
+    model = _toy_model(tmpl)
+    dec = MeshDecoder(model, tmpl)
+    g = torch.Generator().manual_seed(3)
+    coef = 0.7 * torch.randn(N_INST, 2, generator=g)
+    code = 0.7 * torch.randn(N_INST, 2, generator=g)
+    inst = InstanceState(coef=coef, residual=torch.zeros(N_INST, *model.mean.shape), tex_code=code)
+    verts = dec.full_verts(inst.coef, inst.residual).numpy()
+    uvs = dec.textures(inst.tex_code).permute(0, 2, 3, 1).numpy()
+    az = torch.linspace(-170, 170, N_INST)[torch.randperm(N_INST, generator=g)]
+    el = torch.empty(N_INST).uniform_(-30, 30, generator=g)
+    q = quat_mul(quat_from_azelcr(torch.deg2rad(az), torch.deg2rad(el), torch.zeros(N_INST)), base_quaternion())
+    rng = np.random.default_rng(0)
+    ids, cams = [f"toy_{i}" for i in range(N_INST)], {}
+    for i, name in enumerate(ids):
+        cam = PixelCamera(quat_to_matrix(q[i].double()).numpy(), 26.0 + 3 * rng.random(),
+                          np.array([W_IMG / 2 + rng.uniform(-10, 10), H_IMG / 2 + rng.uniform(-6, 6)]))
+        alpha, rgb = _render_pixel(verts[i], tmpl.faces, cam, (H_IMG, W_IMG), uvs[i], tmpl.sphere)
+        bg = 0.5 + 0.1 * rng.standard_normal((H_IMG, W_IMG, 3))
+        img = rgb * alpha[..., None] + bg * (1 - alpha[..., None])
+        from PIL import Image
+        Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).save(coll / "images" / f"{name}.png")
+        Image.fromarray(((alpha > 0.5) * 255).astype(np.uint8)).save(coll / "masks" / f"{name}.png")
+        save_obj(coll / "gt" / f"{name}.obj", verts[i], tmpl.faces)
+        cams[name] = cam
+    write_cameras_json(coll / "cameras.json", cams)
+    (coll / "splits.json").write_text(json.dumps({"train": ids[:-N_TEST], "test": ids[-N_TEST:]}))
+    col = load_collection(coll)
+    train = col.subset("train")
+    cfg = FitConfig(size=64, uv_size=(16, 32), texels=4)
+    data, skipped = prepare(col, train, size=64, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(tmpl, data, cfg, progress=False)
+    rows = [ids.index(i) for i in train]
+    tr = InstanceState(coef=inst.coef[rows], residual=inst.residual[rows], tex_code=inst.tex_code[rows])
+    state = fit_state_from_cameras(fitter, model, [[cams[i]] for i in train], tr)
+    write_run(run, fitter, state, train, cfg, skipped)
+    return {"coll": coll, "run": run, "tmpl": tmpl, "model": model, "cams": cams, "verts": dict(zip(ids, verts)),
+            "ids": ids, "train": train, "test": col.subset("test"), "fitter": fitter, "state": state}
+
+
+@pytest.fixture(scope="module")
+def trained(toy):
+    """A tiny network trained for a few epochs on the toy RUN."""
+    from learn.train import TrainConfig, train_amortized
+
+    cfg = TrainConfig(epochs=12, batch_size=6, lr=3e-3, size=64, width=8, render_size=32, aug_scale=0.05,
+                      aug_jitter=0.03)
+    summary = train_amortized(toy["run"], toy["coll"], config=cfg, progress=False)
+    return cfg, summary
+
+
+def _hard_iou(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = a > 0.5, b > 0.5
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Losses and networks
+# ----------------------------------------------------------------------------------------------------------------
+def test_quaternion_loss_is_sign_invariant_and_zero_only_for_the_same_rotation():
+    g = torch.Generator().manual_seed(0)
+    q, p = random_rotation_quats(64, g, torch.float64), random_rotation_quats(64, g, torch.float64)
+    base = quaternion_loss(q, p)
+    for a, b in ((-q, p), (q, -p), (-q, -p)):
+        torch.testing.assert_close(quaternion_loss(a, b), base, rtol=0, atol=1e-12)
+    assert torch.all(quaternion_loss(q, q).abs() < 1e-12) and torch.all(quaternion_loss(q, -q).abs() < 1e-12)
+    assert torch.all(quaternion_loss(3.0 * q, q).abs() < 1e-12)  # unnormalised predictions are fine
+    # 1 - cos(theta / 2): positive for every other rotation, monotone in the angle
+    theta = torch.deg2rad(rotation_error_deg(q, p))
+    torch.testing.assert_close(base, 1 - torch.cos(theta / 2), rtol=0, atol=1e-9)
+    assert torch.all(base[theta > 1e-3] > 0)
+    small = quat_mul(quat_from_azelcr(torch.tensor(0.01, dtype=torch.float64), 0.0, 0.0), q)
+    assert torch.all(quaternion_loss(small, q) > 0)
+    # camera loss adds the squared scale / translation error and is sign invariant too
+    s, t = torch.rand(64, dtype=torch.float64), torch.rand(64, 2, dtype=torch.float64)
+    torch.testing.assert_close(camera_loss(s, t, q, s, t, -q), torch.zeros(64, dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(camera_loss(s + 0.3, t, q, s, t, q), torch.full((64,), 0.09 / 3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("size", [128, 64, 256])
+def test_encoder_latent_is_256x4x4(size):
+    enc = Encoder(size, width=64 if size == 128 else 8).eval()
+    with torch.no_grad():
+        z = enc(torch.rand(2, 3, size, size))
+    assert z.shape == (2, 256, 4, 4)
+    assert enc.latent_dim == 4096
+
+
+def test_encoder_loads_local_weights_and_names_bad_files(tmp_path):
+    a, b = Encoder(64, width=8), Encoder(64, width=8)
+    path = tmp_path / "resnet.pt"
+    torch.save({"module." + k: v for k, v in a.resnet.state_dict().items()}, path)
+    c = Encoder(64, width=8, weights=path)
+    for k, v in a.resnet.state_dict().items():
+        assert torch.equal(c.resnet.state_dict()[k], v)
+    assert not torch.equal(b.resnet.conv1.weight, a.resnet.conv1.weight)
+    with pytest.raises(ValueError, match="resnet.pt"):
+        Encoder(64, width=16, weights=path)  # wrong width
+    (tmp_path / "junk.pt").write_text("not torch")
+    with pytest.raises(ValueError, match="junk.pt"):
+        Encoder(64, width=8, weights=tmp_path / "junk.pt")
+
+
+def test_mirrored_code_map_is_exact_for_a_mirror_closed_basis():
+    g = torch.Generator().manual_seed(1)
+    mean = torch.randn(3, 8, 16, generator=g)
+    mean = 0.5 * (mean + mean.flip(-1))
+    b0 = torch.randn(3, 8, 16, generator=g)
+    basis = torch.stack((b0, b0.flip(-1), torch.randn(3, 8, 16, generator=g).abs()))
+    basis[2] = 0.5 * (basis[2] + basis[2].flip(-1))
+    A, b = mirrored_code_map(mean, basis)
+    c = torch.randn(5, 3, generator=g)
+    tex = mean + torch.einsum("bm,mchw->bchw", c, basis)
+    tex_m = mean + torch.einsum("bm,mchw->bchw", c @ A.T + b, basis)
+    torch.testing.assert_close(tex_m, tex.flip(-1), atol=1e-4, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Augmentation keeps the target camera exact
+# ----------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mirror", [0.0, 1.0])
+def test_augmented_target_camera_projects_the_mesh_onto_the_augmented_mask(toy, mirror):
+    col = load_collection(toy["coll"])
+    ids = toy["ids"][:4]
+    S = 64
+    bank = CropBank(col, ids, S, padding=0.05, margin=0.5)
+    aug = Augmentation(scale=0.15, jitter=0.08, mirror=mirror)
+    b = bank.sample(torch.arange(len(ids)), aug, torch.Generator().manual_seed(5))
+    assert bool(b.mirrored.all()) == (mirror == 1.0) and bool(b.mirrored.any()) == (mirror == 1.0)
+    s, t, q = target_cameras([toy["cams"][i] for i in ids], b.windows, b.mirrored, dtype=torch.float64)
+    faces = torch.as_tensor(toy["tmpl"].faces)
+    from deformable.cameras import project
+    for k, i in enumerate(ids):
+        v = torch.as_tensor(toy["verts"][i], dtype=torch.float64)[None]
+        # the framing really moved: the window differs from the nominal crop
+        assert abs(b.windows[k].side / bank.nominal[k].side - 1) > 1e-3 or abs(b.windows[k].x0 - bank.nominal[k].x0) > 1e-3
+        alpha = soft_rasterize(project(v, s[k:k + 1], t[k:k + 1], q[k:k + 1]).float(), faces, S, sigma=1e-6).alpha[0]
+        mask = b.masks[k].numpy()
+        assert _hard_iou(alpha.numpy(), mask) > 0.95, i
+        if mirror:
+            # the unreflected camera does not explain the mirrored crop (the test can fail)
+            s0, t0, q0 = flip_camera(s[k:k + 1], t[k:k + 1], q[k:k + 1])
+            wrong = soft_rasterize(project(v, s0, t0, q0).float(), faces, S, sigma=1e-6).alpha[0]
+            assert _hard_iou(wrong.numpy(), mask) < 0.9
+
+
+def test_unaugmented_samples_are_the_nominal_crops(toy):
+    from fitter.preprocess import prepare
+    col = load_collection(toy["coll"])
+    ids = toy["ids"][:3]
+    bank = CropBank(col, ids, 64, padding=0.05)
+    b = bank.sample(torch.arange(3), NO_AUGMENTATION)
+    ref, _ = prepare(col, ids, size=64, padding=0.05, progress=False)
+    assert not bool(b.mirrored.any())
+    assert (b.masks - ref.masks).abs().mean() < 0.02
+    assert (b.images - ref.images).abs().mean() < 0.02
+    for w, c in zip(b.windows, ref.crops):
+        assert math.isclose(w.side, c.side) and math.isclose(w.x0, c.x0) and math.isclose(w.y0, c.y0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Glue to the fitter
+# ----------------------------------------------------------------------------------------------------------------
+def test_fit_state_from_cameras_round_trips_pixel_cameras(toy):
+    from fitter.outputs import pixel_cameras
+    from learn.warmstart import hypotheses_around
+
+    cams = pixel_cameras(toy["state"], toy["fitter"].data.crops)
+    for i, c in zip(toy["train"], cams):
+        ref = toy["cams"][i]
+        assert np.allclose(c[0].R, ref.R, atol=1e-5) and math.isclose(c[0].s, ref.s, rel_tol=1e-5)
+        assert np.allclose(c[0].t, ref.t, atol=1e-3)
+    # hypotheses: the prediction first, then its depth-reversed twin (same silhouette), then turned views
+    i = toy["train"][0]
+    hyp = hypotheses_around(toy["cams"][i], 4, spread=45.0)
+    assert len(hyp) == 4 and np.allclose(hyp[0].R, toy["cams"][i].R)
+    a0, _ = _render_pixel(toy["verts"][i], toy["tmpl"].faces, hyp[0], (H_IMG, W_IMG))
+    a1, _ = _render_pixel(toy["verts"][i], toy["tmpl"].faces, hyp[1], (H_IMG, W_IMG))
+    assert _hard_iou(a0, a1) > 0.97
+    q = torch.as_tensor(np.stack([h.quaternion for h in hyp]))
+    assert float(rotation_error_deg(q[2], q[0])) == pytest.approx(45.0, abs=1e-6)
+    assert float(rotation_error_deg(q[3], q[0])) == pytest.approx(45.0, abs=1e-6)
+    assert float(rotation_error_deg(q[1], q[0])) > 1.0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Training, prediction, comparison
+# ----------------------------------------------------------------------------------------------------------------
+def test_tiny_training_run_loss_falls_and_resumes(toy, trained, tmp_path):
+    from learn.train import train_amortized
+
+    cfg, summary = trained
+    out = toy["run"] / "amortized"
+    log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert len(log) == cfg.epochs
+    first, last = np.mean([e["loss"] for e in log[:2]]), np.mean([e["loss"] for e in log[-2:]])
+    assert last < 0.6 * first, (first, last)
+    assert np.mean([e["cam"] for e in log[-2:]]) < np.mean([e["cam"] for e in log[:2]])
+    assert (out / "weights.pt").is_file() and (out / "checkpoint.pt").is_file()
+    # resume continues the same run; other settings are refused
+    import dataclasses
+    short = dataclasses.replace(cfg, epochs=2)
+    train_amortized(toy["run"], toy["coll"], tmp_path / "a", short, progress=False)
+    more = dataclasses.replace(cfg, epochs=3)
+    train_amortized(toy["run"], toy["coll"], tmp_path / "a", more, resume=True, progress=False)
+    log2 = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in log2] == [0, 1, 2]
+    with pytest.raises(ValueError, match="other settings"):
+        train_amortized(toy["run"], toy["coll"], tmp_path / "a", dataclasses.replace(more, lr=1.0, epochs=4),
+                        resume=True, progress=False)
+
+
+def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
+    from learn.inference import predict_file
+
+    i = toy["test"][0]
+    res = predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], toy["coll"] / "masks" / f"{i}.png",
+                       tmp_path / "p")
+    v, f = load_mesh(tmp_path / "p" / "mesh.obj")
+    assert v.shape == toy["tmpl"].verts.shape and f.shape == toy["tmpl"].faces.shape
+    assert np.all(np.isfinite(v)) and np.ptp(v, axis=0).max() > 0.5
+    for name in ("mesh.png", "predicted_view.png", "overlay.png", "novel_90.png", "novel_180.png", "silhouette.png"):
+        assert (tmp_path / "p" / name).is_file(), name
+    cam = PixelCamera.from_json(json.loads((tmp_path / "p" / "camera.json").read_text()))
+    assert np.allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-5) and res["mask_given"]
+    # without a mask the predicted silhouette is the object; refinement runs from the prediction
+    res2 = predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "q", refine_steps=2)
+    assert not res2["mask_given"] and res2["refined_steps"] in (0, 2)
+    load_mesh(tmp_path / "q" / "mesh.obj")
+    with pytest.raises(ValueError, match="not a fit RUN"):
+        predict_file(toy["coll"] / "images" / f"{i}.png", toy["coll"], None, tmp_path / "r")
+    with pytest.raises(ValueError, match="no amortised weights"):
+        predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "r", weights=tmp_path / "x.pt")
+
+
+def test_inference_is_fast_and_matches_batch(toy, trained):
+    from learn.inference import Predictor
+
+    p = Predictor.load(toy["run"])
+    x = torch.rand(3, 3, p.size, p.size)
+    a = p.predict_crops(x)
+    b = p.predict_crops(x[1:2])
+    torch.testing.assert_close(a.q[1:2], b.q, atol=1e-5, rtol=1e-5)  # eval mode: no batch statistics
+    t = p.time_inference(n=5, threads=2)
+    assert t["ms_median"] > 0
+
+
+def test_compare_writes_runs_of_all_three_methods(toy, trained, tmp_path):
+    from fitter.evaluate import evaluate_run
+    from learn.compare import CompareConfig, compare
+
+    cfg = CompareConfig(refine_rounds=1, refine_passes=1, hypotheses=2, render_size=64,
+                        optimize_overrides={"rounds": 1, "init_steps": (3, 2), "grid": (4, 2), "restarts": False,
+                                            "prune_round": 1})
+    res = compare(toy["coll"], toy["run"], tmp_path / "cmp", cfg, progress=False)
+    assert set(res["methods"]) == {"amortized", "optimized", "refined"}
+    for m, r in res["methods"].items():
+        assert (tmp_path / "cmp" / m / "cameras.json").is_file()
+        for i in toy["test"]:
+            assert (tmp_path / "cmp" / m / "instances" / f"{i}.obj").is_file()
+        assert r["n"] == N_TEST and r["rotation_mean"] is not None and r["seconds_per_image"] > 0
+        assert r["mask_iou_soft"] is not None and r["shape_error"] is not None
+        again = evaluate_run(tmp_path / "cmp" / m, toy["coll"], "test", render_size=64, progress=False)
+        assert again["cameras"]["rotation_mean"] == pytest.approx(r["rotation_mean"])
+    assert res["methods"]["refined"]["seconds_per_image"] > res["methods"]["amortized"]["seconds_per_image"]
+    md = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "| amortized |" in md and "| refined |" in md
+    assert (tmp_path / "cmp" / "compare.png").stat().st_size > 1000

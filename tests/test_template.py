@@ -1,0 +1,290 @@
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from deformable.io import save_obj
+from deformable.symmetry import find_symmetry
+from deformable.template import (
+    Template,
+    TemplateError,
+    homogenise,
+    icosphere,
+    load_template,
+    mesh_stats,
+    shrink_wrap,
+)
+
+DATA = Path(__file__).parents[1] / ".." / "shared" / "data"
+TEMPLATES = DATA / "templates"
+
+
+def _symmetric_blob(k=2):
+    """A closed genus-0 mesh, exactly symmetric about x = 0 but not an ellipsoid (x is odd in the deformation)."""
+    v, f = icosphere(k)
+    x, y, z = v.T
+    w = np.stack((0.6 * x * (1 + 0.2 * y), 1.5 * y + 0.3 * x * x, 0.8 * z + 0.15 * np.cos(3 * y)), 1)
+    return w, f
+
+
+def _check_template(t: Template, extent=2.0):
+    st = mesh_stats(t.verts, t.faces)
+    assert st["watertight"] and st["consistent"] and st["euler"] == 2 and st["components"] == 1
+    assert st["volume"] > 0
+    s = t.symmetry
+    assert s.max_asymmetry(t.verts) == 0.0 and np.all(t.verts[s.plane, s.axis] == 0)
+    assert s.max_asymmetry(t.sphere) < 1e-15
+    np.testing.assert_allclose(np.linalg.norm(t.sphere, axis=1), 1.0, atol=1e-12)
+    if extent is not None:
+        assert abs(np.ptp(t.verts, axis=0).max() - extent) < 1e-12
+    off = [a for a in range(3) if a != s.axis]
+    np.testing.assert_allclose(t.verts[:, off].mean(0), 0.0, atol=1e-12)
+    assert t.verts.dtype == np.float64 and t.faces.dtype == np.int64
+    np.testing.assert_array_equal(s.to_full(torch.from_numpy(t.free_verts())).numpy(), t.verts)
+    return st
+
+
+@pytest.mark.parametrize("k", [0, 1, 3])
+def test_icosphere_counts_and_exact_symmetry(k):
+    v, f = icosphere(k)
+    assert v.shape == (10 * 4 ** k + 2, 3) and f.shape == (20 * 4 ** k, 3)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-15)
+    st = mesh_stats(v, f)
+    assert st["watertight"] and st["consistent"] and st["euler"] == 2 and st["volume"] > 0
+    for axis in range(3):
+        assert find_symmetry(v, axis=axis, tol=0.0, faces=f, require_topology=True) is not None
+
+
+def test_symmetric_file_is_kept_centred_scaled_and_recoverable(tmp_path):
+    w, f = _symmetric_blob()
+    shift, s0 = np.array([0.3, -1.0, 2.0]), 5.0
+    file_v = w * s0 + shift
+    save_obj(tmp_path / "blob.obj", file_v, f)
+    t = load_template(tmp_path / "blob.obj")
+    assert not t.homogenised and t.shrinkwrap is None
+    assert t.verts.shape == w.shape and t.source.endswith("blob.obj")
+    _check_template(t)
+    # the recorded transform maps the file's vertices onto the template
+    np.testing.assert_allclose(t.scale * (file_v - t.centre), t.verts, atol=1e-12)
+    assert abs(t.centre[0] - 0.3) < 1e-12
+    assert abs(t.scale - 2.0 / np.ptp(file_v, axis=0).max()) < 1e-12
+    # extent=None keeps the file's scale
+    t2 = load_template(tmp_path / "blob.obj", extent=None)
+    assert t2.scale == 1.0 and abs(np.ptp(t2.verts, axis=0).max() - np.ptp(file_v, axis=0).max()) < 1e-12
+    # the sphere of a kept mesh is the normalised vertex directions (SPEC 4.9)
+    np.testing.assert_allclose(t.sphere, t.verts / np.linalg.norm(t.verts, axis=1, keepdims=True), atol=1e-15)
+
+
+def test_uv_seams_are_merged_and_inverted_faces_reoriented(tmp_path):
+    w, f = _symmetric_blob()
+    save_obj(tmp_path / "tex.obj", w, f[:, ::-1], texture=np.full((8, 16, 3), 0.5),
+             sphere=w / np.linalg.norm(w, axis=1, keepdims=True))
+    assert len(trimesh.load(tmp_path / "tex.obj", process=False).vertices) > w.shape[0]  # split at the seam
+    t = load_template(tmp_path / "tex.obj")
+    assert not t.homogenised and t.n_verts == w.shape[0]
+    _check_template(t)
+    assert any("flipped" in n for n in t.notes)
+
+
+def test_nearly_symmetric_file_is_snapped_exactly(tmp_path):
+    w, f = _symmetric_blob()
+    noisy = w + np.random.default_rng(0).normal(scale=2e-3, size=w.shape)
+    save_obj(tmp_path / "noisy.obj", noisy, f)
+    t = load_template(tmp_path / "noisy.obj")
+    assert not t.homogenised
+    _check_template(t)
+    assert np.abs(t.verts - t.scale * (noisy - t.centre)).max() < 0.02
+
+
+def _distance_to(points, verts, faces):
+    return trimesh.proximity.closest_point(trimesh.Trimesh(verts, faces, process=False), points)[1]
+
+
+def test_shrink_wrap_of_an_ellipsoid_is_close_and_even():
+    v, f = icosphere(4)
+    v = v * np.array([0.7, 1.6, 0.5])
+    r = shrink_wrap(v, f, subdivisions=3)
+    st = mesh_stats(r.verts, r.faces)
+    assert st["watertight"] and st["consistent"] and st["euler"] == 2 and st["volume"] > 0
+    assert r.symmetry.max_asymmetry(r.verts) == 0.0
+    ext = 3.2
+    d = _distance_to(r.verts, v, f)
+    assert d.mean() < 0.002 * ext and d.max() < 0.01 * ext
+    assert abs(r.mean_dist - d.mean()) < 1e-3 and r.max_dist < 0.01 * ext
+    assert r.max_dist_back < 0.02 * ext
+    assert r.area_cv < 0.5, r.area_cv  # the icosphere itself has 0.12; an elongated wrap must stay even
+    np.testing.assert_allclose(np.linalg.norm(r.sphere, axis=1), 1.0, atol=1e-15)
+    # homogenise is the tuple form
+    hv, hf, hs = homogenise(v, f, subdivisions=1)
+    assert hv.shape == (42, 3) and hf.shape == (80, 3) and hs.shape == (42, 3)
+
+
+def test_genus_one_input_becomes_a_genus_zero_wrap(tmp_path):
+    torus = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=48, minor_sections=16)
+    st0 = mesh_stats(np.asarray(torus.vertices), np.asarray(torus.faces))
+    assert st0["euler"] == 0
+    torus.export(tmp_path / "torus.ply")
+    t = load_template(tmp_path / "torus.ply", subdivisions=2)
+    assert t.homogenised and t.n_verts == 162
+    _check_template(t)
+    assert "not a closed genus-0 surface" in t.notes[-1]
+
+
+@pytest.mark.parametrize("case", ["open", "asymmetric", "dense", "always"])
+def test_homogenise_triggers(tmp_path, case):
+    w, f = _symmetric_blob()
+    kw = {"subdivisions": 2}
+    if case == "open":
+        f = f[1:]
+    elif case == "asymmetric":
+        w = w.copy()
+        w[w[:, 0] > 0.3] += np.array([0.0, 0.08, 0.0])  # the left half slides towards the tail
+    elif case == "dense":
+        kw["max_verts"] = 100
+    else:
+        kw["homogenise"] = "always"
+    save_obj(tmp_path / f"{case}.obj", w, f)
+    t = load_template(tmp_path / f"{case}.obj", **kw)
+    assert t.homogenised and t.n_verts == 162 and t.shrinkwrap is not None
+    _check_template(t)
+    # close to the file's surface, in the template's units
+    fv = t.scale * (w - t.centre)
+    d = _distance_to(t.verts, fv, f)
+    assert d.mean() < 0.02 and d.max() < 0.15
+
+
+def test_saved_template_round_trips_with_its_uv_map(tmp_path):
+    w, f = _symmetric_blob()
+    save_obj(tmp_path / "a.obj", w, f)
+    t = load_template(tmp_path / "a.obj", homogenise="always", subdivisions=2)
+    # the wrap's sphere is the icosphere, not the vertex directions: only the file's vt can carry it
+    assert np.abs(t.sphere - t.verts / np.linalg.norm(t.verts, axis=1, keepdims=True)).max() > 0.01
+    save_obj(tmp_path / "t.obj", t.verts, t.faces, texture=np.full((16, 32, 3), 0.5), sphere=t.sphere)
+    t2 = load_template(tmp_path / "t.obj", homogenise="never")
+    assert not t2.homogenised and any("read from the file" in n for n in t2.notes)
+    np.testing.assert_allclose(t2.verts, t.verts, atol=1e-12)
+    np.testing.assert_allclose(t2.sphere, t.sphere, atol=1e-9)
+    _check_template(t2)
+    # texture coordinates that are not a spherical map (here: a chart layout) are ignored
+    tm = trimesh.Trimesh(t.verts, t.faces, process=False)
+    tm.visual = trimesh.visual.TextureVisuals(uv=np.random.default_rng(0).random((t.n_verts, 2)))
+    tm.export(tmp_path / "charts.obj")
+    t3 = load_template(tmp_path / "charts.obj", homogenise="never")
+    np.testing.assert_allclose(t3.sphere, t3.verts / np.linalg.norm(t3.verts, axis=1, keepdims=True), atol=1e-15)
+
+
+def test_never_refuses_what_it_cannot_keep(tmp_path):
+    w, f = _symmetric_blob()
+    save_obj(tmp_path / "open.obj", w, f[1:])
+    with pytest.raises(TemplateError, match="open.obj.*not a closed genus-0"):
+        load_template(tmp_path / "open.obj", homogenise="never")
+    save_obj(tmp_path / "dense.obj", w, f)
+    t = load_template(tmp_path / "dense.obj", homogenise="never", max_verts=10)
+    assert not t.homogenised and t.n_verts == w.shape[0]
+
+
+@pytest.mark.parametrize(
+    "name, content, message",
+    [
+        ("missing.obj", None, "no such file"),
+        ("garbage.off", b"OFF\nthis is not an off file\n", ""),
+        ("empty.obj", b"", "empty"),
+        ("nan.obj", b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),
+    ],
+)
+def test_bad_template_files_fail_before_any_work(tmp_path, name, content, message):
+    path = tmp_path / name
+    if content is not None:
+        path.write_bytes(content)
+    t0 = time.perf_counter()
+    with pytest.raises(TemplateError) as e:
+        load_template(path)
+    assert name in str(e.value) and message in str(e.value)
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    w, f = _symmetric_blob(1)
+    save_obj(tmp_path / "b.obj", w, f)
+    for kw in ({"homogenise": "sometimes"}, {"axis": 3}, {"extent": -1.0}, {"subdivisions": 9}):
+        with pytest.raises(TemplateError, match="b.obj"):
+            load_template(tmp_path / "b.obj", **kw)
+
+
+def test_other_mirror_axis(tmp_path):
+    w, f = _symmetric_blob()
+    w = w[:, [1, 2, 0]]  # now symmetric about z = 0
+    save_obj(tmp_path / "z.obj", w, f)
+    t = load_template(tmp_path / "z.obj", axis=2)
+    assert not t.homogenised and t.symmetry.axis == 2
+    _check_template(t)
+    with pytest.warns(UserWarning, match="pass axis=2"):
+        assert load_template(tmp_path / "z.obj", axis=0, subdivisions=1).homogenised
+
+
+REAL = sorted(p.name for p in TEMPLATES.iterdir()) if TEMPLATES.is_dir() else []
+
+
+@pytest.mark.skipif(not REAL, reason=f"third-party templates absent: {TEMPLATES}")
+@pytest.mark.parametrize("name", REAL)
+def test_real_templates_load(name):
+    # the boot's left-right axis is z; loaded about x it still homogenises (into the x-symmetric wrap nearest
+    # to it) and says which axis it should have been
+    expect_warning = name == "boot_genus12.obj"
+    t0 = time.perf_counter()
+    if expect_warning:
+        with pytest.warns(UserWarning, match="axis=2"):
+            t = load_template(TEMPLATES / name)
+    else:
+        t = load_template(TEMPLATES / name)
+    dt = time.perf_counter() - t0
+    msg = _report(name, t, dt)
+    assert t.n_verts <= 3000
+    if t.homogenised:
+        assert t.n_verts == 642
+        if not expect_warning:
+            _check_wrap_quality(t, msg)
+    print(msg)
+    assert dt < 60.0, msg  # ~1-3 s on an idle machine; generous for a loaded CI box
+    if name == "bird_ucmr555.obj":
+        assert not t.homogenised and t.n_verts == 555
+        # its texture coordinates are a chart unwrap, not a spherical map: the vertex directions are used
+        np.testing.assert_allclose(t.sphere, t.verts / np.linalg.norm(t.verts, axis=1, keepdims=True), atol=1e-15)
+    if name in ("penguin.obj", "boot_genus12.obj"):
+        assert t.homogenised
+
+
+def _report(name, t, dt):
+    st = _check_template(t)
+    msg = f"{name}: {dt:.2f} s, {t.n_verts} V / {t.n_faces} F, homogenised={t.homogenised}, area CV {st['area_cv']:.3f}"
+    if t.homogenised:
+        w, rel = t.shrinkwrap, t.scale / 2.0  # distances as fractions of the template's extent
+        msg += (f", dist to file surface mean {w.mean_dist * rel:.4f} max {w.max_dist * rel:.4f}, back mean "
+                f"{w.mean_dist_back * rel:.4f} max {w.max_dist_back * rel:.4f} (x extent)")
+    return msg
+
+
+def _check_wrap_quality(t, msg):
+    w, rel = t.shrinkwrap, t.scale / 2.0
+    assert w.mean_dist * rel < 0.005 and w.max_dist * rel < 0.06, msg
+    # from the file's surface back to the wrap: larger where a shrink-wrap bridges a concavity (between a
+    # quadruped's legs, under an aeroplane's wings)
+    assert w.mean_dist_back * rel < 0.03, msg
+    assert w.area_cv < 3.5, msg
+
+
+def test_real_boot_homogenises_about_its_own_axis():
+    path = TEMPLATES / "boot_genus12.obj"
+    if not path.exists():
+        pytest.skip(f"third-party data absent: {path}")
+    t0 = time.perf_counter()
+    t = load_template(path, axis=2)
+    msg = _report("boot_genus12.obj (axis 2)", t, time.perf_counter() - t0)
+    print(msg)
+    assert t.homogenised and t.n_verts == 642
+    _check_wrap_quality(t, msg)
+    assert t.shrinkwrap.area_cv < 0.6, msg
+    assert "genus" in " ".join(t.notes)
