@@ -29,7 +29,12 @@ the vertices. Memory grows with the number of pairs in the boxes, not with pixel
 """
 from __future__ import annotations
 
+import bisect
+import contextlib
+import functools
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -275,46 +280,41 @@ def _make_plan(xy: torch.Tensor, S: int, radius: float, chunk_pairs: int) -> _Pl
     return _Plan(S=S, B=B, sel=sel, row0=row0, col0=col0, base=base, chunks=chunks)
 
 
-def _face_coefficients(xy: torch.Tensor, z: torch.Tensor | None, plan: _Plan, sigma: float, textured: bool):
+def _face_coefficients(P: torch.Tensor, plan: _Plan, sigma: float, textured: bool):
     """Per-face linear coefficients of every per-pair quantity (differentiable w.r.t. the vertices).
 
-    A quantity q at box pixel (i, j) of a face is ``q0 + i * qi + j * qj``. Distances are in units of
-    sqrt(sigma), so that ``d^2`` is already ``d^2 / sigma``.
+    A quantity q at pixel (row0 + i, col0 + j) of a face's box is ``q0 + i qi + j qj``. Distances are in
+    units of sqrt(sigma), so that squared distances are already ``d^2 / sigma``.
 
     Args:
-        xy: (B, F, 3, 2) NDC vertex positions of every face; z: (B, F, 3) depths or None.
+        P: (Fs, 3, 2) NDC vertex positions of the drawn faces (plan.sel).
     Returns:
-        q0, qi, qj: (Q, Fs) with rows l_0..2 (signed distances to the edge lines, positive inside),
-            s_0..2 (positions along the edges) and, when textured, w_0..2 (barycentrics);
-        L: (3, Fs) edge lengths; inside_cap: (Fs,) 0-or-inf cap (a negative value forbids "inside");
-        zv: (3, Fs) vertex depths or None.
+        coef: (Q, 3, Fs) ``(q0, qi, qj)`` of the rows l_0..2 (signed distances to the edge lines, positive
+            inside), s_0..2 (positions along the edges) and, when textured, w_0..2 (barycentrics);
+        L: (3, Fs) edge lengths; inside_cap: (Fs,) +inf, or -1 for faces that have no inside.
     """
     S = plan.S
-    P = xy.reshape(-1, 3, 2)[plan.sel]  # (Fs, 3, 2)
     px, py = P[..., 0].t(), P[..., 1].t()  # (3, Fs)
     ex, ey, L, ux, uy, nx, ny, area2, degenerate = _edge_frames(px, py)
     k = 1.0 / math.sqrt(sigma)
     step = 2.0 / S
-    x0 = ((2 * plan.col0 + 1 - S).to(xy.dtype) / S)[None]  # (1, Fs) box origin pixel centre
-    y0 = ((2 * plan.row0 + 1 - S).to(xy.dtype) / S)[None]
+    x0 = ((2 * plan.col0 + 1 - S).to(P.dtype) / S)[None]  # (1, Fs) box origin pixel centre
+    y0 = ((2 * plan.row0 + 1 - S).to(P.dtype) / S)[None]
     dx, dy = x0 - px, y0 - py
-    q0 = [k * (nx * dx + ny * dy), k * (ux * dx + uy * dy)]
-    qi = [(k * step) * ny, (k * step) * uy]
-    qj = [(k * step) * nx, (k * step) * ux]
+    rows = [
+        torch.stack((k * (nx * dx + ny * dy), (k * step) * ny, (k * step) * nx), 1),
+        torch.stack((k * (ux * dx + uy * dy), (k * step) * uy, (k * step) * ux), 1),
+    ]
     if textured:
         # w_v = cross(P_{v+2} - P_{v+1}, p - P_{v+1}) / area2: edge v+1 is the one opposite vertex v.
         inv = torch.where(degenerate, 0.0, 1.0 / torch.where(degenerate, 1.0, area2))
         ax, ay = ex.roll(-1, 0), ey.roll(-1, 0)
         bx, by = dx.roll(-1, 0), dy.roll(-1, 0)
-        q0.append((ax * by - ay * bx) * inv + torch.where(degenerate, 1.0 / 3.0, 0.0))
-        qi.append(ax * (step * inv))
-        qj.append(-ay * (step * inv))
-    q0, qi, qj = torch.cat(q0), torch.cat(qi), torch.cat(qj)
-    inside_cap = torch.where(degenerate, -1.0, math.inf).to(xy.dtype)
-    zv = None
-    if z is not None:
-        zv = z.reshape(-1, 3)[plan.sel].t()
-    return q0, qi, qj, k * L, inside_cap, zv
+        w0 = (ax * by - ay * bx) * inv + torch.where(degenerate, 1.0 / 3.0, 0.0)
+        rows.append(torch.stack((w0, ax * (step * inv), -ay * (step * inv)), 1))
+    coef = torch.cat(rows, 0)  # (Q, 3, Fs)
+    inside_cap = torch.where(degenerate, -1.0, math.inf).to(P.dtype)
+    return coef, k * L, inside_cap
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -353,18 +353,12 @@ def _texel(w1: torch.Tensor, w2: torch.Tensor, T: int, scratch: torch.Tensor | N
     return torch.add(t, a, alpha=T, out=f)
 
 
-def _shading(lin, zv, T):
-    """Clipped barycentrics, depth and texel of pairs (readable version; the fast path inlines it).
-
-    Args:
-        lin: (9, ...) with raw barycentrics in rows 6..8; zv: (3, ...) vertex depths, broadcastable.
-    Returns:
-        wt: (3, ...) clipped renormalised barycentrics; z: (...) depth; tid: (...) long texel index.
-    """
-    wt = lin[6:9].clamp(0.0, 1.0)
-    wt = wt / (wt[0] + wt[1] + wt[2])
-    z = wt[0] * zv[0] + wt[1] * zv[1] + wt[2] * zv[2]
-    return wt, z, _texel(wt[1], wt[2], T).long()
+def _softplus(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """softplus(x) written into ``out`` (the public functional has no ``out=``)."""
+    try:
+        return torch._C._nn.softplus(x, 1, 20, out=out)
+    except (AttributeError, TypeError, RuntimeError):  # pragma: no cover - other torch builds
+        return out.copy_(F.softplus(x))
 
 
 class _Workspace:
@@ -379,75 +373,88 @@ class _Workspace:
         self._bufs: dict = {}
 
     def get(self, name: str, shape: tuple, dtype: torch.dtype | None = None) -> torch.Tensor:
-        """A (shape) view of buffer ``name``; shape's last three dims are (kh, kw, Fc) with kh kw Fc <= n."""
-        dtype = dtype or self.dtype
-        channels = math.prod(shape[:-3]) if len(shape) > 3 else 1
+        """A view of buffer ``name``: shape (n_pairs,), (K, Fc) or (channels, K, Fc) with K Fc <= n."""
         buf = self._bufs.get(name)
         if buf is None:
-            buf = self._bufs[name] = torch.empty(channels * self.n, dtype=dtype, device=self.device)
+            channels = shape[0] if len(shape) == 3 else 1
+            buf = self._bufs[name] = torch.empty(channels * self.n, dtype=dtype or self.dtype, device=self.device)
         return buf[: math.prod(shape)].view(shape)
 
 
 class _Grid:
-    """Box offsets of one (kh, kw) box size."""
+    """Pixel offsets inside a (kh, kw) box, flattened row-major to K = kh kw."""
 
     def __init__(self, kh: int, kw: int, S: int, dtype, device, index_dtype):
-        self.kh, self.kw = kh, kw
-        self.I = torch.arange(kh, dtype=dtype, device=device)[:, None]  # (kh, 1)
-        self.J = torch.arange(kw, dtype=dtype, device=device)[:, None]  # (kw, 1)
-        self.offs = (torch.arange(kh, device=device)[:, None, None] * S
-                     + torch.arange(kw, device=device)[None, :, None]).to(index_dtype)  # (kh, kw, 1)
+        i, j = torch.meshgrid(torch.arange(kh, device=device), torch.arange(kw, device=device), indexing="ij")
+        i, j = i.reshape(-1), j.reshape(-1)
+        self.K = kh * kw
+        self.M = torch.stack((torch.ones_like(i), i, j)).to(dtype)  # (3, K): q = (q0, qi, qj) . M[:, k]
+        self.MT = self.M.t().contiguous()
+        self.offs = (i * S + j).to(index_dtype)[:, None]  # (K, 1) flat pixel offsets
 
 
 @dataclass
 class _Config:
-    """Everything the Function needs besides its differentiable inputs."""
+    """A call's settings; forward() adds the plan and the index tensors the passes over the chunks use."""
 
-    plan: _Plan
-    cap: torch.Tensor  # (Fs,) inside cap of _face_coefficients
-    trow: torch.Tensor | None  # (Fs,) first row of each face's texels in the flattened texture table
-    theta: float  # cull threshold on -delta d^2 / sigma
+    faces: torch.Tensor  # (F, 3) long
+    S: int
+    sigma: float
     gamma: float
-    T: int
+    theta: float  # cull threshold on -delta d^2 / sigma: ln(1/eps - 1)
+    radius: float  # cull radius in NDC
+    T: int  # texels per face edge (0: no texture)
+    workers: int  # worker threads for the chunk loops (CPU)
+    texture_shared: bool = False  # one texture for the whole batch: faces of different renders share rows
     pairs: int = 0
 
-    def setup(self, dtype, device):
-        """Index tensors, grids and a workspace for one pass over the chunks."""
-        plan = self.plan
-        P = plan.B * plan.S * plan.S
-        self.index_dtype = torch.int32 if P < 2 ** 31 else torch.long
+    def setup(self, verts: torch.Tensor, n_tex: int) -> torch.Tensor:
+        """Plan the boxes and index tensors from the vertices. Returns P (Fs, 3, 2): the drawn faces' xy."""
+        B, Fn = verts.shape[0], self.faces.shape[0]
+        S = self.S
+        fv = verts[:, self.faces]  # (B, F, 3, 3)
+        self.plan = plan = _make_plan(fv[..., :2], S, self.radius, _CHUNK_PAIRS)
+        P = fv[..., :2].reshape(-1, 3, 2)[plan.sel]
+        self.z = fv[..., 2].reshape(-1, 3)[plan.sel].t().contiguous() if self.T else None  # (3, Fs)
+        self.trow = None
+        n_index = B * S * S
+        if self.T:
+            self.trow = (plan.sel if n_tex == B else plan.sel % Fn) * (self.T * self.T)
+            n_index = max(n_index, n_tex * Fn * self.T * self.T)
+        self.index_dtype = torch.int32 if n_index < 2 ** 31 else torch.long
         self.base = plan.base.to(self.index_dtype)
-        if self.trow is not None:
-            self.trow_idx = self.trow.to(self.index_dtype)
-        self.grids = {(h, w): _Grid(h, w, plan.S, dtype, device, self.index_dtype)
+        self.trow_idx = None if self.trow is None else self.trow.to(self.index_dtype)
+        self.grids = {(h, w): _Grid(h, w, S, verts.dtype, verts.device, self.index_dtype)
                       for h, w in {(c[2], c[3]) for c in plan.chunks}}
         self.offsets = [0]
         for a, b, h, w in plan.chunks:
             self.offsets.append(self.offsets[-1] + (b - a) * h * w)
-        n = max(((b - a) * h * w for a, b, h, w in plan.chunks), default=1)
-        return _Workspace(n, dtype, device)
+        self.chunk_max = max(((b - a) * h * w for a, b, h, w in plan.chunks), default=1)
+        # Vertex rows of the drawn faces, for scattering their gradients back: (Fs, 3) into (B V).
+        self.vrows = (plan.sel // Fn * verts.shape[1])[:, None] + self.faces[plan.sel % Fn]
+        return P
+
+    def workspace(self, dtype, device) -> _Workspace:
+        return _Workspace(self.chunk_max, dtype, device)
 
 
-def _coverage(ws: _Workspace, q0, qi, qj, L, cap, sl: slice, g: _Grid, Q: int, theta: float):
-    """Silhouette terms of a chunk's pairs.
+def _coverage(ws: _Workspace, coef, L, cap, sl: slice, g: _Grid, Q: int, theta: float):
+    """Silhouette terms of a chunk's pairs, laid out (K, Fc): box pixel, face.
 
     Args:
-        q0, qi, qj: (>= Q, Fs) coefficients; L: (3, Fs); cap: (Fs,).
+        coef: (>= Q, 3, Fs) coefficients; L: (3, Fs); cap: (Fs,).
     Returns (views of the workspace):
-        lin: (Q, kh, kw, Fc) the linear quantities, with rows 3..5 (positions s along the edges) replaced by the
+        lin: (Q, K, Fc) the linear quantities, with rows 3..5 (positions s along the edges) replaced by the
             signed overshoot r of the closest point beyond the edge's ends;
-        d2: (3, kh, kw, Fc) squared distances to the edges / sigma; u: (kh, kw, Fc) their minimum;
-        m: (kh, kw, Fc) the smallest signed edge distance (> 0 strictly inside);
-        x: (kh, kw, Fc) ``delta d^2 / sigma``, -inf where culled.
+        d2: (3, K, Fc) squared distances to the edges / sigma; u: (K, Fc) their minimum;
+        m: (K, Fc) the smallest signed edge distance (> 0 strictly inside);
+        x: (K, Fc) ``delta d^2 / sigma``, -inf where culled.
     """
-    shp = (g.kh, g.kw, sl.stop - sl.start)
-    R = torch.addcmul(q0[:Q, None, sl], qi[:Q, None, sl], g.I)  # (Q, kh, Fc)
-    C = qj[:Q, None, sl] * g.J  # (Q, kw, Fc)
-    lin = torch.add(R[:, :, None, :], C[:, None, :, :], out=ws.get("lin", (Q,) + shp))
+    shp = (g.K, sl.stop - sl.start)
+    lin = torch.matmul(g.MT, coef[:Q, :, sl], out=ws.get("lin", (Q,) + shp))
     l, s = lin[0:3], lin[3:6]
-    d2 = ws.get("d2", (3,) + shp)
-    torch.clamp(s, min=0.0, out=d2)
-    torch.minimum(d2, L[:, None, None, sl], out=d2)
+    d2 = torch.clamp(s, min=0.0, out=ws.get("d2", (3,) + shp))
+    torch.minimum(d2, L[:, None, sl], out=d2)
     r = s.sub_(d2)
     torch.mul(l, l, out=d2).addcmul_(r, r)
     u = torch.minimum(d2[0], d2[1], out=ws.get("u", shp))
@@ -460,204 +467,350 @@ def _coverage(ws: _Workspace, q0, qi, qj, L, cap, sl: slice, g: _Grid, Q: int, t
     return lin, d2, u, m, x
 
 
-def _clipped_barycentrics(ws: _Workspace, lin, zv, sl: slice, shp):
-    """wt (3, ...) clipped renormalised barycentrics, ssum (...) their sum before renormalising, z (...) depth."""
+def _clipped_barycentrics(ws: _Workspace, lin, zv, sl: slice):
+    """wt (3, K, Fc) clipped renormalised barycentrics, ssum (K, Fc) their sum before renormalising, z depth."""
+    shp = lin.shape[1:]
     wt = torch.clamp(lin[6:9], 0.0, 1.0, out=ws.get("wt", (3,) + shp))
     ssum = torch.add(wt[0], wt[1], out=ws.get("ssum", shp)).add_(wt[2])
     wt.div_(ssum)
-    zc = zv[:, None, None, sl]
+    zc = zv[:, None, sl]
     z = torch.mul(wt[0], zc[0], out=ws.get("z", shp))
     z.addcmul_(wt[1], zc[1]).addcmul_(wt[2], zc[2])
     return wt, ssum, z
 
 
-# Softmax exponents below this are set to exactly 0: their weight is negligible and denormal floats are slow.
-_EXP_CUTOFF = -50.0
+# Softmax exponents below this are set to exactly 0: such a pair's weight is below 1e-13 of the pixel's
+# nearest kept pair's (whose coverage is at least eps), so it cannot change a colour, and skipping it both
+# avoids slow denormal floats and lets the colour stage run on the few pairs that matter.
+_EXP_CUTOFF = -30.0
 
 
-def _softmax_weight(ws: _Workspace, zmin_pix, z, D, gamma: float):
-    """E = exp((z_min - z) / gamma) and the colour weight D * E of a chunk's pairs.
+def _softmax_weight(zmin_pix, z, D, gamma: float, out_E, out_w):
+    """E = exp((z_min - z) / gamma) and the colour weight D * E of pairs.
 
     Args:
-        zmin_pix: (kh, kw, Fc) the nearest kept depth at each pair's pixel (+inf where none: E = 1, D = 0).
+        zmin_pix: (...) the nearest kept depth at each pair's pixel (+inf where none: then E = 1 and D = 0).
+        z, D: (...) the pairs' depths and coverages; out_E, out_w: (...) where to write E and D * E.
     """
-    E = torch.sub(zmin_pix, z, out=ws.get("E", z.shape)).mul_(1.0 / gamma).clamp_(max=0.0)
+    E = torch.sub(zmin_pix, z, out=out_E).mul_(1.0 / gamma).clamp_(max=0.0)
     F.threshold_(E, _EXP_CUTOFF, -math.inf).exp_()
-    return E, torch.mul(D, E, out=ws.get("wgt", z.shape))
+    return E, torch.mul(D, E, out=out_w)
 
 
-def _pairs_of_channels(x: torch.Tensor) -> torch.Tensor:
-    """(..., 2 G) -> (G, ..., 2) contiguous: channel pairs, to be viewed as complex numbers.
+def _geometry_grads(gx, gl, lin, d2, u, m, g_coef, g_L, sl: slice, g: _Grid, Q: int):
+    """Chain dL/dx (x = delta d^2 / sigma) onto the coefficient gradients.
 
-    Gathers and scatters cost per element, not per byte, so moving two channels as one complex element halves
-    their cost; complex addition is channel-wise, so index_add_ on the complex view adds each channel.
+    Args:
+        gx: (K, Fc) dL/dx, overwritten. gl: (Q + 3, K, Fc) workspace; when Q = 9, rows 6..8 must already hold
+            dL/dw (the raw barycentrics). g_coef: (>= Q, 3, Fs) and g_L: (3, Fs) accumulate the result.
     """
-    return x.reshape(x.shape[:-1] + (-1, 2)).movedim(-2, 0).contiguous()
-
-
-def _geometry_grads(ws: _Workspace, gx, lin, d2, u, m, grads, sl: slice, g: _Grid, Q: int):
-    """Chain dL/dx (x = delta d^2 / sigma; gx is overwritten) onto the coefficient gradients ``grads``.
-
-    The workspace's ``gl`` rows Q > 6 (barycentric gradients) must already hold dL/dw when Q = 9.
-    """
-    gq0, gqi, gqj, gL = grads
     l, r = lin[0:3], lin[3:6]
-    gx.mul_(m.sign_()).mul_(2.0)  # dL/du times 2 (d u / d l = 2 l, d u / d s = 2 r)
-    # Which edge is closest, without boolean kernels; ties (the closest point is a shared vertex) give the same
+    gx.mul_(m.sign_())  # dL/du (x = delta u), u = min_k (l_k^2 + r_k^2)
+    # The closest edge, without boolean kernels; ties (the closest point is a shared vertex) give the same
     # gradient from either edge, so they share it.
     mask = d2.eq_(u)
     gx.div_(torch.add(mask[0], mask[1], out=u).add_(mask[2]))
-    h = mask.mul_(gx)  # (3, kh, kw, Fc) dL/d(d^2_k) / 2... times 2
-    gl = ws.get("gl", (Q,) + tuple(gx.shape))
-    torch.mul(h, l, out=gl[0:3])
-    torch.mul(h, r, out=gl[3:6])
-    # d r / d L = -1 where the closest point is the edge's end (r > 0).
-    gL[:, sl] -= r.clamp_(min=0.0).mul_(h).sum((1, 2))
-    gR = gl.sum(2)  # (Q, kh, Fc)
-    gC = gl.sum(1)  # (Q, kw, Fc)
-    gq0[:Q, sl] += gR.sum(1)
-    gqi[:Q, sl] += (gR * g.I).sum(1)
-    gqj[:Q, sl] += (gC * g.J).sum(1)
+    h = mask.mul_(gx)  # (3, K, Fc) dL/du on the closest edge, 0 on the others
+    torch.mul(h, l, out=gl[0:3])  # dL/dl_k / 2
+    torch.mul(h, r, out=gl[3:6])  # dL/ds_k / 2
+    torch.mul(r.clamp_(min=0.0), h, out=gl[Q:Q + 3])  # -dL/dL_k / 2: r grows with s beyond the far end
+    # (q0, qi, qj) . M: one matmul reduces every row over the box (sum, sum * i, sum * j).
+    red = torch.matmul(g.M, gl.view(Q + 3, g.K, -1))  # (Q + 3, 3, Fc)
+    g_coef[:6, :, sl] += red[:6] * 2.0
+    if Q == 9:
+        g_coef[6:9, :, sl] += red[6:9]
+    g_L[:, sl] -= red[Q:Q + 3, 0] * 2.0
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Fast path: the passes over the chunks, and how they are spread over CPU threads
+# ----------------------------------------------------------------------------------------------------------------
+# The chunk loops run in worker threads whose torch ops are single-threaded, each worker on its own chunks.
+# torch's intra-op threads would meet at a barrier in every one of the thousands of small ops of a call,
+# which is cheap on an idle machine but 10x slower than one thread on a loaded one (measured here).
+_MAX_WORKERS = 4
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < workers:
+            _POOL = ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,),
+                                       thread_name_prefix="cmfit-rasterizer")
+        return _POOL
+
+
+def _split(offsets: list, parts: int) -> list:
+    """Cut chunk indices 0..len(offsets)-1 into `parts` contiguous ranges of about equal pair counts."""
+    n = len(offsets) - 1
+    bounds = [0]
+    for p in range(1, parts):
+        target = offsets[-1] * p / parts
+        k = min(max(bisect.bisect_left(offsets, target), bounds[-1]), n)
+        bounds.append(k)
+    bounds.append(n)
+    return [range(bounds[p], bounds[p + 1]) for p in range(parts) if bounds[p + 1] > bounds[p]] or [range(0)]
+
+
+def _no_grad(job):
+    with torch.no_grad():  # grad mode is per thread
+        return job()
+
+
+def _run(jobs: list, device: torch.device) -> list:
+    """Run callables, in worker threads on CPU when there is more than one or torch would use threads."""
+    if device.type != "cpu" or (len(jobs) == 1 and torch.get_num_threads() == 1):
+        return [_no_grad(job) for job in jobs]
+    return [f.result() for f in [_pool(len(jobs)).submit(_no_grad, job) for job in jobs]]
+
+
+def _forward_coverage(cfg, coef, L, zv, ks, logt, zmin, store):
+    """Coverage of chunks ``ks``: adds log(1 - D) into logt; when textured also fills this range of the
+    per-pair arrays ``store = (D, z, pix, rows)`` and lowers zmin. Returns the pairs kept."""
+    plan, ws = cfg.plan, cfg.workspace(coef.dtype, coef.device)
+    textured = store is not None
+    Q = 9 if textured else 6
+    pairs = torch.zeros((), dtype=torch.long, device=coef.device)
+    for k in ks:
+        a, b, kh, kw = plan.chunks[k]
+        g, sl = cfg.grids[kh, kw], slice(a, b)
+        lin, d2, u, m, x = _coverage(ws, coef, L, cfg.cap, sl, g, Q, cfg.theta)
+        shp = x.shape
+        part = slice(cfg.offsets[k], cfg.offsets[k + 1])
+        pix = ws.get("pix", shp, cfg.index_dtype) if not textured else store[2][part].view(shp)
+        pix = torch.add(g.offs, cfg.base[sl], out=pix).view(-1)
+        term = _softplus(x, out=u)  # -log(1 - D)
+        logt.index_add_(0, pix, term.view(-1), alpha=-1)
+        pairs += torch.count_nonzero(term)
+        if textured:
+            torch.sigmoid(x, out=store[0][part].view(shp))
+            wt, _, z = _clipped_barycentrics(ws, lin, zv, sl)
+            store[1][part].view(shp).copy_(z)
+            tid = _texel(wt[1], wt[2], cfg.T, ws.get("texel", (4,) + shp))
+            store[3][part].view(shp).copy_(tid).add_(cfg.trow_idx[sl])
+            # Culled pairs (x = -inf) get depth +inf so that they never set a pixel's nearest depth.
+            zk = F.threshold_(torch.neg(x, out=m), cfg.theta, -math.inf)
+            zmin.scatter_reduce_(0, pix, torch.maximum(z, zk, out=zk).view(-1), "amin")
+    return pairs
+
+
+def _forward_weights(cfg, zmin, store, lo: int, hi: int):
+    """Softmax weights D * exp((z_min - z) / gamma) of pairs lo..hi, written over their depths."""
+    D_all, z_all, pix_all, _ = store
+    ws = cfg.workspace(z_all.dtype, z_all.device)
+    for a in range(lo, hi, ws.n):
+        sl = slice(a, min(a + ws.n, hi))
+        zp = torch.index_select(zmin, 0, pix_all[sl], out=ws.get("zp", (sl.stop - a,)))
+        _softmax_weight(zp, z_all[sl], D_all[sl], cfg.gamma, ws.get("E", (sl.stop - a,)), z_all[sl])
+
+
+def _forward_colour(cfg, tex, pix_k, rows_k, wgt_k, lo: int, hi: int, acc):
+    """Adds the weighted texels of the colour pairs lo..hi into acc (C + 1, P): numerators, denominator."""
+    ws = cfg.workspace(wgt_k.dtype, wgt_k.device)
+    C = tex.shape[1]
+    for a in range(lo, hi, ws.n):
+        sl = slice(a, min(a + ws.n, hi))
+        pk, rk, wk = pix_k[sl], rows_k[sl], wgt_k[sl]
+        col = ws.get("col", (sl.stop - a,))
+        for c in range(C):
+            torch.index_select(tex[:, c], 0, rk, out=col).mul_(wk)
+            acc[c].index_add_(0, pk, col)
+        acc[C].index_add_(0, pk, wk)
+
+
+def _backward_colour(cfg, tex, q, o, sel, pix_k, rows_k, wgt_k, lo: int, hi: int, gtex, dw_all):
+    """Colour pairs lo..hi: dL/dwgt = sum_c q_c col_c - o into dw_all, and texel gradients wgt q_c into gtex."""
+    ws = cfg.workspace(wgt_k.dtype, wgt_k.device)
+    for a in range(lo, hi, ws.n):
+        sl = slice(a, min(a + ws.n, hi))
+        pk, rk, wk = pix_k[sl], rows_k[sl], wgt_k[sl]
+        dw = torch.index_select(o, 0, pk, out=ws.get("dwk", (sl.stop - a,))).neg_()
+        qk = ws.get("qk", (sl.stop - a,))
+        col = ws.get("col", (sl.stop - a,))
+        for c in range(tex.shape[1]):
+            torch.index_select(q[c], 0, pk, out=qk)
+            dw.addcmul_(qk, torch.index_select(tex[:, c], 0, rk, out=col))
+            gtex[:, c].index_add_(0, rk, qk.mul_(wk))
+        dw_all.index_copy_(0, sel[sl], dw)
+
+
+def _backward_geometry(cfg, coef, L, zv, g_logt, zmin, dw_all, ks, Q, g_coef, g_L, gzv):
+    """Chunks ``ks``: gradients of the per-face coefficients (and vertex depths when dw_all is given)."""
+    plan, ws = cfg.plan, cfg.workspace(coef.dtype, coef.device)
+    for k in ks:
+        a, b, kh, kw = plan.chunks[k]
+        g, sl = cfg.grids[kh, kw], slice(a, b)
+        lin, d2, u, m, x = _coverage(ws, coef, L, cfg.cap, sl, g, Q, cfg.theta)
+        shp = x.shape
+        pix = torch.add(g.offs, cfg.base[sl], out=ws.get("pix", shp, cfg.index_dtype)).view(-1)
+        D = torch.sigmoid(x, out=ws.get("D", shp))
+        gx = torch.index_select(g_logt, 0, pix, out=ws.get("gx", shp).view(-1)).view(shp)
+        gl = ws.get("gl", (Q + 3,) + shp)
+        if dw_all is None:
+            gx.mul_(D).neg_()  # d logt / dx = -D
+            if Q == 9:
+                gl[6:9].zero_()
+            _geometry_grads(gx, gl, lin, d2, u, m, g_coef, g_L, sl, g, Q)
+            continue
+        wt, ssum, z = _clipped_barycentrics(ws, lin, zv, sl)
+        zp = torch.index_select(zmin, 0, pix, out=ws.get("zp", shp).view(-1)).view(shp)
+        E, wgt = _softmax_weight(zp, z, D, cfg.gamma, ws.get("E", shp), ws.get("wgt", shp))
+        dw = dw_all[cfg.offsets[k]:cfg.offsets[k + 1]].view(shp)
+        # dL/dx = -g_logt D + dL/dwgt E dD/dx, with dD/dx = D (1 - D)
+        t = torch.neg(D, out=ws.get("t", shp)).add_(1.0).mul_(E).mul_(dw)
+        gx = t.sub_(gx).mul_(D)
+        gz = dw.mul_(wgt).mul_(-1.0 / cfg.gamma)  # dL/dz (z_min is held fixed)
+        g3 = ws.get("g3", (3,) + shp)
+        gzv[:, sl] += torch.mul(wt, gz, out=g3).sum(1)
+        # Through the renormalisation wt = clip(w) / ssum and the clipping to [0, 1].
+        gs = torch.div(gz, ssum, out=ssum)
+        gw = torch.sub(zv[:, None, sl], z, out=gl[6:9]).mul_(gs)
+        w = lin[6:9]
+        gw.mul_(torch.clamp(w, 0.0, 1.0, out=g3).eq_(w))
+        _geometry_grads(gx, gl, lin, d2, u, m, g_coef, g_L, sl, g, Q)
+
+
+@contextlib.contextmanager
+def _single_threaded(device: torch.device):
+    """Run this thread's torch ops on one intra-op thread (per thread with OpenMP; restored afterwards).
+
+    The per-face bookkeeping is hundreds of small ops; with intra-op threads each one waits at a barrier,
+    which on a loaded machine costs more than the op.
+    """
+    n = torch.get_num_threads()
+    if device.type != "cpu" or n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 class _SoftRasterFunction(torch.autograd.Function):
-    """The fast path's forward and hand-written backward.
+    """The fast path: forward and hand-written backward, from the vertices to the images.
 
-    Inputs: per-face coefficients (q0, qi, qj: (Q, Fs); L: (3, Fs)), vertex depths zv (3, Fs) or None, and
-    the texture table or None: (G, rows, 2), channel pairs of ``[c_0 .. c_{C-1}, 1, (0)]`` (the constant
-    channel makes the colour denominator ride along with the numerators). Outputs: the log transmittance
-    (B S S,) and, if textured, the accumulated numerators and denominator (G, B S S, 2).
+    Inputs: verts (B, V, 3), face_textures (B or 1, F, T*T, C) or None, and the call's _Config. Outputs: alpha
+    (B, S, S) and, if textured, rgb (B, S, S, C).
+
+    Coverage runs chunk by chunk over every pair in the boxes. Colour runs only on the pairs whose softmax
+    weight is not 0 (covered, and within -_EXP_CUTOFF * gamma of the nearest depth): about a third of them.
+    Work is split into contiguous runs of chunks, one per worker; each worker accumulates into its own pixel
+    buffers, while per-face results are written to disjoint slices. The per-face coefficients' own gradient
+    is taken with autograd inside backward, so that all of it runs under _single_threaded.
     """
 
     @staticmethod
-    def forward(ctx, q0, qi, qj, L, zv, tex, cfg: _Config):
-        plan = cfg.plan
-        P = plan.B * plan.S * plan.S
-        textured = tex is not None
-        Q = 9 if textured else 6
-        ws = cfg.setup(q0.dtype, q0.device)
-        logt = torch.zeros(P, dtype=q0.dtype, device=q0.device)
-        pairs = torch.zeros((), dtype=q0.dtype, device=q0.device)
-        if textured:
-            n_all = cfg.offsets[-1]
-            zmin = torch.full((P,), math.inf, dtype=q0.dtype, device=q0.device)
-            D_all = torch.empty(n_all, dtype=q0.dtype, device=q0.device)
-            z_all = torch.empty(n_all, dtype=q0.dtype, device=q0.device)
-            rows_all = torch.empty(n_all, dtype=cfg.index_dtype, device=q0.device)
-        for k, (a, b, kh, kw) in enumerate(plan.chunks):
-            g, sl = cfg.grids[kh, kw], slice(a, b)
-            lin, d2, u, m, x = _coverage(ws, q0, qi, qj, L, cfg.cap, sl, g, Q, cfg.theta)
-            pix = torch.add(g.offs, cfg.base[sl], out=ws.get("pix", x.shape, cfg.index_dtype)).view(-1)
+    def forward(ctx, verts, face_textures, cfg: _Config):
+        device, dtype = verts.device, verts.dtype
+        with _single_threaded(device):
+            textured = face_textures is not None
+            P_face = cfg.setup(verts, face_textures.shape[0] if textured else 0)
+            plan = cfg.plan
+            coef, L, cap = _face_coefficients(P_face, plan, cfg.sigma, textured)
+            cfg.cap = cap
+            zv = cfg.z
+            tex = face_textures.reshape(-1, face_textures.shape[-1]) if textured else None
+            P = plan.B * plan.S * plan.S
+            groups = _split(cfg.offsets, min(cfg.workers, max(len(plan.chunks), 1)))
+            W = len(groups)
+            logt = torch.zeros(W, P, dtype=dtype, device=device)
+            zmin = store = None
             if textured:
-                part = slice(cfg.offsets[k], cfg.offsets[k + 1])
-                D = torch.sigmoid(x, out=D_all[part].view_as(x))
-            else:
-                D = torch.sigmoid(x, out=ws.get("D", x.shape))
-            term = torch.neg(D, out=u).log1p_()  # log(1 - D)
-            logt.index_add_(0, pix, term.view(-1))
-            pairs -= torch.sign(term, out=m).sum()
-            if textured:
-                wt, _, z = _clipped_barycentrics(ws, lin, zv, sl, x.shape)
-                z_all[part].view_as(z).copy_(z)
-                tid = _texel(wt[1], wt[2], cfg.T, ws.get("texel", (4,) + x.shape))
-                rows_all[part].view_as(tid).copy_(tid).add_(cfg.trow_idx[sl])
-                # Culled pairs (x = -inf) get depth +inf so that they never set a pixel's nearest depth.
-                zk = F.threshold_(torch.neg(x, out=m), cfg.theta, -math.inf)
-                zmin.scatter_reduce_(0, pix, torch.maximum(z, zk, out=zk).view(-1), "amin")
-        cfg.pairs = int(pairs)
-        ctx.cfg = cfg
-        ctx.textured = textured
-        if not textured:
-            ctx.save_for_backward(q0, qi, qj, L, logt)
-            return logt
-        G = tex.shape[0]
-        texc = torch.view_as_complex(tex)
-        acc = torch.zeros(G, P, 2, dtype=q0.dtype, device=q0.device)
-        accc = torch.view_as_complex(acc)
-        for k, (a, b, kh, kw) in enumerate(plan.chunks):
-            g, sl = cfg.grids[kh, kw], slice(a, b)
-            part = slice(cfg.offsets[k], cfg.offsets[k + 1])
-            shp = (kh, kw, b - a)
-            pix = torch.add(g.offs, cfg.base[sl], out=ws.get("pix", shp, cfg.index_dtype)).view(-1)
-            zp = torch.index_select(zmin, 0, pix, out=ws.get("zp", shp).view(-1)).view(shp)
-            _, wgt = _softmax_weight(ws, zp, z_all[part].view(shp), D_all[part].view(shp), cfg.gamma)
-            rows = rows_all[part]
-            col = ws.get("col", shp, texc.dtype).view(-1)
-            for c in range(G):
-                torch.index_select(texc[c], 0, rows, out=col)
-                torch.view_as_real(col).mul_(wgt.view(-1, 1))
-                accc[c].index_add_(0, pix, col)
-        del D_all, z_all
-        ctx.save_for_backward(q0, qi, qj, L, zv, tex, logt, zmin, acc, rows_all)
-        return logt, acc
+                n_all = cfg.offsets[-1]
+                zmin = torch.full((W, P), math.inf, dtype=dtype, device=device)
+                store = (torch.empty(n_all, dtype=dtype, device=device),
+                         torch.empty(n_all, dtype=dtype, device=device),
+                         torch.empty(n_all, dtype=cfg.index_dtype, device=device),
+                         torch.empty(n_all, dtype=cfg.index_dtype, device=device))
+            pairs = _run([functools.partial(_forward_coverage, cfg, coef, L, zv, ks, logt[w],
+                                            None if zmin is None else zmin[w], store)
+                          for w, ks in enumerate(groups)], device)
+            cfg.pairs = int(sum(int(p) for p in pairs))
+            logt = logt.sum(0)
+            alpha = torch.expm1(logt).neg_().view(plan.B, plan.S, plan.S)
+            ctx.cfg, ctx.groups, ctx.textured = cfg, groups, textured
+            if not textured:
+                ctx.save_for_backward(verts, coef, L, logt)
+                return alpha
+            zmin = zmin.amin(0)
+            cut = [cfg.offsets[ks.start] for ks in groups] + [n_all]
+            _run([functools.partial(_forward_weights, cfg, zmin, store, cut[w], cut[w + 1]) for w in range(W)],
+                 device)
+            wgt_all = store[1]
+            sel = wgt_all.nonzero().view(-1)
+            pix_k, rows_k, wgt_k = (t.index_select(0, sel) for t in (store[2], store[3], wgt_all))
+            del store, wgt_all
+            C = tex.shape[1]
+            kcut = torch.searchsorted(sel, torch.tensor(cut, device=device)).tolist()
+            acc = torch.zeros(W, C + 1, P, dtype=dtype, device=device)  # numerators, denominator
+            _run([functools.partial(_forward_colour, cfg, tex, pix_k, rows_k, wgt_k, kcut[w], kcut[w + 1], acc[w])
+                  for w in range(W)], device)
+            acc = acc.sum(0)
+            den = acc[C].add_(_RGB_TINY)
+            rgb = torch.empty(P, C, dtype=dtype, device=device)
+            for c in range(C):
+                torch.div(acc[c], den, out=rgb[:, c])
+            ctx.kcut = kcut
+            ctx.save_for_backward(verts, coef, L, logt, face_textures, zmin, sel, pix_k, rows_k, wgt_k, den, rgb)
+            return alpha, rgb.view(plan.B, plan.S, plan.S, C)
 
     @staticmethod
-    def backward(ctx, g_logt, g_acc=None):
-        cfg = ctx.cfg
+    def backward(ctx, g_alpha, g_rgb=None):
+        cfg, groups = ctx.cfg, ctx.groups
         plan = cfg.plan
         if ctx.textured:
-            q0, qi, qj, L, zv, tex, logt, zmin, acc, rows_all = ctx.saved_tensors
+            verts, coef, L, logt, face_textures, zmin, sel, pix_k, rows_k, wgt_k, den, rgb = ctx.saved_tensors
+            tex = face_textures.reshape(-1, face_textures.shape[-1])
         else:
-            q0, qi, qj, L, logt = ctx.saved_tensors
-        Q = 9 if ctx.textured else 6
-        ws = cfg.setup(q0.dtype, q0.device)
-        grads = (torch.zeros_like(q0), torch.zeros_like(qi), torch.zeros_like(qj), torch.zeros_like(L))
-        g_logt = torch.zeros_like(logt) if g_logt is None else g_logt.contiguous()
-        textured = ctx.textured and g_acc is not None
-        gzv = gtex = None
-        if textured:
-            G = tex.shape[0]
-            # dL/dwgt of a pair = sum over the packed channels of dL/dacc * (c_0 .. c_{C-1}, 1): the colour's
-            # numerators and its denominator together. Gathered per pair with g_logt and z_min, two per element.
-            texc = torch.view_as_complex(tex)
-            table = torch.cat((g_acc, torch.stack((g_logt, zmin), -1)[None]), 0)  # (G + 1, P, 2)
-            table = torch.view_as_complex(table)
-            gzv = torch.zeros_like(zv)
-            gtex = torch.zeros_like(tex)
-            gtexc = torch.view_as_complex(gtex)
-        for k, (a, b, kh, kw) in enumerate(plan.chunks):
-            g, sl = cfg.grids[kh, kw], slice(a, b)
-            lin, d2, u, m, x = _coverage(ws, q0, qi, qj, L, cfg.cap, sl, g, Q, cfg.theta)
-            shp = x.shape
-            pix = torch.add(g.offs, cfg.base[sl], out=ws.get("pix", shp, cfg.index_dtype)).view(-1)
-            D = torch.sigmoid(x, out=ws.get("D", shp))
-            if not textured:
-                gx = torch.index_select(g_logt, 0, pix, out=ws.get("gx", shp).view(-1)).view(shp)
-                gx.mul_(D).neg_()  # d logt / dx = -D
-                if Q == 9:
-                    ws.get("gl", (9,) + shp)[6:9].zero_()
-                _geometry_grads(ws, gx, lin, d2, u, m, grads, sl, g, Q)
-                continue
-            wt, ssum, z = _clipped_barycentrics(ws, lin, zv, sl, shp)
-            gathered = ws.get("gathered", (G + 1,) + shp, texc.dtype).view(G + 1, -1)
-            for c in range(G + 1):
-                torch.index_select(table[c], 0, pix, out=gathered[c])
-            tail = torch.view_as_real(gathered[G])  # (N, 2): g_logt, z_min
-            E, wgt = _softmax_weight(ws, tail[:, 1].view(shp), z, D, cfg.gamma)
-            rows = rows_all[cfg.offsets[k]:cfg.offsets[k + 1]]
-            dw = ws.get("dw", shp).view(-1).zero_()
-            col = ws.get("col", shp, texc.dtype).view(-1)
-            for c in range(G):
-                torch.index_select(texc[c], 0, rows, out=col)
-                gc, cc = torch.view_as_real(gathered[c]), torch.view_as_real(col)
-                dw.addcmul_(gc[:, 0], cc[:, 0]).addcmul_(gc[:, 1], cc[:, 1])
-                gc.mul_(wgt.view(-1, 1))
-                gtexc[c].index_add_(0, rows, gathered[c])
-            dw = dw.view(shp)
-            # dL/dx = -g_logt D + dL/dwgt E dD/dx, with dD/dx = D (1 - D)
-            t = torch.neg(D, out=ws.get("t", shp)).add_(1.0).mul_(E).mul_(dw)
-            gx = t.sub_(tail[:, 0].view(shp)).mul_(D)
-            gz = dw.mul_(wgt).mul_(-1.0 / cfg.gamma)  # dL/dz (z_min is held fixed)
-            g3 = ws.get("g3", (3,) + shp)
-            gzv[:, sl] += torch.mul(wt, gz, out=g3).sum((1, 2))
-            # Through the renormalisation wt = clip(w) / ssum and the clipping to [0, 1].
-            gs = torch.div(gz, ssum, out=ssum)
-            gl = ws.get("gl", (9,) + shp)
-            gw = torch.sub(zv[:, None, None, sl], z, out=gl[6:9]).mul_(gs)
-            w = lin[6:9]
-            gw.mul_(torch.clamp(w, 0.0, 1.0, out=g3).eq_(w))
-            _geometry_grads(ws, gx, lin, d2, u, m, grads, sl, g, Q)
-        return (*grads, gzv, gtex, None)
+            verts, coef, L, logt = ctx.saved_tensors
+            face_textures = tex = zmin = None
+        device = verts.device
+        with _single_threaded(device):
+            Q = 9 if ctx.textured else 6
+            W = len(groups)
+            g_coef, g_L = torch.zeros_like(coef), torch.zeros_like(L)
+            # alpha = 1 - exp(logt)
+            g_logt = (torch.zeros_like(logt) if g_alpha is None
+                      else (g_alpha.reshape(-1) * torch.exp(logt)).neg_())
+            gzv = gtex = dw_all = None
+            if ctx.textured and g_rgb is not None:
+                # Colour stage on the pairs with non-zero weight: dL/dwgt = sum_c q_c (col_c - rgb_c) with
+                # q = dL/drgb / den, and the texel gradients wgt q_c.
+                g_rgb = g_rgb.reshape(-1, tex.shape[1])
+                C = tex.shape[1]
+                q = torch.empty(C, g_rgb.shape[0], dtype=verts.dtype, device=device)
+                for c in range(C):
+                    torch.div(g_rgb[:, c], den, out=q[c])
+                o = (q.t() * rgb).sum(1)  # (P,) sum_c q_c rgb_c
+                # Workers touch disjoint faces, hence disjoint texel rows, unless the batch shares one texture.
+                shared = cfg.texture_shared and W > 1
+                gtex = torch.zeros((W,) + tex.shape if shared else tex.shape, dtype=tex.dtype, device=device)
+                dw_all = torch.zeros(cfg.offsets[-1], dtype=verts.dtype, device=device)
+                kcut = ctx.kcut
+                _run([functools.partial(_backward_colour, cfg, tex, q, o, sel, pix_k, rows_k, wgt_k, kcut[w],
+                                        kcut[w + 1], gtex[w] if shared else gtex, dw_all) for w in range(W)],
+                     device)
+                if shared:
+                    gtex = gtex.sum(0)
+                gtex = gtex.view_as(face_textures)
+                gzv = torch.zeros_like(cfg.z)
+            _run([functools.partial(_backward_geometry, cfg, coef, L, cfg.z, g_logt, zmin, dw_all, ks, Q, g_coef,
+                                    g_L, gzv) for ks in groups], device)
+            # Per-face coefficients -> the drawn faces' vertices (small, plain autograd) -> verts.
+            with torch.enable_grad():
+                P_face = verts.detach()[..., :2].reshape(-1, 2)[cfg.vrows.view(-1)].view(-1, 3, 2).requires_grad_()
+                coef_, L_, _ = _face_coefficients(P_face, plan, cfg.sigma, ctx.textured)
+                g_face, = torch.autograd.grad((coef_, L_), P_face, (g_coef, g_L))
+            g_verts = torch.zeros(verts.shape[0] * verts.shape[1], 3, dtype=verts.dtype, device=device)
+            rows = cfg.vrows.reshape(-1)
+            g_verts[:, :2].index_add_(0, rows, g_face.reshape(-1, 2))
+            if gzv is not None:
+                g_verts[:, 2].index_add_(0, rows, gzv.t().reshape(-1))
+            return g_verts.view_as(verts), gtex, None
 
 
 def soft_rasterize(
@@ -687,30 +840,14 @@ def soft_rasterize(
     faces, T = _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, "soft_rasterize")
     B, S = verts.shape[0], image_size
     textured = face_textures is not None
-    Fn = faces.shape[0]
-    if Fn == 0:
+    if faces.shape[0] == 0:
         alpha = verts.new_zeros(B, S, S) + 0.0 * verts.sum()
         rgb = verts.new_zeros(B, S, S, face_textures.shape[-1]) if textured else None
         return RenderOutput(alpha=alpha, rgb=rgb, pairs=0)
-    fv = verts[:, faces]  # (B, F, 3, 3)
-    xy = fv[..., :2]
-    plan = _make_plan(xy.detach(), S, cull_radius(sigma, eps), _CHUNK_PAIRS)
-    q0, qi, qj, L, cap, zv = _face_coefficients(xy, fv[..., 2] if textured else None, plan, sigma, textured)
-    trow = tex = None
-    if textured:
-        n_tex, C = face_textures.shape[0], face_textures.shape[-1]
-        f_idx = plan.sel if n_tex == B else plan.sel % Fn
-        trow = f_idx * (T * T)
-        rows = face_textures.reshape(-1, C)
-        extra = rows.new_zeros(rows.shape[0], 1 + (C + 1) % 2)
-        extra[:, 0] = 1.0
-        tex = _pairs_of_channels(torch.cat((rows, extra), 1))  # (G, rows, 2)
-    cfg = _Config(plan=plan, cap=cap, trow=trow, theta=math.log(1.0 / eps - 1.0), gamma=gamma, T=T)
-    out = _SoftRasterFunction.apply(q0, qi, qj, L, zv, tex, cfg)
-    logt, acc = (out if textured else (out, None))
-    alpha = -torch.expm1(logt).view(B, S, S)
-    rgb = None
-    if textured:
-        acc = acc.movedim(-1, 1).reshape(-1, B * S * S)  # (2 G, P) channels
-        rgb = (acc[:C] / (acc[C] + _RGB_TINY)).t().reshape(B, S, S, C)
+    workers = 1 if verts.device.type != "cpu" else max(1, min(torch.get_num_threads(), _MAX_WORKERS))
+    cfg = _Config(faces=faces, S=S, sigma=sigma, gamma=gamma, theta=math.log(1.0 / eps - 1.0),
+                  radius=cull_radius(sigma, eps), T=T, workers=workers,
+                  texture_shared=textured and face_textures.shape[0] == 1 and B > 1)
+    out = _SoftRasterFunction.apply(verts, face_textures, cfg)
+    alpha, rgb = out if textured else (out, None)
     return RenderOutput(alpha=alpha, rgb=rgb, pairs=cfg.pairs)

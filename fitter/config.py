@@ -28,6 +28,7 @@ class FitConfig:
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
     prune_to: int = 4
     prune_round: int = 3             # rounds at the coarse resolution before pruning
+    prune_min_angle: float = 15.0    # kept hypotheses are at least this far apart (degrees; 0 = plain top-k)
     softmin_peakiness: float = 20.0  # SPEC 3
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)
@@ -36,6 +37,7 @@ class FitConfig:
     restart_patience: int = 2            # ... for this many consecutive rounds
     restart_max_evals: int = 60          # nlopt evaluations per restart
     restart_every: int = 2               # rounds between restart checks (after pruning)
+    restart_size: int = 48               # resolution of the restart searches
     # --- resolution and schedule ----------------------------------------------------------------------------
     size: int = 128                  # final fitting resolution
     coarse_size: int = 64            # resolution before pruning
@@ -44,7 +46,7 @@ class FitConfig:
     rounds: int = 14                 # alternation rounds in total (including the coarse ones)
     passes_per_round: int = 2        # passes over the collection per round
     batch_renders: int = 960         # instances per mini-batch = batch_renders // K
-    sigma: float = 1e-4              # soft rasteriser blur (NDC^2); scaled with resolution
+    sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
     gamma: float = 1e-2
     # --- loss weights (SPEC 4.8; L1 + SSIM replace the unavailable AlexNet distance) -----------------------
     w_mask: float = 10.0

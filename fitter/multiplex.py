@@ -74,11 +74,37 @@ class Multiplex:
         i = torch.arange(self.n, device=b.device)
         return self.s[i, b], self.t[i, b], self.q[i, b]
 
-    def prune(self, keep: int) -> "Multiplex":
-        """Keep the ``keep`` highest-weight hypotheses per instance (SPEC 2.3), weights renormalised."""
+    def prune(self, keep: int, min_angle: float = 0.0) -> "Multiplex":
+        """Keep ``keep`` high-weight hypotheses per instance (SPEC 2.3), weights renormalised.
+
+        With ``min_angle > 0`` the choice is greedy non-maximum suppression: hypotheses are taken in order of
+        weight, skipping any within ``min_angle`` degrees of one already kept (then, if fewer than ``keep``
+        remain, the best of the skipped). The reference keeps the plain top-k, which after refinement are often
+        neighbouring grid cells that converged to the same pose, leaving no alternative explanation (such as
+        the depth-reversed twin) for the later, texture-aware rounds to choose.
+        """
         if keep >= self.k:
             return self
-        idx = self.weights.topk(keep, dim=1).indices
+        order = self.weights.argsort(dim=1, descending=True)
+        if min_angle > 0:
+            ang = self.pairwise_angles()
+            rows = []
+            for n in range(self.n):
+                kept: list[int] = []
+                for k in order[n].tolist():
+                    if all(float(ang[n, k, j]) >= min_angle for j in kept):
+                        kept.append(k)
+                    if len(kept) == keep:
+                        break
+                for k in order[n].tolist():
+                    if len(kept) == keep:
+                        break
+                    if k not in kept:
+                        kept.append(k)
+                rows.append(kept)
+            idx = torch.tensor(rows, dtype=torch.long, device=self.s.device)
+        else:
+            idx = order[:, :keep]
 
         def take(x: torch.Tensor) -> torch.Tensor:
             ix = idx.view(idx.shape + (1,) * (x.dim() - 2)).expand(idx.shape + x.shape[2:])

@@ -350,7 +350,7 @@ class CollectionFitter:
         for r in range(state.round, cfg.rounds):
             t0 = time.time()
             if r == cfg.prune_round and state.multiplex.k > cfg.prune_to:
-                state.multiplex = state.multiplex.prune(cfg.prune_to)
+                state.multiplex = state.multiplex.prune(cfg.prune_to, cfg.prune_min_angle)
                 cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot)
             size = self.round_size(r)
             flip = cfg.texture and cfg.flip_texture and r >= cfg.prune_round
@@ -362,9 +362,8 @@ class CollectionFitter:
             info = dict(stats)
             if r >= 1 and r % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = grow_basis(state.model, state.instances)
-            if cfg.restarts and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0 \
-                    and r < cfg.rounds - 1:
-                events = restart_hypotheses(self, state, size=min(64, size), seed=cfg.seed * 31 + r)
+            if cfg.restarts and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
+                events = restart_hypotheses(self, state, size=min(cfg.restart_size, size), seed=cfg.seed * 31 + r)
                 for e in events:
                     e["round"] = r
                 state.restarts.extend(events)
@@ -380,6 +379,7 @@ class CollectionFitter:
                 on_round(state)
         for x in state.model.tensors().values():
             x.requires_grad_(False)
+        _mark_final_best(state)
         return state
 
     def _log_entry(self, state: FitState, r: int, size: int, info: dict, seconds: float) -> dict:
@@ -397,3 +397,15 @@ class CollectionFitter:
         log.info("round %s: %s", r, json.dumps(e))
         return e
 
+
+
+def _mark_final_best(state: FitState) -> None:
+    """Record on each instance's last restart of a hypothesis whether that hypothesis ended up the best."""
+    best = state.multiplex.best().tolist()
+    last: dict[tuple[int, int], dict] = {}
+    for e in state.restarts:
+        e["final_best"] = False
+        if e.get("accepted", True):
+            last[(e["instance"], e["hypothesis"])] = e
+    for (n, k), e in last.items():
+        e["final_best"] = best[n] == k

@@ -326,7 +326,7 @@ def lambert_shading(verts_cam: torch.Tensor, faces: torch.Tensor, ambient: float
 
 def render_meshes(verts: torch.Tensor, faces: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor,
                   size: int, uv_images: torch.Tensor | None = None, sphere: torch.Tensor | None = None,
-                  shade: bool = True, colour: Sequence[float] = (0.72, 0.74, 0.78),
+                  shade: bool | torch.Tensor = True, colour: Sequence[float] = (0.72, 0.74, 0.78),
                   chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Crisp renders over white of meshes seen by NDC cameras.
 
@@ -335,10 +335,22 @@ def render_meshes(verts: torch.Tensor, faces: torch.Tensor, R: torch.Tensor, s: 
         R: (B, 3, 3), s: (B,), t: (B, 2): NDC cameras ``x = s (R X)_xy + t``, ``z = s (R X)_z``.
         size: render side in pixels.
         uv_images: (B, 3, H, W) UV textures in [0, 1] with ``sphere`` (V, 3) their sphere points; None: ``colour``.
-        shade: multiply by :func:`lambert_shading`.
+        shade: multiply by :func:`lambert_shading`; a bool, or a (B,) bool tensor per mesh.
     Returns:
         rgb (B, size, size, 3) float32 in [0, 1] and alpha (B, size, size) float32.
     """
+    # The per-chunk tensors are small, so intra-op threads only add synchronisation; on a busy machine two
+    # OpenMP threads made these renders 15-35x slower (wall) than one. Restored on exit.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _render_meshes(verts, faces, R, s, t, size, uv_images, sphere, shade, colour, chunk)
+    finally:
+        torch.set_num_threads(threads)
+
+
+@torch.no_grad()
+def _render_meshes(verts, faces, R, s, t, size, uv_images, sphere, shade, colour, chunk):
     from deformable.rasterizer import soft_rasterize
     from deformable.uv import face_texel_uv, sample_face_textures
 
@@ -353,8 +365,10 @@ def render_meshes(verts: torch.Tensor, faces: torch.Tensor, R: torch.Tensor, s: 
             tex = sample_face_textures(uv_images[b].float(), texel_uv)  # (b, F, T*T, 3)
         else:
             tex = torch.as_tensor(colour, dtype=torch.float32).expand(vc.shape[0], faces.shape[0], 1, 3)
-        if shade:
-            tex = tex * lambert_shading(vc, faces)[..., None, None]
+        on = torch.as_tensor(shade).expand(verts.shape[0])[b]
+        if bool(on.any()):
+            lit = lambert_shading(vc, faces)[..., None, None]
+            tex = torch.where(on[:, None, None, None], tex * lit, tex)
         with torch.no_grad():
             out = soft_rasterize(ndc, faces, size, sigma=RENDER_SIGMA, gamma=RENDER_GAMMA, face_textures=tex.contiguous())
         alpha = out.alpha.float().clamp(0, 1)
@@ -466,6 +480,8 @@ def curve_groups(rows: list[dict]) -> list[list[str]]:
 
 
 def _plot_curves(path: Path, rows: list[dict]) -> bool:
+    from matplotlib.ticker import MaxNLocator
+
     groups = curve_groups(rows)
     if not groups:
         return False
@@ -487,6 +503,7 @@ def _plot_curves(path: Path, rows: list[dict]) -> bool:
             ax.legend(fontsize=7)
         ax.set_title(keys[0] if len(keys) == 1 else keys[0].rsplit("_", 1)[0] + "_*", fontsize=9)
         ax.set_xlabel("round", fontsize=8)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.tick_params(labelsize=7)
         ax.grid(True, lw=0.3, alpha=0.5)
     for ax in axes[len(groups):]:
@@ -496,34 +513,60 @@ def _plot_curves(path: Path, rows: list[dict]) -> bool:
     return True
 
 
-def _blank(ax, text: str = "") -> None:
-    ax.set_xticks([])
-    ax.set_yticks([])
-    if text:
-        ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=8, color="0.4", transform=ax.transAxes)
+def outline(alpha: np.ndarray, level: float = 0.5) -> np.ndarray:
+    """(H, W) bool: pixels of ``alpha > level`` with a 4-neighbour outside it (the silhouette's one-pixel outline)."""
+    m = np.asarray(alpha) > level
+    p = np.pad(m, 1, constant_values=False)
+    interior = p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+    return m & ~interior
 
 
-def _plot_grid(path: Path, rows: list[dict], col_titles: Sequence[str]) -> None:
-    ncol = len(col_titles)
-    fig = _figure(1.9 * ncol, 1.95 * len(rows) + 0.3)
-    axes = fig.subplots(len(rows), ncol, squeeze=False)
-    for r, row in enumerate(rows):
+def _save_mosaic(path: Path, cells: list[list[np.ndarray | None]], row_labels: Sequence[str],
+                 col_titles: Sequence[str], blank_text: Sequence[str] = (), cell: int = 128) -> None:
+    """One picture of a grid of equal-size RGB images, with row labels and column titles.
+
+    A single image drawn in one matplotlib axes (with figure text for the labels): tens of times faster to
+    save than one axes per cell, which matters for the report's time budget.
+
+    Args:
+        cells: rows of (cell, cell, 3) float images in [0, 1], or None for an empty cell.
+        blank_text: per column, what an empty cell says.
+    """
+    gap, left, top = 4, 118, 22
+    nrow, ncol = len(cells), len(col_titles)
+    H = top + nrow * (cell + gap)
+    W = left + ncol * (cell + gap)
+    canvas = np.ones((H, W, 3), dtype=np.float32)
+    empty = []
+    for r, row in enumerate(cells):
         for c in range(ncol):
-            ax = axes[r, c]
-            img = row["images"][c]
+            y, x = top + r * (cell + gap), left + c * (cell + gap)
+            img = row[c] if c < len(row) else None
             if img is None:
-                missing = row.get("missing", [])
-                _blank(ax, missing[c] if c < len(missing) else "")
-            else:
-                ax.imshow(img, interpolation="nearest")
-                _blank(ax)
-                if c == 0 and row.get("outline") is not None:
-                    ax.contour(row["outline"], levels=[0.5], colors="red", linewidths=0.8)
-            if r == 0:
-                ax.set_title(col_titles[c], fontsize=9)
-        axes[r, 0].set_ylabel(row["label"], fontsize=7)
-    fig.tight_layout(pad=0.3)
-    fig.savefig(path)
+                canvas[y:y + cell, x:x + cell] = 0.93
+                empty.append((r, c, y, x))
+                continue
+            im = np.asarray(img, dtype=np.float32)
+            if im.shape[:2] != (cell, cell):  # nearest resample to the cell
+                iy = (np.arange(cell) * im.shape[0] // cell)
+                ix = (np.arange(cell) * im.shape[1] // cell)
+                im = im[iy][:, ix]
+            canvas[y:y + cell, x:x + cell] = np.clip(im[..., :3], 0.0, 1.0)
+            canvas[y - 1:y, x:x + cell] = canvas[y + cell:y + cell + 1, x:x + cell] = 0.8  # thin frame
+            canvas[y:y + cell, x - 1:x] = canvas[y:y + cell, x + cell:x + cell + 1] = 0.8
+    dpi = 100
+    fig = _figure(W / dpi, H / dpi)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.imshow(canvas, interpolation="nearest")
+    ax.set_axis_off()
+    for c, t in enumerate(col_titles):
+        ax.text(left + c * (cell + gap) + cell / 2, top - 6, t, ha="center", va="bottom", fontsize=8)
+    for r, t in enumerate(row_labels):
+        ax.text(left - 6, top + r * (cell + gap) + cell / 2, t, ha="right", va="center", fontsize=7)
+    for r, c, y, x in empty:
+        if c < len(blank_text) and blank_text[c]:
+            ax.text(x + cell / 2, y + cell / 2, blank_text[c], ha="center", va="center", fontsize=7, color="0.4")
+    fig.savefig(path, dpi=dpi)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -542,7 +585,8 @@ def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
         return gt
     from fitter.collection import CollectionError, load_collection
     try:
-        hint = None if split in (None, "all") else split
+        # only CUB benefits from loading one split (fewer .mat files); a folder collection loads lazily anyway
+        hint = None if split in (None, "all") or not (Path(collection_dir) / "cachedir").is_dir() else split
         try:
             col = load_collection(collection_dir, split_hint=hint, validate=False)
         except CollectionError:
@@ -635,40 +679,44 @@ def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt:
     uv = [shapes.texture(r, rf.run_dir) for r in rows_idx]
     textured = all(u is not None for u in uv) and len({tuple(u.shape) for u in uv}) == 1
     uv_images = torch.stack(uv) if textured else None
-    views = []
-    outlines = [None] * B
+    n_views = 1 + len(NOVEL_TURNS_DEG)
+    views: list[list[np.ndarray | None]] = [[None] * B for _ in range(n_views)]
+    edges: list[np.ndarray | None] = [None] * B
     if can_render:
-        rgb, alpha = render_meshes(verts, shapes.faces, R_best, s_best, t_best, size, uv_images, shapes.sphere,
-                                   shade=not textured)
-        views.append(list(rgb))
-        outlines = list(alpha)
+        Rs, ss, ts = [R_best], [s_best], [t_best]
         for deg in NOVEL_TURNS_DEG:
             Rn = turn_about_vertical(R_best, deg)
             s, t = frame_ndc_camera(verts, Rn, fill=0.92)
             # the best view's scale where it fits, so sizes match across the row; recentre on the object
             k = torch.minimum(s_best, s) / s
-            s, t = s * k, t * k[:, None]
-            rgb, _ = render_meshes(verts, shapes.faces, Rn, s, t, size, uv_images, shapes.sphere, shade=True)
-            views.append(list(rgb))
-    else:
-        views = [[None] * B for _ in range(1 + len(NOVEL_TURNS_DEG))]
+            Rs.append(Rn)
+            ss.append(s * k)
+            ts.append(t * k[:, None])
+        # the best view shows the texture as fitted; novel views (and untextured meshes) get shading
+        shade = torch.tensor([not textured] * B + [True] * (B * len(NOVEL_TURNS_DEG)))
+        rgb, alpha = render_meshes(verts.repeat(n_views, 1, 1), shapes.faces, torch.cat(Rs), torch.cat(ss),
+                                   torch.cat(ts), size, None if uv_images is None else uv_images.repeat(n_views, 1, 1, 1),
+                                   shapes.sphere, shade=shade)
+        views = [list(rgb[v * B:(v + 1) * B]) for v in range(n_views)]
+        edges = [outline(a) for a in alpha[:B]]
     errs = {i: float(rotation_errors(rf.cameras[i].R[None], gt.cameras[i].R[None])[0]) for i in ids if i in gt.cameras}
-    rows = []
+    cells, labels = [], []
     for b, i in enumerate(ids):
         label = i if len(i) <= 18 else i[:8] + "..." + i[-7:]
         hyps = (rf.multiplex or {}).get(i)
         if hyps:
-            label += f"\np={max(float(h.get('weight', 0)) for h in hyps):.2f}"
+            label += f"\np = {max(float(h.get('weight', 0)) for h in hyps):.2f}"
         if i in errs:
-            label += f" err {errs[i]:.0f}°"
-        rows.append({
-            "label": label,
-            "images": [None if inputs[b] is None else inputs[b][0]] + [v[b] for v in views],
-            "outline": outlines[b] if inputs[b] is not None else None,
-            "missing": ["no input"] + ["no renderer"] * len(views),
-        })
+            label += f"\nerror {errs[i]:.0f}°"
+        labels.append(label)
+        inp = None
+        if inputs[b] is not None:
+            inp = inputs[b][0].copy()
+            if edges[b] is not None:
+                inp[edges[b]] = (1.0, 0.0, 0.0)
+        cells.append([inp] + [v[b] for v in views])
     titles = ["input + fitted outline", "best camera"] + [f"turned {d:+.0f}°" for d in NOVEL_TURNS_DEG]
-    _plot_grid(out / "instances.png", rows, titles)
+    _save_mosaic(out / "instances.png", cells, labels, titles, ["no input"] + ["no renderer"] * n_views, size)
     return "instances.png"
 
 
@@ -689,31 +737,29 @@ def _section_pca(out: Path, shapes: FittedShapes | None, size: int) -> tuple[str
     az, el = (math.radians(a) for a in THREE_QUARTER_AZEL_DEG)
     q = quat_mul(quat_from_azelcr(torch.tensor(az), torch.tensor(el), torch.tensor(0.0)), base_quaternion())
     R = quat_to_matrix(q).expand(V.shape[0], 3, 3)
-    centre = 0.5 * (V.amax(1) + V.amin(1))
-    radius = (V - centre[:, None]).norm(dim=-1).amax().expand(V.shape[0])  # one scale: sizes compare
-    s, _ = frame_ndc_camera(V, R, radius=radius)
-    # one translation too (the mean's), so shifts along a mode stay visible
-    xy = torch.einsum("ij,vj->vi", R[0], mean)[:, :2]
-    t = (-s[0] * 0.5 * (xy.amax(0) + xy.amin(0))).expand(V.shape[0], 2)
+    # one scale and one centre (the mean's) for every render, so that size changes and shifts along a mode
+    # stay visible; the scale fits the largest projected half-extent of any of the shapes
+    xy = torch.einsum("ij,bvj->bvi", R[0], V)[..., :2]
+    c2 = 0.5 * (xy[0].amax(0) + xy[0].amin(0))
+    half = (xy - c2).abs().amax()
+    s = torch.full((V.shape[0],), 0.9 / max(float(half), 1e-12))
+    t = (-s[0] * c2).expand(V.shape[0], 2)
+    size = int(round(1.5 * size))  # modes are subtle: larger pictures
     rgb, _ = render_meshes(V, shapes.faces, R, s, t, size, shade=True)
     k = dirs.shape[0]
-    fig = _figure(2.0 * 3, 2.0 * max(1, k) + 0.3)
-    axes = fig.subplots(max(1, k), 3, squeeze=False)
-    for r in range(max(1, k)):
-        for c, (img_i, title) in enumerate(((1 + 2 * r, "-2 sd"), (0, "mean"), (2 + 2 * r, "+2 sd"))):
-            ax = axes[r, c]
-            if k == 0 and c != 1:
-                _blank(ax, "one instance: no modes")
-                continue
-            ax.imshow(rgb[img_i])
-            _blank(ax)
-            if r == 0:
-                ax.set_title(title, fontsize=9)
-        if k:
-            axes[r, 0].set_ylabel(f"PC{r + 1} (sd {float(sd[r]):.3g})", fontsize=8)
-    fig.tight_layout(pad=0.3)
-    fig.savefig(out / "pca.png")
-    return "pca.png", [float(x) for x in sd]
+    if k == 0:
+        why = "one instance" if shapes.verts.shape[0] < 2 else "identical shapes"
+        cells, labels = [[None, rgb[0], None]], [f"{why}:\nno modes"]
+    else:
+        cells = [[rgb[1 + 2 * r], rgb[0], rgb[2 + 2 * r]] for r in range(k)]
+        X = shapes.verts.reshape(shapes.verts.shape[0], -1).double()
+        total = float(((X - X.mean(0)) ** 2).sum()) / max(1, X.shape[0] - 1)
+        n_v = shapes.verts.shape[1]
+        # per mode: share of the shape variance, and the RMS vertex displacement of 1 sd (template units)
+        labels = [f"PC{r + 1}: {100 * float(sd[r]) ** 2 / total:.0f}% var\n1 sd = {float(sd[r]) / math.sqrt(n_v):.3g} rms"
+                  for r in range(k)]
+    _save_mosaic(out / "pca.png", cells, labels, ["-2 sd", "mean", "+2 sd"], cell=size)
+    return "pca.png", [float(x) / math.sqrt(shapes.verts.shape[1]) for x in sd]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -725,9 +771,10 @@ table{border-collapse:collapse;font-size:0.85em;margin:0.5em 0}td,th{border:1px 
 th{background:#f3f3f3}img{max-width:100%;border:1px solid #eee}.note{color:#8a5a00}.small{color:#666;font-size:0.85em}"""
 
 
-def _table(rows: list[tuple[str, str]], head: tuple[str, str] = ("key", "value")) -> str:
+def _table(rows: list[tuple[str, str]], head: tuple[str, str] | None = ("key", "value")) -> str:
     body = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in rows)
-    return f"<table><tr><th>{html.escape(head[0])}</th><th>{html.escape(head[1])}</th></tr>{body}</table>"
+    th = "" if head is None else f"<tr><th>{html.escape(head[0])}</th><th>{html.escape(head[1])}</th></tr>"
+    return f"<table>{th}{body}</table>"
 
 
 def _restart_rows(events: list) -> list[tuple[str, str]]:
@@ -802,9 +849,9 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
     name = run_section("viewpoints", _section_viewpoints, out, rf, ids, gt)
     if name:
         sections.append("<h2>Viewpoints</h2>" + img(
-            name, "Viewing-sphere azimuth / elevation (deformable.cameras.viewpoint_azel). Left: every multiplex "
-            "hypothesis, marker size and opacity by its softmin weight p_k; then the best camera per instance, the "
-            "ground truth, and the best camera's geodesic rotation error."))
+            name, "Viewing-sphere azimuth / elevation (deformable.cameras.viewpoint_azel), in reading order: every "
+            "multiplex hypothesis (marker size and opacity by its softmin weight p_k), the best camera per instance, "
+            "the ground truth, and a histogram of the best camera's geodesic rotation error."))
     if rf.log:
         ok = run_section("curves", _plot_curves, out / "curves.png", rf.log)
         if ok:
@@ -821,13 +868,14 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
         sds = ", ".join(f"{x:.3g}" for x in got[1])
         sections.append("<h2>Shape modes</h2>" + img(
             got[0], f"Mean of the fitted instance shapes and +-2 sd along the first principal components "
-            f"(sd {sds or 'n/a'}, template units), fixed three-quarter view."))
+            f"(1 sd moves the vertices by {sds or 'n/a'} RMS, template units), fixed three-quarter view."))
 
     tables = []
     if rf.metrics:
         tables.append("<h3>metrics.json</h3>" + _table(flatten_table(rf.metrics)))
     if rf.summary:
-        tables.append("<h3>summary.json</h3>" + _table(flatten_table(rf.summary)))
+        summ = {k: v for k, v in rf.summary.items() if not (k == "metrics" and rf.metrics)}  # shown above
+        tables.append("<h3>summary.json</h3>" + _table(flatten_table(summ)))
     if rf.restarts is not None:
         tables.append("<h3>restarts.json</h3>" + _table(_restart_rows(rf.restarts)))
     if rf.skipped:
@@ -848,7 +896,7 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
         note_html = "<h2>Notes</h2><ul>" + "".join(f'<li class="note">{html.escape(n)}</li>' for n in notes) + "</ul>"
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>cmfit report: {html.escape(run.name)}</title>"
             f"<style>{_CSS}</style></head><body><h1>cmfit report: {html.escape(run.name)}</h1>"
-            f"{_table(head, ('', ''))}{note_html}{''.join(sections)}"
+            f"{_table(head, None)}{note_html}{''.join(sections)}"
             f"<p class='small'>written {time.strftime('%Y-%m-%d %H:%M:%S')} in {time.time() - t0:.1f} s</p>"
             "</body></html>")
     path = run / "report.html"

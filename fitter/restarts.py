@@ -86,19 +86,24 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
         mask, dt, image = d.masks[n], d.dts[n], d.images[n].permute(1, 2, 0)
 
-        def loss_of(x: np.ndarray):
-            az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)
-            q = quat_mul(quat_from_azelcr(az, el, cr), qbase)[None]  # (1, 4)
-            s, t = moment_matched_scale_translation(verts[0], fitter.faces, q, mask[None], image_size=size)
+        def camera_loss(q, s, t) -> float:
+            """w_mask L_mask + w_pixel L_pixel of one camera: q (1, 4), s (1, 1), t (1, 1, 2)."""
             alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex)
             lm = mask_loss(alpha[0, 0], mask, dt)
             val = cfg.w_mask * lm
             if rgb is not None:
                 lp = pixel_l1_loss(rgb[0, 0], image, mask) + cfg.w_ssim * ssim_loss(rgb[0, 0], image, mask)
                 val = val + cfg.w_pixel * lp
+            return float(val)
+
+        def loss_of(x: np.ndarray):
+            az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)
+            q = quat_mul(quat_from_azelcr(az, el, cr), qbase)[None]  # (1, 4)
+            s, t = moment_matched_scale_translation(verts[0], fitter.faces, q, mask[None], image_size=size)
+            val = camera_loss(q, s, t)
             near = rotation_error_deg(q, others) if others.shape[0] else torch.zeros(1)
             repel = torch.relu(1.0 - near / (2.0 * cfg.restart_collapse_deg)).pow(2).sum()
-            return float(val), float(repel), q[0], s[0, 0], t[0, 0]
+            return val, float(repel), q[0], s[0, 0], t[0, 0]
 
         best = {"f": math.inf}
 
@@ -121,11 +126,17 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
             pass  # keep the best point found so far
         if not math.isfinite(best["f"]):
             continue
-        before = float(cfg.w_mask * mp.mask_loss[n, k] + (cfg.w_pixel * mp.pixel_loss[n, k] if cfg.texture else 0.0))
-        best_before = float((cfg.w_mask * mp.mask_loss[n] + (cfg.w_pixel * mp.pixel_loss[n] if cfg.texture else 0.0)).min())
-        mp.q[n, k], mp.s[n, k], mp.t[n, k] = best["q"], best["s"], best["t"]
+        # the same loss at the same resolution for the hypothesis being replaced and the instance's best
+        before = camera_loss(mp.q[n, k][None], mp.s[n, k].view(1, 1), mp.t[n, k].view(1, 1, 2))
+        b = int(mp.weights[n].argmax())
+        best_before = camera_loss(mp.q[n, b][None], mp.s[n, b].view(1, 1), mp.t[n, b].view(1, 1, 2))
+        improved = best["val"] < before
+        # a collapsed hypothesis is redundant, so it is always moved; a poor one only for something better
+        if reason == "collapsed" or improved:
+            mp.q[n, k], mp.s[n, k], mp.t[n, k] = best["q"], best["s"], best["t"]
         mp.poor_rounds[n, k] = 0
         events.append({"instance": n, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
                        "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),
-                       "improved": best["val"] < before})
+                       "improved": bool(improved), "beats_best": bool(best["val"] < best_before),
+                       "accepted": bool(reason == "collapsed" or improved)})
     return events

@@ -41,9 +41,7 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    col = load_collection(collection_dir)
-    for what, why in col.skipped:
-        log.warning("skipped %s: %s", what, why)
+    col = load_collection(collection_dir)  # logs each skipped file itself
     split = default_split(col, split)
     ids = col.subset(split)
     template_path = template or col.template_path
@@ -51,9 +49,9 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         raise CollectionError(f"{col.root}: no template.* in the collection; pass --template MESH")
     tmpl = load_template(template_path, axis=config.symmetry_axis, subdivisions=config.template_subdivisions)
     data, skipped = prepare(col, ids, size=config.size, padding=config.padding, progress=progress)
-    skipped = list(col.skipped) + skipped
     for what, why in skipped:
         log.warning("skipped %s: %s", what, why)
+    skipped = list(col.skipped) + skipped
     gt_q = None
     if all(i in col.cameras for i in data.ids):
         gt_q = torch.as_tensor(np.stack([col.cameras[i].quaternion for i in data.ids]), dtype=torch.float32)
@@ -72,14 +70,16 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     summary = {"instances": len(data.ids), "skipped": len(skipped), "split": split,
                "seconds": round(time.time() - t_start, 1), "rounds": state.round,
                "restarts": len(state.restarts),
-               "restarts_improved": int(sum(e["improved"] for e in state.restarts))}
+               "restarts_improved": int(sum(e["improved"] for e in state.restarts)),
+               "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
+               "restarts_final_best": int(sum(e["final_best"] for e in state.restarts))}
     if evaluate and col.cameras:
         from fitter.metrics import evaluate_run
         metrics = evaluate_run(out, collection_dir, split)
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
         summary["metrics"] = metrics
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if report:
         from fitter.report import write_report
         write_report(out, collection_dir, split)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

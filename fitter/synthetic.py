@@ -798,7 +798,8 @@ class SyntheticCategory:
         """(R, 3) region colours -> (H_uv, W_uv, 3) UV image, exactly left-right symmetric (u -> -u)."""
         H, W = self.uv_size
         # mirrored pixels have bitwise-equal weight rows, so the image is exactly symmetric
-        return np.clip(self.uv_bias + self.uv_weights @ colours, 0.0, 1.0).reshape(H, W, 3)
+        # einsum, not a BLAS matmul: this thin product is faster single-threaded and never oversubscribes cores
+        return np.clip(self.uv_bias + np.einsum("nr,rc->nc", self.uv_weights, colours), 0.0, 1.0).reshape(H, W, 3)
 
     def paint_uv_reference(self, colours: np.ndarray) -> np.ndarray:
         """Slow reference of :meth:`paint_uv`: runs the painter on every UV pixel."""

@@ -86,7 +86,7 @@ def _amortized(predictor: Predictor, col, ids: list[str], out: Path, progress: b
     for i in tqdm(ids, desc="amortized", disable=not progress, leave=False):
         s = col.load(i)
         crop = predictor.crop_for_mask(s.mask)
-        x = predictor.crop_tensor(s.image, crop)
+        x = predictor.crop_tensor(s.image, crop, s.mask)
         t0 = time.perf_counter()
         p = predictor.predict_crops(x)
         verts, uv = predictor.decode(p)

@@ -30,37 +30,40 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deformable.cameras import CropTransform, PixelCamera, flip_camera
+from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_from_axis_angle, quat_mul
 from fitter.collection import Collection, CollectionError, read_cameras_json
 from fitter.model import InstanceState, MorphableModel
 from fitter.preprocess import crop_image, square_crop
 
 __all__ = ["Augmentation", "RunTargets", "load_targets", "mirrored_code_map", "CropBank", "SampleBatch",
-           "sample_windows", "target_cameras"]
+           "sample_windows", "target_cameras", "on_white"]
 
 
 @dataclass(frozen=True)
 class Augmentation:
-    """Random crop framing and mirroring.
+    """Random crop framing, in-plane rotation and mirroring.
 
     Attributes:
         scale: window side multiplied by ``exp(U(-log(1 + scale), log(1 + scale)))``.
         jitter: window centre moved by ``U(-jitter, jitter)`` times the nominal side, in x and y independently.
+        rotate: image content rotated by ``U(-rotate, rotate)`` degrees about the window centre.
         mirror: probability of a horizontal flip.
     """
 
     scale: float = 0.1
     jitter: float = 0.05
     mirror: float = 0.5
+    rotate: float = 0.0
 
     def __post_init__(self):
-        if self.scale < 0 or self.jitter < 0 or not 0 <= self.mirror <= 1:
-            raise ValueError(f"Augmentation needs scale, jitter >= 0 and mirror in [0, 1], got {self}")
+        if self.scale < 0 or self.jitter < 0 or not 0 <= self.mirror <= 1 or not 0 <= self.rotate <= 180:
+            raise ValueError(f"Augmentation needs scale, jitter >= 0, mirror in [0, 1], rotate in [0, 180]: {self}")
 
     @property
     def reach(self) -> float:
-        """Largest distance from the nominal centre to a window edge, in nominal sides."""
-        return 0.5 * (1.0 + self.scale) + self.jitter
+        """Largest distance from the nominal centre to a sampled pixel, in nominal sides (per axis)."""
+        r = math.radians(min(self.rotate, 45.0))
+        return 0.5 * (1.0 + self.scale) * (math.cos(r) + math.sin(r)) + self.jitter
 
 
 NO_AUGMENTATION = Augmentation(0.0, 0.0, 0.0)
@@ -145,13 +148,19 @@ def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: tor
 
 
 def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mirrored: torch.Tensor,
-                   dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """NDC cameras of sample windows, reflected for mirrored samples (SPEC 1.6, 1.7).
+                   angles: torch.Tensor | None = None, dtype=torch.float32, device=None
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """NDC cameras of sample windows, rotated in plane and reflected as the samples were (SPEC 1.6, 1.7).
+
+    A window's camera is ``window.camera_to_ndc`` (exact: a crop is a similarity). Content rotated by ``phi``
+    about the window centre (``u = Rot(phi) x`` in NDC) has the camera ``(s, Rot(phi) t, q_z(phi) (x) q)``; mirroring
+    then applies the flip camera.
 
     Args:
         cameras: N pixel cameras of the original images.
         windows: N windows the samples were cut from.
-        mirrored: (N,) bool, the samples flipped left-right.
+        mirrored: (N,) bool, the samples flipped left-right (after the rotation).
+        angles: (N,) in-plane rotations phi in radians, or None.
     Returns:
         s (N,), t (N, 2), q (N, 4).
     """
@@ -159,10 +168,27 @@ def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mir
     s = torch.tensor([x[0] for x in st], dtype=torch.float64)
     t = torch.tensor(np.stack([x[1] for x in st]), dtype=torch.float64).reshape(-1, 2)
     q = torch.tensor(np.stack([x[2] for x in st]), dtype=torch.float64).reshape(-1, 4)
+    if angles is not None:
+        a = angles.detach().cpu().to(torch.float64)
+        c, sn = torch.cos(a), torch.sin(a)
+        t = torch.stack((c * t[:, 0] - sn * t[:, 1], sn * t[:, 0] + c * t[:, 1]), dim=1)
+        q = quat_mul(quat_from_axis_angle((0.0, 0.0, 1.0), a), q)
     fs, ft, fq = flip_camera(s, t, q)
     m = mirrored.to(torch.bool).cpu()
     s, t, q = torch.where(m, fs, s), torch.where(m[:, None], ft, t), torch.where(m[:, None], fq, q)
     return s.to(dtype=dtype, device=device), t.to(dtype=dtype, device=device), q.to(dtype=dtype, device=device)
+
+
+def on_white(images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """Images with the background replaced by white (the crop fill): ``I m + (1 - m)``.
+
+    Args:
+        images: (B, 3, S, S) in [0, 1]; masks: (B, S, S) soft masks.
+    Returns:
+        (B, 3, S, S)
+    """
+    m = masks[:, None].to(images.dtype)
+    return images * m + (1.0 - m)
 
 
 @dataclass
@@ -172,8 +198,9 @@ class SampleBatch:
     Attributes:
         rows: (B,) long indices into the bank's instances.
         images: (B, 3, S, S) RGB in [0, 1]; masks: (B, S, S) soft masks.
-        windows: B windows of the original images (before mirroring).
+        windows: B windows of the original images (before rotation and mirroring).
         mirrored: (B,) bool.
+        angles: (B,) in-plane rotations of the content in radians (see :func:`target_cameras`).
     """
 
     rows: torch.Tensor
@@ -181,6 +208,7 @@ class SampleBatch:
     masks: torch.Tensor
     windows: list[CropTransform]
     mirrored: torch.Tensor
+    angles: torch.Tensor
 
 
 class CropBank:
@@ -241,18 +269,21 @@ class CropBank:
         rows = torch.as_tensor(rows, dtype=torch.long).cpu()
         windows = sample_windows([self.nominal[r] for r in rows.tolist()], aug, generator, self.size)
         mirrored = torch.rand(len(rows), generator=generator) < aug.mirror
+        angles = torch.deg2rad((torch.rand(len(rows), generator=generator, dtype=torch.float64) * 2 - 1) * aug.rotate)
         S = self.size
-        # grid of each output pixel centre in the base crop's align_corners=False coordinates: linear in (j + 0.5)
-        coef = []
-        for r, w in zip(rows.tolist(), windows):
+        # each output pixel centre u (window NDC) reads the window point x = Rot(-phi) u; in the base crop's
+        # align_corners=False grid that is g = c + (side / base side) x, with c the window centre there
+        u = (2.0 * torch.arange(S, dtype=torch.float64) + 1.0) / S - 1.0
+        uu = torch.stack(torch.meshgrid(u, u, indexing="xy"), dim=-1)                  # (S, S, 2): (col, row)
+        grids = []
+        for r, w, a in zip(rows.tolist(), windows, angles.tolist()):
             b = self.base[r]
-            coef.append((2.0 * w.side / (S * b.side), 2.0 * (w.x0 - b.x0) / b.side - 1.0,
-                         2.0 * (w.y0 - b.y0) / b.side - 1.0))
-        c = torch.tensor(coef, dtype=torch.float32)                                   # (B, 3)
-        centres = torch.arange(S, dtype=torch.float32) + 0.5
-        gx = c[:, 0, None] * centres + c[:, 1, None]                                  # (B, S)
-        gy = c[:, 0, None] * centres + c[:, 2, None]
-        grid = torch.stack((gx[:, None, :].expand(-1, S, -1), gy[:, :, None].expand(-1, -1, S)), dim=-1)
+            c = torch.tensor([2.0 * (w.x0 + 0.5 * w.side - b.x0) / b.side - 1.0,
+                              2.0 * (w.y0 + 0.5 * w.side - b.y0) / b.side - 1.0], dtype=torch.float64)
+            ca, sa = math.cos(a), math.sin(a)
+            rot = torch.tensor([[ca, sa], [-sa, ca]], dtype=torch.float64)              # Rot(-phi)
+            grids.append(c + (w.side / b.side) * uu @ rot.T)
+        grid = torch.stack(grids).to(torch.float32)
         img = self.images[rows].float() / 255.0
         msk = self.masks[rows].float()[:, None] / 255.0
         # white outside the image: resample (1 - image) with zero padding
@@ -262,4 +293,4 @@ class CropBank:
         img = torch.where(flip[:, None], img.flip(-1), img)
         msk = torch.where(flip, msk.flip(-1), msk)
         return SampleBatch(rows=rows.to(device), images=img.clamp(0, 1).to(device), masks=msk.clamp(0, 1).to(device),
-                           windows=windows, mirrored=mirrored.to(device))
+                           windows=windows, mirrored=mirrored.to(device), angles=angles.to(device))

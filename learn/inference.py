@@ -28,6 +28,7 @@ from fitter.model import InstanceState
 from fitter.outputs import load_run_model, load_run_template
 from fitter.preprocess import crop_image, mask_bbox, square_crop
 
+from .data import on_white
 from .decoder import MeshDecoder
 from .networks import AmortizedNet, Prediction
 from .train import TrainConfig, load_amortized_weights
@@ -112,10 +113,15 @@ class Predictor:
         """Network pass over (B, 3, S, S) RGB crops in [0, 1] (S = ``self.size``)."""
         return self.net(images.to(self.device, torch.float32))
 
-    def crop_tensor(self, image: np.ndarray, crop: CropTransform) -> torch.Tensor:
-        """(H, W, 3) RGB in [0, 1] -> (1, 3, S, S) crop."""
+    def crop_tensor(self, image: np.ndarray, crop: CropTransform, mask: np.ndarray | None = None) -> torch.Tensor:
+        """(H, W, 3) RGB in [0, 1] -> (1, 3, S, S) crop; with a mask (and a network trained with masked inputs)
+        the background is whitened as in training."""
         img = np.clip(crop_image(image, crop, fill=1.0), 0.0, 1.0)
-        return torch.from_numpy(img).permute(2, 0, 1)[None].to(self.device)
+        x = torch.from_numpy(img).permute(2, 0, 1)[None]
+        if mask is not None and self.train_config.mask_input > 0:
+            m = torch.from_numpy(np.clip(crop_image(np.asarray(mask, dtype=np.float32), crop, fill=0.0), 0, 1))[None]
+            x = on_white(x, m)
+        return x.to(self.device)
 
     def crop_for_mask(self, mask: np.ndarray) -> CropTransform:
         return square_crop(mask, padding=self.train_config.padding, size=self.size)
@@ -175,7 +181,7 @@ class Predictor:
             crop = square_crop(np.asarray(box, dtype=np.float64), padding=self.train_config.padding, size=self.size)
         else:
             crop = whole_image_crop((H, W), self.size)
-        pred = self.predict_crops(self.crop_tensor(image, crop))
+        pred = self.predict_crops(self.crop_tensor(image, crop, mask))
         if mask is None and recrop:
             b = self._silhouette_box(pred, crop)
             if b is not None:

@@ -9,7 +9,11 @@ stores per instance (:class:`fitter.model.InstanceState`) and the fitter can con
 * texture head: the same MLP to the ``Mt`` texture-basis codes, plus optionally a small up-convolution decoder to a
   residual UV image in logit space (added to ``tex_mean + code @ tex_basis``), initialised to zero.
 * g, the camera head: FC 4096 -> 200 -> 200, then scale ``relu(lin + scale_bias) + 1e-6``, translation ``lin`` and a
-  unit quaternion ``normalise(lin)``, an NDC camera of the input crop (:mod:`deformable.cameras`).
+  unit quaternion, an NDC camera of the input crop (:mod:`deformable.cameras`). The quaternion is either
+  ``normalise(lin)`` (``rotation="quat"``, SPEC 8.3) or comes from the continuous 6-D representation of Zhou et al.
+  (CVPR 2019; ``rotation="6d"``): two 3-vectors, Gram-Schmidt to a rotation matrix, then its quaternion. Unit
+  quaternions have a discontinuity in any 4-D regression target (q and -q), which the 6-D form avoids; the loss
+  (``1 - |q . q*|``) is the same either way.
 
 Deviation from SPEC 8.2/10.10: the residual layer's bias starts at zero (the reference leaves PyTorch's random bias,
 a fixed random offset of up to 0.07 per coordinate).
@@ -23,11 +27,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from deformable.cameras import base_quaternion, quat_normalize
+from deformable.cameras import base_quaternion, matrix_to_quat, quat_normalize, quat_to_matrix
 
 from .encoder import Encoder
 
-__all__ = ["NetConfig", "Prediction", "ShapeHead", "TextureHead", "CameraHead", "AmortizedNet"]
+__all__ = ["NetConfig", "Prediction", "ShapeHead", "TextureHead", "CameraHead", "AmortizedNet", "rotation_6d_to_matrix"]
 
 
 @dataclass
@@ -46,6 +50,7 @@ class NetConfig:
         uv_residual: predict a residual UV image besides the codes.
         scale_bias: initial NDC scale of g (set to the training targets' mean).
         weights: optional local ResNet-18 weights file for the encoder.
+        rotation: "quat" (normalised 4-vector, SPEC 8.3) or "6d" (Gram-Schmidt of two 3-vectors).
     """
 
     n_modes: int
@@ -59,6 +64,7 @@ class NetConfig:
     uv_residual: bool = False
     scale_bias: float = 0.8
     weights: str | None = None
+    rotation: str = "6d"
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -174,26 +180,45 @@ class TextureHead(nn.Module):
         return code, F.interpolate(r, size=(H, W), mode="bilinear", align_corners=False)
 
 
+def rotation_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3): columns ``b1 = n(a1)``, ``b2 = n(a2 - (b1 . a2) b1)``, ``b3 = b1 x b2`` (Zhou et al.)."""
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = F.normalize(a1, dim=-1, eps=1e-8)
+    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-8)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack((b1, b2, b3), dim=-1)
+
+
 class CameraHead(nn.Module):
     """g: latent -> NDC camera (s (B,), t (B, 2), q (B, 4) unit)."""
 
-    def __init__(self, latent_dim: int, hidden: int = 200, scale_bias: float = 0.8):
+    def __init__(self, latent_dim: int, hidden: int = 200, scale_bias: float = 0.8, rotation: str = "6d"):
         super().__init__()
+        if rotation not in ("quat", "6d"):
+            raise ValueError(f"rotation must be 'quat' or '6d', got {rotation!r}")
+        self.rotation = rotation
         self.mlp = _mlp(latent_dim, hidden)
         self.scale = nn.Linear(hidden, 1)
         self.trans = nn.Linear(hidden, 2)
-        self.quat = nn.Linear(hidden, 4)
+        self.quat = nn.Linear(hidden, 4 if rotation == "quat" else 6)
         for m in (self.scale, self.trans, self.quat):
             nn.init.normal_(m.weight, 0.0, 0.02)
             nn.init.zeros_(m.bias)
         self.scale_bias = float(scale_bias)
-        with torch.no_grad():  # start at the head-on view so the normalisation is well away from 0
-            self.quat.bias.copy_(base_quaternion())
+        with torch.no_grad():  # start at the head-on view, well away from the normalisations' singularities
+            q0 = base_quaternion()
+            if rotation == "quat":
+                self.quat.bias.copy_(q0)
+            else:
+                R0 = quat_to_matrix(q0)
+                self.quat.bias.copy_(torch.cat((R0[:, 0], R0[:, 1])))
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         h = self.mlp(z)
         s = F.relu(self.scale(h)[:, 0] + self.scale_bias) + 1e-6
-        return s, self.trans(h), quat_normalize(self.quat(h))
+        r = self.quat(h)
+        q = quat_normalize(r) if self.rotation == "quat" else matrix_to_quat(rotation_6d_to_matrix(r))
+        return s, self.trans(h), q
 
 
 class AmortizedNet(nn.Module):
@@ -211,7 +236,7 @@ class AmortizedNet(nn.Module):
         self.shape = ShapeHead(d, config.n_modes, config.n_free, config.hidden)
         self.texture = TextureHead(d, config.n_tex_modes, config.uv_size, config.hidden, config.uv_residual,
                                    config.latent_channels)
-        self.camera = CameraHead(d, config.hidden, config.scale_bias)
+        self.camera = CameraHead(d, config.hidden, config.scale_bias, config.rotation)
 
     def forward(self, images: torch.Tensor) -> Prediction:
         """Predict instances from crops.

@@ -39,7 +39,8 @@ from fitter.losses import mask_loss, pixel_l1_loss
 from fitter.outputs import load_run_template
 from fitter.preprocess import mask_distance_transform
 
-from .data import Augmentation, CropBank, NO_AUGMENTATION, load_targets, mirrored_code_map, target_cameras
+from .data import (Augmentation, CropBank, NO_AUGMENTATION, load_targets, mirrored_code_map, on_white,
+                   target_cameras)
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
@@ -62,12 +63,16 @@ class TrainConfig:
     size: int = 128                    # crop side fed to the encoder
     width: int = 64                    # ResNet-18 first-stage width (64 = the standard network)
     uv_residual: bool = False          # also predict a residual UV image
+    rotation: str = "6d"               # g's rotation output: "6d" (continuous, Zhou et al.) or "quat" (SPEC 8.3)
     weights: str | None = None         # optional local ResNet-18 weights file
     # --- data and augmentation ---
     padding: float = 0.05              # nominal crop padding (as the fitter)
     aug_scale: float = 0.1
     aug_jitter: float = 0.05
     aug_mirror: float = 0.5
+    aug_rotate: float = 10.0           # degrees of in-plane rotation
+    mask_input: float = 0.75           # probability that a sample's background is whitened with its mask (inference
+                                       # whitens it whenever a mask is given; the rest keeps clutter for mask-free use)
     # --- loss weights ---
     w_coef: float = 1.0
     w_shape: float = 10.0
@@ -82,7 +87,7 @@ class TrainConfig:
     seed: int = 0
 
     def augmentation(self) -> Augmentation:
-        return Augmentation(self.aug_scale, self.aug_jitter, self.aug_mirror)
+        return Augmentation(self.aug_scale, self.aug_jitter, self.aug_mirror, self.aug_rotate)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -148,12 +153,16 @@ class _Objective:
         self.A, self.b = mirrored_code_map(m.tex_mean, m.tex_basis)
         self.cameras = targets.cameras
 
-    def __call__(self, net: AmortizedNet, batch) -> tuple[torch.Tensor, dict]:
+    def __call__(self, net: AmortizedNet, batch, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         cfg, dec = self.cfg, self.dec
         rows, mir = batch.rows, batch.mirrored
-        s_t, t_t, q_t = target_cameras([self.cameras[r] for r in rows.tolist()], batch.windows, mir,
+        s_t, t_t, q_t = target_cameras([self.cameras[r] for r in rows.tolist()], batch.windows, mir, batch.angles,
                                        device=self.device)
-        pred = net(batch.images)
+        images = batch.images
+        if cfg.mask_input > 0:
+            use = torch.rand(len(rows), generator=generator, device="cpu") < cfg.mask_input
+            images = torch.where(use.to(images.device)[:, None, None, None], on_white(images, batch.masks), images)
+        pred = net(images)
         coef_t, res_t, code_t = self.coef[rows], self.residual[rows], self.code[rows]
         code_mt = code_t @ self.A.T + self.b
         code_t = torch.where(mir[:, None], code_mt, code_t)
@@ -210,14 +219,15 @@ def _batches(n: int, batch_size: int, generator: torch.Generator) -> list[torch.
 
 
 @torch.no_grad()
-def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, batch: int = 32) -> dict:
-    """Rotation error of g against ground-truth cameras on un-augmented crops of the bank's instances."""
+def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, masked: bool, batch: int = 32) -> dict:
+    """Rotation error of g against ground-truth cameras on un-augmented crops of the bank's instances (whitened
+    with their masks when ``masked``, as inference does when given a mask)."""
     net.eval()
     errs = []
     for start in range(0, len(bank), batch):
         rows = torch.arange(start, min(start + batch, len(bank)))
         b = bank.sample(rows, NO_AUGMENTATION, device=device)
-        pred = net(b.images)
+        pred = net(on_white(b.images, b.masks) if masked else b.images)
         gt = [gt_cams[bank.ids[r]] for r in rows.tolist()]
         _, _, q_gt = target_cameras(gt, b.windows, b.mirrored, device=device)
         errs.append(rotation_error_deg(pred.q, q_gt).cpu())
@@ -269,7 +279,8 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
     s_nominal = [c.camera_to_ndc(cam)[0] for c, cam in zip(bank.nominal, targets.cameras)]
     net_cfg = NetConfig(n_modes=dec.n_modes, n_free=int(model.mean.shape[0]), n_tex_modes=int(model.tex_basis.shape[0]),
                         uv_size=tuple(int(v) for v in model.tex_mean.shape[1:]), size=cfg.size, width=cfg.width,
-                        uv_residual=cfg.uv_residual, scale_bias=float(np.mean(s_nominal)), weights=cfg.weights)
+                        uv_residual=cfg.uv_residual, scale_bias=float(np.mean(s_nominal)), weights=cfg.weights,
+                        rotation=cfg.rotation)
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -309,7 +320,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, disable=not progress)
         for rows in bar:
             batch = bank.sample(rows, aug, gen, device=dev)
-            loss, terms = objective(net, batch)
+            loss, terms = objective(net, batch, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
@@ -324,7 +335,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         entry = {"epoch": epoch, "lr": opt.param_groups[0]["lr"], "seconds": round(time.time() - t0, 2)}
         entry.update({k: round(v / max(count, 1), 6) for k, v in sums.items()})
         if val_bank is not None:
-            entry["val"] = _evaluate_split(net, val_bank, col.cameras, dev)
+            entry["val"] = _evaluate_split(net, val_bank, col.cameras, dev, cfg.mask_input > 0)
         history.append(entry)
         log.info("epoch %d: %s", epoch, json.dumps(entry))
         state = net.state_dict()

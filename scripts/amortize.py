@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=d.width, help="ResNet-18 first-stage width (64 = standard)")
     p.add_argument("--render-size", type=int, default=d.render_size, help="render-loss resolution (0: no render loss)")
     p.add_argument("--render-samples", type=int, default=d.render_samples, help="samples per batch rendered (0: all)")
+    p.add_argument("--rotation", choices=("6d", "quat"), default=d.rotation, help="g's rotation parametrisation")
     p.add_argument("--uv-residual", action="store_true", help="also predict a residual UV image")
     p.add_argument("--weights", default=None, help="local ResNet-18 weights file (torchvision key names)")
     p.add_argument("--val-split", default=None, help="log g's rotation error on this split each epoch (not trained on)")
@@ -40,7 +41,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = TrainConfig.from_json(json.loads(Path(a.config).read_text())) if a.config else TrainConfig()
-    for name in ("epochs", "batch_size", "lr", "size", "width", "render_size", "render_samples", "weights", "seed"):
+    for name in ("epochs", "batch_size", "lr", "size", "width", "render_size", "render_samples", "weights", "seed", "rotation"):
         v = getattr(a, name)
         if v is not None and (a.config is None or v != getattr(d, name)):
             setattr(cfg, name, v)

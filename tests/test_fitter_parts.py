@@ -101,3 +101,15 @@ def test_prune_keeps_the_highest_weights():
     kept = rotation_error_deg(pr.q[0, 0], mp.q[0, 1])
     assert kept < 1e-3
     assert math.isclose(float(pr.weights[0, 0]), 0.5 / 0.7, rel_tol=1e-5)
+
+
+def test_prune_with_suppression_keeps_distinct_hypotheses():
+    mp = Multiplex.from_grid(1, 8, 5, None, torch.ones(1, 40), torch.zeros(1, 40, 2))
+    w = torch.full((1, 40), 0.001)
+    w[0, 0], w[0, 1], w[0, 20] = 0.5, 0.4, 0.1     # 1 is a grid neighbour of 0 (30 degrees of elevation apart)
+    mp.weights = w / w.sum()
+    plain = mp.prune(2)
+    nms = mp.prune(2, min_angle=40.0)
+    assert float(plain.pairwise_angles()[0, 0, 1]) < 31.0
+    assert float(nms.pairwise_angles()[0, 0, 1]) >= 40.0
+    assert rotation_error_deg(nms.q[0, 1], mp.q[0, 20]) < 1e-3

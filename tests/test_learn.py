@@ -219,16 +219,17 @@ def test_mirrored_code_map_is_exact_for_a_mirror_closed_basis():
 # ----------------------------------------------------------------------------------------------------------------
 # Augmentation keeps the target camera exact
 # ----------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("mirror", [0.0, 1.0])
-def test_augmented_target_camera_projects_the_mesh_onto_the_augmented_mask(toy, mirror):
+@pytest.mark.parametrize("mirror,rotate", [(0.0, 0.0), (1.0, 0.0), (1.0, 25.0), (0.0, 25.0)])
+def test_augmented_target_camera_projects_the_mesh_onto_the_augmented_mask(toy, mirror, rotate):
     col = load_collection(toy["coll"])
     ids = toy["ids"][:4]
     S = 64
-    bank = CropBank(col, ids, S, padding=0.05, margin=0.5)
-    aug = Augmentation(scale=0.15, jitter=0.08, mirror=mirror)
+    aug = Augmentation(scale=0.15, jitter=0.08, mirror=mirror, rotate=rotate)
+    bank = CropBank(col, ids, S, padding=0.05, margin=2 * aug.reach - 1)
     b = bank.sample(torch.arange(len(ids)), aug, torch.Generator().manual_seed(5))
     assert bool(b.mirrored.all()) == (mirror == 1.0) and bool(b.mirrored.any()) == (mirror == 1.0)
-    s, t, q = target_cameras([toy["cams"][i] for i in ids], b.windows, b.mirrored, dtype=torch.float64)
+    assert (b.angles.abs() > math.radians(1)).any() == (rotate > 0)
+    s, t, q = target_cameras([toy["cams"][i] for i in ids], b.windows, b.mirrored, b.angles, dtype=torch.float64)
     faces = torch.as_tensor(toy["tmpl"].faces)
     from deformable.cameras import project
     for k, i in enumerate(ids):
@@ -243,6 +244,11 @@ def test_augmented_target_camera_projects_the_mesh_onto_the_augmented_mask(toy, 
             s0, t0, q0 = flip_camera(s[k:k + 1], t[k:k + 1], q[k:k + 1])
             wrong = soft_rasterize(project(v, s0, t0, q0).float(), faces, S, sigma=1e-6).alpha[0]
             assert _hard_iou(wrong.numpy(), mask) < 0.9
+        if rotate and abs(float(b.angles[k])) > math.radians(8):
+            # ... nor does the camera without the in-plane rotation
+            s1, t1, q1 = target_cameras([toy["cams"][i]], [b.windows[k]], b.mirrored[k:k + 1], None, torch.float64)
+            wrong = soft_rasterize(project(v, s1, t1, q1).float(), faces, S, sigma=1e-6).alpha[0]
+            assert _hard_iou(wrong.numpy(), mask) < 0.93
 
 
 def test_unaugmented_samples_are_the_nominal_crops(toy):

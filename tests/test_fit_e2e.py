@@ -1,0 +1,80 @@
+"""End to end: the collection fitter recovers known cameras of a small synthetic collection, and resumes exactly."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from deformable.cameras import rotation_error_deg
+from fitter.collection import read_cameras_json
+from fitter.config import FitConfig
+from fitter.run import fit_collection
+from fitter.synthetic import CameraDistribution, SyntheticConfig, make_collection
+
+
+def small_config(**kw) -> FitConfig:
+    cfg = FitConfig(init_sizes=(32,), init_steps=(20,), coarse_size=32, size=48, rounds=5, prune_round=2,
+                    passes_per_round=2, restart_every=2, restart_max_evals=30, restart_size=32, n_modes=2,
+                    grow_every=2)
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    out = tmp_path_factory.mktemp("syn")
+    cams = CameraDistribution(width=(120, 150), height=(100, 130))
+    make_collection(out, SyntheticConfig(n=24, n_test=0, seed=3, camera=cams, mc_resolution=64), sheet=False)
+    return out
+
+
+def rotation_errors(collection, run) -> np.ndarray:
+    gt = read_cameras_json(collection / "cameras.json")
+    pred = read_cameras_json(run / "cameras.json")
+    ids = sorted(pred)
+    qg = torch.tensor(np.stack([gt[i].quaternion for i in ids]))
+    qp = torch.tensor(np.stack([pred[i].quaternion for i in ids]))
+    return rotation_error_deg(qp, qg).numpy()
+
+
+@pytest.mark.slow
+def test_fitter_recovers_known_cameras(collection, tmp_path):
+    run = tmp_path / "run"
+    summary = fit_collection(collection, run, small_config(), progress=False, report=False)
+    err = rotation_errors(collection, run)
+    single = tmp_path / "single"
+    fit_collection(collection, single, small_config(grid=(1, 1), prune_to=1, restarts=False), progress=False,
+                   report=False, evaluate=False, write_instances=False)
+    err_single = rotation_errors(collection, single)
+    # The multiplex recovers most viewpoints; one camera per instance (CMR-nokp) does not.
+    assert np.median(err) < 20.0, np.sort(err)
+    assert np.mean(err < 30.0) > 0.7, np.sort(err)
+    assert np.mean(err_single) > 2 * np.mean(err), (np.mean(err_single), np.mean(err))
+    m = summary["metrics"]
+    assert m["masks"]["soft"] > 0.75
+    assert m["shape"]["mean"] < m["shape"]["template_mean"] * 1.05
+    for name in ("cameras.json", "multiplex.json", "model/mean.obj", "model/model.npz", "log.jsonl",
+                 "config.json", "checkpoint.pt"):
+        assert (run / name).exists(), name
+    assert len(list((run / "instances").glob("*.obj"))) == 24
+    mp = json.loads((run / "multiplex.json").read_text())
+    assert all(abs(sum(h["weight"] for h in hyps) - 1.0) < 1e-4 for hyps in mp.values())
+
+
+@pytest.mark.slow
+def test_resume_gives_the_uninterrupted_result(collection, tmp_path):
+    cfg = dict(rounds=3, prune_round=1, restart_every=1)
+    full = tmp_path / "full"
+    fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
+                   write_instances=False)
+    part = tmp_path / "part"
+    fit_collection(collection, part, small_config(**dict(cfg, rounds=2)), progress=False, report=False,
+                   evaluate=False, write_instances=False)          # "killed" after round 2
+    fit_collection(collection, part, small_config(**cfg), resume=True, progress=False, report=False,
+                   evaluate=False, write_instances=False)
+    a = json.loads((full / "multiplex.json").read_text())
+    b = json.loads((part / "multiplex.json").read_text())
+    for i in a:
+        for ha, hb in zip(a[i], b[i]):
+            assert np.allclose(ha["R"], hb["R"], atol=1e-6) and abs(ha["weight"] - hb["weight"]) < 1e-6
