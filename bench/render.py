@@ -10,6 +10,7 @@ plus the pixel-face pairs kept per render.
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import time
 
@@ -35,25 +36,31 @@ def bench_mesh(batch: int, dtype: torch.dtype = torch.float32, seed: int = 0):
     return project(v, s, t, q).to(dtype), faces
 
 
+def _cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, warmup: int = 1):
-    """Median seconds of one call (forward, or forward + backward) and the pairs kept."""
+    """Median wall and process-CPU seconds of one call (forward, or forward + backward), and the pairs kept."""
     target_a = torch.rand(verts.shape[0], size, size, dtype=verts.dtype)
-    times, pairs = [], 0
+    walls, cpus, pairs = [], [], 0
     for k in range(warmup + reps):
         v = verts.detach().requires_grad_(backward)
         tex = None if textures is None else textures.detach().requires_grad_(backward)
-        t0 = time.perf_counter()
+        c0, t0 = _cpu_seconds(), time.perf_counter()
         out = soft_rasterize(v, faces, size, sigma=sigma, face_textures=tex)
         if backward:
             loss = ((out.alpha - target_a) ** 2).mean()
             if out.rgb is not None:
                 loss = loss + (out.rgb ** 2).mean()
             loss.backward()
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, _cpu_seconds() - c0
         pairs = out.pairs
         if k >= warmup:
-            times.append(dt)
-    return statistics.median(times), pairs
+            walls.append(dt)
+            cpus.append(dc)
+    return statistics.median(walls), statistics.median(cpus), pairs
 
 
 def main() -> None:
@@ -70,8 +77,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     dtype = torch.float64 if args.float64 else torch.float32
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {dtype}, sigma {args.sigma}, "
-          f"median of {args.reps}; ms per render (total / B)")
-    print(f"{'mode':10s} {'S':>4s} {'B':>3s} {'fwd ms':>8s} {'fwd+bwd ms':>11s} {'pairs/render':>13s}")
+          f"median of {args.reps} (3x that for B=1); ms per render (call / B): wall clock, and in brackets "
+          f"the process CPU time (all threads), which a loaded machine inflates less")
+    print(f"{'mode':10s} {'S':>4s} {'B':>3s} {'fwd ms':>15s} {'fwd+bwd ms':>15s} {'pairs/render':>13s}")
     for mode in args.modes:
         for size in args.sizes:
             for batch in args.batches:
@@ -80,10 +88,11 @@ def main() -> None:
                 if mode == "textured":
                     tex = torch.rand(batch, faces.shape[0], args.texels ** 2, 3, dtype=dtype)
                 reps = args.reps if batch > 1 else 3 * args.reps
-                tf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps)
-                tb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps)
-                print(f"{mode:10s} {size:4d} {batch:3d} {1e3 * tf / batch:8.2f} {1e3 * tb / batch:11.2f} "
-                      f"{pairs / batch:13.0f}", flush=True)
+                tf, cf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps)
+                tb, cb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps)
+                fwd = f"{1e3 * tf / batch:.2f} ({1e3 * cf / batch:.2f})"
+                both = f"{1e3 * tb / batch:.2f} ({1e3 * cb / batch:.2f})"
+                print(f"{mode:10s} {size:4d} {batch:3d} {fwd:>15s} {both:>15s} {pairs / batch:13.0f}", flush=True)
 
 
 if __name__ == "__main__":

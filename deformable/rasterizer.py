@@ -16,14 +16,23 @@ Per pixel p and face f (SPEC 6, adapted to this NDC):
   ``rgb = sum_f w_f c_f / (sum_f w_f + tiny)``; pixels without any pair are 0 (black background).
 * Both sides of every face render; zero-area faces are never "inside" and only add their boundary's blur.
 
-Speed: pixels are enumerated per face inside its bounding box grown by the cull radius. Faces are bucketed by
-box size so that each bucket is a dense ``(kh, kw)`` box per face; every per-pair quantity that is linear in
-the pixel position (signed edge distances, positions along the edges, barycentrics) is a broadcast sum of a
-per-row and a per-column term, so the pair list is never materialised as index tensors. Tensors are laid out
-``(quantity, row, column, face)`` with faces innermost, which keeps torch's CPU kernels vectorised. A custom
-:class:`torch.autograd.Function` recomputes the per-pair terms in backward chunk by chunk (small enough to stay
-in cache) and reduces the gradients onto per-face linear coefficients; ordinary autograd then carries them to
-the vertices. Memory grows with the number of pairs in the boxes, not with pixels x faces.
+Speed (the pair list is the expensive part, so it is never built as index tensors):
+
+* Pixels are enumerated per face inside its bounding box grown by the cull radius. Faces are bucketed by box
+  size (rounded up by at most 25 %) so that a bucket is a dense ``(K = kh * kw, faces)`` block. Every per-pair
+  quantity that is linear in the pixel position (signed distances to the edge lines, positions along the
+  edges, barycentrics) is ``q0 + i qi + j qj`` of per-face coefficients: one small matmul per chunk.
+* Faces are the innermost dimension, so torch's CPU kernels stay vectorised, and chunks of ~32k pairs reuse
+  one set of scratch buffers (fresh allocations would be page-faulted in and cost more than the maths).
+* A custom :class:`torch.autograd.Function` recomputes the per-pair terms in backward and reduces their
+  gradients onto the coefficients with one matmul per chunk (sums of g, g i, g j over the box); the
+  coefficients' own (small, per-face) gradient is taken with autograd inside that backward.
+* Colour is evaluated only for pairs whose softmax weight is not 0 (about a third of them).
+* Chunks are spread over worker threads whose torch ops are single-threaded, and the calling thread's own
+  per-face ops run single-threaded too: with intra-op threads each of the thousands of small ops of a call
+  meets a barrier, which on a loaded machine made renders ten times slower than one thread.
+
+Memory grows with the pairs in the boxes (about 1.6 x the pairs kept), not with pixels x faces.
 
 :func:`soft_rasterize_reference` evaluates every pixel-face pair with plain autograd; it is for tests only.
 """
@@ -33,6 +42,7 @@ import bisect
 import contextlib
 import functools
 import math
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -45,6 +55,8 @@ __all__ = ["RenderOutput", "soft_rasterize", "soft_rasterize_reference", "cull_r
 
 # Faces x box pixels handled per chunk: small enough that a chunk's per-pair tensors stay in cache.
 _CHUNK_PAIRS = 32768
+# ... but at least this many faces, the innermost (vectorised) dimension of the chunk's tensors.
+_MIN_CHUNK_FACES = 64
 # Denominator floor of the colour softmax (the background has zero weight).
 _RGB_TINY = 1e-10
 
@@ -84,7 +96,8 @@ def _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, na
     faces = faces.to(device=verts.device, dtype=torch.long)
     V = verts.shape[1]
     if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= V):
-        raise ValueError(f"{name}: face indices must lie in [0, {V}), got range [{int(faces.min())}, {int(faces.max())}]")
+        raise ValueError(f"{name}: face indices must lie in [0, {V}), "
+                         f"got range [{int(faces.min())}, {int(faces.max())}]")
     bad = ~torch.isfinite(verts.detach()).all(dim=-1).all(dim=-1)
     if bool(bad.any()):
         raise ValueError(f"{name}: verts contain non-finite values (NaN or inf) in batch element(s) "
@@ -115,33 +128,31 @@ def _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, na
 # ----------------------------------------------------------------------------------------------------------------
 # Per-face edge frames (shared by both paths so that degenerate faces follow one convention)
 # ----------------------------------------------------------------------------------------------------------------
-def _edge_frames(px: torch.Tensor, py: torch.Tensor):
-    """Edges ``k: P_k -> P_{k+1}`` of triangles given as vertex coordinates.
+def _edge_frames(p: torch.Tensor):
+    """Edges ``k: P_k -> P_{k+1}`` of triangles.
 
     Args:
-        px, py: (3, ...) vertex x and y (any unit).
+        p: (2, 3, ...) vertex coordinates: (x or y, vertex, ...).
     Returns:
-        ex, ey: (3, ...) edge vectors; L: (3, ...) lengths (0 for zero-length edges);
-        ux, uy: (3, ...) unit directions ((1, 0) for zero-length edges);
-        nx, ny: (3, ...) unit normals pointing into the triangle;
+        e: (2, 3, ...) edge vectors; L: (3, ...) lengths (0 for zero-length edges);
+        ux, uy: (3, ...) unit directions ((1, 0) for zero-length edges); orient: (...) +-1, the sign of the
+        area (1 for zero area), so that ``orient * (-uy, ux)`` points into the triangle;
         area2: (...) twice the signed area; degenerate: (...) bool, faces treated as having no interior.
     """
-    ex = px.roll(-1, 0) - px
-    ey = py.roll(-1, 0) - py
-    L2 = ex * ex + ey * ey
-    tiny = torch.finfo(px.dtype).tiny ** 0.5
+    e = p.index_select(1, torch.tensor([1, 2, 0], device=p.device)) - p
+    L2 = e[0] * e[0] + e[1] * e[1]
+    tiny = torch.finfo(p.dtype).tiny ** 0.5
     zero = L2 <= tiny
     L = torch.where(zero, 0.0, L2.clamp_min(tiny).sqrt())
-    Ls = L.clamp_min(tiny)
-    ux = torch.where(zero, 1.0, ex / Ls)
-    uy = torch.where(zero, 0.0, ey / Ls)
-    area2 = ey[0] * ex[2] - ex[0] * ey[2]
+    inv = 1.0 / L.clamp_min(tiny)
+    ux = torch.where(zero, 1.0, e[0] * inv)
+    uy = torch.where(zero, 0.0, e[1] * inv)
+    area2 = e[1, 0] * e[0, 2] - e[0, 0] * e[1, 2]
     # Faces whose area is at the rounding level of their edge lengths have no reliable interior.
-    degenerate = area2.abs() <= 4 * torch.finfo(px.dtype).eps * L2.amax(0)
-    orient = torch.where(area2 < 0, -1.0, 1.0).to(px.dtype)
-    nx = -orient * uy
-    ny = orient * ux
-    return ex, ey, L, ux, uy, nx, ny, area2, degenerate
+    longest = torch.maximum(torch.maximum(L2[0], L2[1]), L2[2])
+    degenerate = area2.abs() <= 4 * torch.finfo(p.dtype).eps * longest
+    orient = torch.where(area2 < 0, -1.0, 1.0).to(p.dtype)
+    return e, L, ux, uy, orient, area2, degenerate
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -155,6 +166,7 @@ def soft_rasterize_reference(
     gamma: float = 1e-2,
     face_textures: torch.Tensor | None = None,
     eps: float = 1e-4,
+    cull_backfaces: bool = False,
 ) -> RenderOutput:
     """Readable dense version of :func:`soft_rasterize` (same arguments and result), O(B * S^2 * F) memory."""
     faces, T = _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, "soft_rasterize_reference")
@@ -165,7 +177,7 @@ def soft_rasterize_reference(
     p = torch.stack((px.reshape(-1), py.reshape(-1)), -1)[None, :, None, :]  # (1, P, 1, 2)
     fv = verts[:, faces]  # (B, F, 3, 3)
     xy = fv[..., :2]
-    _, _, L, _, _, _, _, area2, degenerate = _edge_frames(xy[..., 0].movedim(-1, 0), xy[..., 1].movedim(-1, 0))
+    _, L, _, _, _, area2, degenerate = _edge_frames(xy.permute(3, 2, 0, 1))
 
     # Squared distance to each edge segment, closest point parameter clamped to the segment.
     d2 = []
@@ -189,6 +201,9 @@ def soft_rasterize_reference(
     inside = (bary > 0).all(-1) & ~degenerate[:, None, :]
     x = torch.where(inside, d2, -d2) / sigma
     kept = x > -math.log(1.0 / eps - 1.0)
+    if cull_backfaces:
+        e1, e2 = xy[..., 1, :] - xy[..., 0, :], xy[..., 2, :] - xy[..., 0, :]
+        kept = kept & ((e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]) < 0)[:, None, :]
     log_transmit = torch.where(kept, -F.softplus(x), 0.0).sum(-1)
     alpha = -torch.expm1(log_transmit).reshape(B, S, S)
 
@@ -212,10 +227,10 @@ def soft_rasterize_reference(
 # ----------------------------------------------------------------------------------------------------------------
 # Fast path: the plan (which pixel boxes belong to which faces), built without gradients
 # ----------------------------------------------------------------------------------------------------------------
-def _size_class(n: torch.Tensor, S: int) -> torch.Tensor:
-    """Round box sizes up to a ladder 1..8, then steps of 2, 4, 8, ... (at most 25 % padding), capped at S."""
-    n = n.clamp(min=1)
-    step = torch.clamp(2 ** (torch.floor(torch.log2(n.to(torch.float64))) - 2), min=1).to(n.dtype)
+def _size_classes(S: int, device) -> torch.Tensor:
+    """(S + 1,) box size -> its bucket size: 1..8, then steps of 2, 4, 8, ... (at most 25 % padding), capped at S."""
+    n = torch.arange(S + 1, device=device).clamp(min=1)
+    step = (2 ** (torch.floor(torch.log2(n.double())) - 2)).clamp(min=1).long()
     return torch.minimum((n + step - 1) // step * step, torch.full_like(n, S))
 
 
@@ -235,42 +250,51 @@ class _Plan:
     chunks: list  # [(start, end, kh, kw)] ranges of the selection, each one dense box size
 
 
-def _make_plan(xy: torch.Tensor, S: int, radius: float, chunk_pairs: int) -> _Plan:
+def _make_plan(xy: torch.Tensor, S: int, radius: float, chunk_pairs: int, cull_backfaces: bool = False) -> _Plan:
     """Grown bounding boxes of all faces, bucketed by size.
 
     Args:
         xy: (B, F, 3, 2) NDC vertex positions of every face.
+        cull_backfaces: drop faces wound clockwise on screen (facing away, for outward-oriented meshes).
     """
     B, Fn = xy.shape[:2]
-    device = xy.device
     with torch.no_grad():
-        xy = xy.reshape(B * Fn, 3, 2)
-        lo = xy.amin(1) - radius
-        hi = xy.amax(1) + radius
+        P = xy.reshape(B * Fn, 3, 2)
+        lo = torch.minimum(torch.minimum(P[:, 0], P[:, 1]), P[:, 2])  # (B F, 2)
+        hi = torch.maximum(torch.maximum(P[:, 0], P[:, 1]), P[:, 2])
         # Pixel centre k sits at (2k + 1 - S) / S; a small slack keeps the box conservative under rounding
         # (pixels beyond the true radius are dropped by the exact distance test).
-        first = torch.ceil((lo * S + (S - 1)) / 2 - 1e-3).clamp(0, S).long()
-        last = torch.floor((hi * S + (S - 1)) / 2 + 1e-3).clamp(-1, S - 1).long()
-        size = last - first + 1  # (B F, 2): (columns, rows)
-        drawn = (size > 0).all(-1)
-        sel = drawn.nonzero().flatten()
-        size, first = size[sel], first[sel]
-        kw, kh = _size_class(size[:, 0], S), _size_class(size[:, 1], S)
+        first = lo.sub(radius).mul_(S / 2).add_((S - 1) / 2 - 1e-3).ceil_().clamp_(0, S)
+        last = hi.add(radius).mul_(S / 2).add_((S - 1) / 2 + 1e-3).floor_().clamp_(-1, S - 1)
+        size = last.sub_(first).add_(1)  # (B F, 2): (columns, rows)
+        drawn = torch.minimum(size[:, 0], size[:, 1]) > 0
+        if cull_backfaces:
+            # With x right and y down (z away), a face whose outward normal points at the viewer has a
+            # negative screen-space cross product.
+            e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+            drawn &= (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < 0
+        if bool(drawn.all()):
+            sel = torch.arange(B * Fn, device=xy.device)
+        else:
+            sel = drawn.nonzero().flatten()
+            size, first = size.index_select(0, sel), first.index_select(0, sel)
+        size, first = size.long(), first.long()
+        classes = _size_classes(S, xy.device)
+        kw, kh = classes.index_select(0, size[:, 0]), classes.index_select(0, size[:, 1])
         # Shift boxes that would stick out of the image back inside; the extra pixels are real pixels
         # beyond the cull radius, so the exact test drops them.
         col0 = torch.minimum(first[:, 0], S - kw)
         row0 = torch.minimum(first[:, 1], S - kh)
         base = (sel // Fn) * (S * S) + row0 * S + col0
-        key = (kh * (S + 1) + kw) * (B * S * S) + base
-        order = torch.argsort(key)
-        sel, col0, row0, base, kh, kw = sel[order], col0[order], row0[order], base[order], kh[order], kw[order]
         bucket = kh * (S + 1) + kw
-        ukeys, counts = torch.unique_consecutive(bucket, return_counts=True)
+        key, order = torch.sort(bucket * (B * S * S) + base)
+        sel, col0, row0, base = (t.index_select(0, order) for t in (sel, col0, row0, base))
+        ukeys, counts = torch.unique_consecutive(key // (B * S * S), return_counts=True)
     chunks = []
     start = 0
     for key_, cnt in zip(ukeys.tolist(), counts.tolist()):
         h, w = divmod(key_, S + 1)
-        per = max(1, chunk_pairs // (h * w))
+        per = max(_MIN_CHUNK_FACES, chunk_pairs // (h * w))
         # Split evenly so that no chunk is a tiny remainder.
         n_chunks = -(-cnt // per)
         per = -(-cnt // n_chunks)
@@ -289,30 +313,32 @@ def _face_coefficients(P: torch.Tensor, plan: _Plan, sigma: float, textured: boo
     Args:
         P: (Fs, 3, 2) NDC vertex positions of the drawn faces (plan.sel).
     Returns:
-        coef: (Q, 3, Fs) ``(q0, qi, qj)`` of the rows l_0..2 (signed distances to the edge lines, positive
-            inside), s_0..2 (positions along the edges) and, when textured, w_0..2 (barycentrics);
+        coef: (3, Q, Fs) ``(q0, qi, qj)`` of the quantities l_0..2 (signed distances to the edge lines,
+            positive inside), s_0..2 (positions along the edges) and, when textured, w_0..2 (barycentrics);
         L: (3, Fs) edge lengths; inside_cap: (Fs,) +inf, or -1 for faces that have no inside.
     """
     S = plan.S
-    px, py = P[..., 0].t(), P[..., 1].t()  # (3, Fs)
-    ex, ey, L, ux, uy, nx, ny, area2, degenerate = _edge_frames(px, py)
+    p = P.permute(2, 1, 0).contiguous()  # (2, 3, Fs)
+    e, L, ux, uy, orient, area2, degenerate = _edge_frames(p)
     k = 1.0 / math.sqrt(sigma)
-    step = 2.0 / S
-    x0 = ((2 * plan.col0 + 1 - S).to(P.dtype) / S)[None]  # (1, Fs) box origin pixel centre
-    y0 = ((2 * plan.row0 + 1 - S).to(P.dtype) / S)[None]
-    dx, dy = x0 - px, y0 - py
-    rows = [
-        torch.stack((k * (nx * dx + ny * dy), (k * step) * ny, (k * step) * nx), 1),
-        torch.stack((k * (ux * dx + uy * dy), (k * step) * uy, (k * step) * ux), 1),
-    ]
+    ks = k * 2.0 / S  # per pixel step
+    origin = torch.stack((plan.col0, plan.row0)).to(P.dtype).mul_(2.0 / S).add_((1 - S) / S)  # (2, Fs) box origin
+    d = origin[:, None, :] - p  # (2, 3, Fs)
+    # l = n . (p - P_k) with the inward normal n = orient (-uy, ux); s = u . (p - P_k).
+    oux, ouy = orient * ux, orient * uy
+    q0 = [k * (oux * d[1] - ouy * d[0]), k * (ux * d[0] + uy * d[1])]
+    qi = [ks * oux, ks * uy]
+    qj = [-ks * ouy, ks * ux]
     if textured:
         # w_v = cross(P_{v+2} - P_{v+1}, p - P_{v+1}) / area2: edge v+1 is the one opposite vertex v.
         inv = torch.where(degenerate, 0.0, 1.0 / torch.where(degenerate, 1.0, area2))
-        ax, ay = ex.roll(-1, 0), ey.roll(-1, 0)
-        bx, by = dx.roll(-1, 0), dy.roll(-1, 0)
-        w0 = (ax * by - ay * bx) * inv + torch.where(degenerate, 1.0 / 3.0, 0.0)
-        rows.append(torch.stack((w0, ax * (step * inv), -ay * (step * inv)), 1))
-    coef = torch.cat(rows, 0)  # (Q, 3, Fs)
+        nxt = torch.tensor([1, 2, 0], device=P.device)
+        a, b = e.index_select(1, nxt), d.index_select(1, nxt)
+        q0.append(torch.where(degenerate, 1.0 / 3.0, (a[0] * b[1] - a[1] * b[0]) * inv))
+        step_inv = (2.0 / S) * inv
+        qi.append(a[0] * step_inv)
+        qj.append(-a[1] * step_inv)
+    coef = torch.stack((torch.cat(q0), torch.cat(qi), torch.cat(qj)))  # (3, Q, Fs)
     inside_cap = torch.where(degenerate, -1.0, math.inf).to(P.dtype)
     return coef, k * L, inside_cap
 
@@ -371,14 +397,20 @@ class _Workspace:
     def __init__(self, n: int, dtype: torch.dtype, device: torch.device):
         self.n, self.dtype, self.device = n, dtype, device
         self._bufs: dict = {}
+        self._views: dict = {}
 
     def get(self, name: str, shape: tuple, dtype: torch.dtype | None = None) -> torch.Tensor:
         """A view of buffer ``name``: shape (n_pairs,), (K, Fc) or (channels, K, Fc) with K Fc <= n."""
-        buf = self._bufs.get(name)
-        if buf is None:
-            channels = shape[0] if len(shape) == 3 else 1
-            buf = self._bufs[name] = torch.empty(channels * self.n, dtype=dtype or self.dtype, device=self.device)
-        return buf[: math.prod(shape)].view(shape)
+        key = (name, shape)
+        view = self._views.get(key)
+        if view is None:
+            buf = self._bufs.get(name)
+            if buf is None:
+                channels = shape[0] if len(shape) == 3 else 1
+                buf = torch.empty(channels * self.n, dtype=dtype or self.dtype, device=self.device)
+                self._bufs[name] = buf
+            view = self._views[key] = buf[: math.prod(shape)].view(shape)
+        return view
 
 
 class _Grid:
@@ -406,16 +438,18 @@ class _Config:
     T: int  # texels per face edge (0: no texture)
     workers: int  # worker threads for the chunk loops (CPU)
     texture_shared: bool = False  # one texture for the whole batch: faces of different renders share rows
+    cull_backfaces: bool = False
     pairs: int = 0
 
     def setup(self, verts: torch.Tensor, n_tex: int) -> torch.Tensor:
         """Plan the boxes and index tensors from the vertices. Returns P (Fs, 3, 2): the drawn faces' xy."""
         B, Fn = verts.shape[0], self.faces.shape[0]
         S = self.S
-        fv = verts[:, self.faces]  # (B, F, 3, 3)
-        self.plan = plan = _make_plan(fv[..., :2], S, self.radius, _CHUNK_PAIRS)
-        P = fv[..., :2].reshape(-1, 3, 2)[plan.sel]
-        self.z = fv[..., 2].reshape(-1, 3)[plan.sel].t().contiguous() if self.T else None  # (3, Fs)
+        fv = verts.index_select(1, self.faces.reshape(-1)).view(B, Fn, 3, 3)
+        self.plan = plan = _make_plan(fv[..., :2], S, self.radius, _CHUNK_PAIRS, self.cull_backfaces)
+        fv = fv.view(B * Fn, 3, 3).index_select(0, plan.sel)
+        P = fv[..., :2]
+        self.z = fv[..., 2].t().contiguous() if self.T else None  # (3, Fs)
         self.trow = None
         n_index = B * S * S
         if self.T:
@@ -442,7 +476,7 @@ def _coverage(ws: _Workspace, coef, L, cap, sl: slice, g: _Grid, Q: int, theta: 
     """Silhouette terms of a chunk's pairs, laid out (K, Fc): box pixel, face.
 
     Args:
-        coef: (>= Q, 3, Fs) coefficients; L: (3, Fs); cap: (Fs,).
+        coef: (3, >= Q, Fs) coefficients; L: (3, Fs); cap: (Fs,).
     Returns (views of the workspace):
         lin: (Q, K, Fc) the linear quantities, with rows 3..5 (positions s along the edges) replaced by the
             signed overshoot r of the closest point beyond the edge's ends;
@@ -451,16 +485,18 @@ def _coverage(ws: _Workspace, coef, L, cap, sl: slice, g: _Grid, Q: int, theta: 
         x: (K, Fc) ``delta d^2 / sigma``, -inf where culled.
     """
     shp = (g.K, sl.stop - sl.start)
-    lin = torch.matmul(g.MT, coef[:Q, :, sl], out=ws.get("lin", (Q,) + shp))
+    lin = torch.matmul(g.MT, coef[:, :Q, sl].transpose(0, 1), out=ws.get("lin", (Q,) + shp))
     l, s = lin[0:3], lin[3:6]
     d2 = torch.clamp(s, min=0.0, out=ws.get("d2", (3,) + shp))
     torch.minimum(d2, L[:, None, sl], out=d2)
     r = s.sub_(d2)
     torch.mul(l, l, out=d2).addcmul_(r, r)
-    u = torch.minimum(d2[0], d2[1], out=ws.get("u", shp))
-    torch.minimum(u, d2[2], out=u)
-    m = torch.minimum(l[0], l[1], out=ws.get("m", shp))
-    torch.minimum(m, l[2], out=m)
+    d0, d1, d2_ = d2.unbind(0)
+    u = torch.minimum(d0, d1, out=ws.get("u", shp))
+    torch.minimum(u, d2_, out=u)
+    l0, l1, l2 = l.unbind(0)
+    m = torch.minimum(l0, l1, out=ws.get("m", shp))
+    torch.minimum(m, l2, out=m)
     torch.minimum(m, cap[sl], out=m)
     x = torch.copysign(u, m, out=ws.get("x", shp))
     F.threshold_(x, -theta, -math.inf)
@@ -502,24 +538,26 @@ def _geometry_grads(gx, gl, lin, d2, u, m, g_coef, g_L, sl: slice, g: _Grid, Q: 
 
     Args:
         gx: (K, Fc) dL/dx, overwritten. gl: (Q + 3, K, Fc) workspace; when Q = 9, rows 6..8 must already hold
-            dL/dw (the raw barycentrics). g_coef: (>= Q, 3, Fs) and g_L: (3, Fs) accumulate the result.
+            dL/dw (the raw barycentrics). g_coef: (3, >= Q, Fs) and g_L: (3, Fs) accumulate the result.
     """
     l, r = lin[0:3], lin[3:6]
     gx.mul_(m.sign_())  # dL/du (x = delta u), u = min_k (l_k^2 + r_k^2)
     # The closest edge, without boolean kernels; ties (the closest point is a shared vertex) give the same
     # gradient from either edge, so they share it.
     mask = d2.eq_(u)
-    gx.div_(torch.add(mask[0], mask[1], out=u).add_(mask[2]))
+    m0, m1, m2 = mask.unbind(0)
+    gx.div_(torch.add(m0, m1, out=u).add_(m2))
     h = mask.mul_(gx)  # (3, K, Fc) dL/du on the closest edge, 0 on the others
     torch.mul(h, l, out=gl[0:3])  # dL/dl_k / 2
     torch.mul(h, r, out=gl[3:6])  # dL/ds_k / 2
     torch.mul(r.clamp_(min=0.0), h, out=gl[Q:Q + 3])  # -dL/dL_k / 2: r grows with s beyond the far end
     # (q0, qi, qj) . M: one matmul reduces every row over the box (sum, sum * i, sum * j).
     red = torch.matmul(g.M, gl.view(Q + 3, g.K, -1))  # (Q + 3, 3, Fc)
-    g_coef[:6, :, sl] += red[:6] * 2.0
+    red = red.transpose(0, 1)  # (3, Q + 3, Fc)
+    g_coef[:, :6, sl] += red[:, :6] * 2.0
     if Q == 9:
-        g_coef[6:9, :, sl] += red[6:9]
-    g_L[:, sl] -= red[Q:Q + 3, 0] * 2.0
+        g_coef[:, 6:9, sl] += red[:, 6:9]
+    g_L[:, sl] -= red[0, Q:Q + 3] * 2.0
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -529,16 +567,23 @@ def _geometry_grads(gx, gl, lin, d2, u, m, g_coef, g_L, sl: slice, g: _Grid, Q: 
 # torch's intra-op threads would meet at a barrier in every one of the thousands of small ops of a call,
 # which is cheap on an idle machine but 10x slower than one thread on a loaded one (measured here).
 _MAX_WORKERS = 4
+_WORKERS: int | None = None  # fixed worker count (tests); None: torch.get_num_threads(), at most _MAX_WORKERS
 _POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
+_POOL_PID = 0
 _POOL_LOCK = threading.Lock()
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
-    global _POOL
+    global _POOL, _POOL_SIZE, _POOL_PID
     with _POOL_LOCK:
-        if _POOL is None or _POOL._max_workers < workers:
+        # A forked child inherits the pool object but not its threads: start a new one there.
+        if _POOL is None or _POOL_SIZE < workers or _POOL_PID != os.getpid():
+            if _POOL is not None and _POOL_PID == os.getpid():
+                _POOL.shutdown(wait=False)
             _POOL = ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,),
                                        thread_name_prefix="cmfit-rasterizer")
+            _POOL_SIZE, _POOL_PID = workers, os.getpid()
         return _POOL
 
 
@@ -560,8 +605,8 @@ def _no_grad(job):
 
 
 def _run(jobs: list, device: torch.device) -> list:
-    """Run callables, in worker threads on CPU when there is more than one or torch would use threads."""
-    if device.type != "cpu" or (len(jobs) == 1 and torch.get_num_threads() == 1):
+    """Run callables: one job in this (already single-threaded) thread, several in the worker pool on CPU."""
+    if device.type != "cpu" or len(jobs) == 1:
         return [_no_grad(job) for job in jobs]
     return [f.result() for f in [_pool(len(jobs)).submit(_no_grad, job) for job in jobs]]
 
@@ -572,7 +617,7 @@ def _forward_coverage(cfg, coef, L, zv, ks, logt, zmin, store):
     plan, ws = cfg.plan, cfg.workspace(coef.dtype, coef.device)
     textured = store is not None
     Q = 9 if textured else 6
-    pairs = torch.zeros((), dtype=torch.long, device=coef.device)
+    pairs = torch.zeros((), dtype=torch.float64, device=coef.device)
     for k in ks:
         a, b, kh, kw = plan.chunks[k]
         g, sl = cfg.grids[kh, kw], slice(a, b)
@@ -583,7 +628,7 @@ def _forward_coverage(cfg, coef, L, zv, ks, logt, zmin, store):
         pix = torch.add(g.offs, cfg.base[sl], out=pix).view(-1)
         term = _softplus(x, out=u)  # -log(1 - D)
         logt.index_add_(0, pix, term.view(-1), alpha=-1)
-        pairs += torch.count_nonzero(term)
+        pairs += torch.sign(term, out=ws.get("sign", shp)).sum()  # term > 0 exactly for kept pairs
         if textured:
             torch.sigmoid(x, out=store[0][part].view(shp))
             wt, _, z = _clipped_barycentrics(ws, lin, zv, sl)
@@ -802,7 +847,8 @@ class _SoftRasterFunction(torch.autograd.Function):
                                     g_L, gzv) for ks in groups], device)
             # Per-face coefficients -> the drawn faces' vertices (small, plain autograd) -> verts.
             with torch.enable_grad():
-                P_face = verts.detach()[..., :2].reshape(-1, 2)[cfg.vrows.view(-1)].view(-1, 3, 2).requires_grad_()
+                P_face = verts.detach().reshape(-1, 3).index_select(0, cfg.vrows.view(-1))[:, :2]
+                P_face = P_face.reshape(-1, 3, 2).requires_grad_()
                 coef_, L_, _ = _face_coefficients(P_face, plan, cfg.sigma, ctx.textured)
                 g_face, = torch.autograd.grad((coef_, L_), P_face, (g_coef, g_L))
             g_verts = torch.zeros(verts.shape[0] * verts.shape[1], 3, dtype=verts.dtype, device=device)
@@ -821,6 +867,7 @@ def soft_rasterize(
     gamma: float = 1e-2,
     face_textures: torch.Tensor | None = None,
     eps: float = 1e-4,
+    cull_backfaces: bool = False,
 ) -> RenderOutput:
     """Soft silhouette (and colour) of B meshes sharing one face list.
 
@@ -833,6 +880,9 @@ def soft_rasterize(
         face_textures: (B, F, T*T, C) or (1, F, T*T, C) per-face texels in the layout of deformable.texels,
             or None for a silhouette only.
         eps: coverage below which a pair is culled (``D = 0``); radius ``sqrt(sigma ln(1/eps - 1))``.
+        cull_backfaces: skip faces turned away from the viewer. For a closed mesh with outward-oriented faces
+            the front faces alone cover its silhouette and hold its visible colour, so this halves the work;
+            only the blur band just outside the silhouette differs (fewer faces blur into it).
     Returns:
         RenderOutput with alpha (B, S, S), rgb (B, S, S, C) or None, and the number of pairs kept.
         Differentiable w.r.t. verts and face_textures.
@@ -844,10 +894,10 @@ def soft_rasterize(
         alpha = verts.new_zeros(B, S, S) + 0.0 * verts.sum()
         rgb = verts.new_zeros(B, S, S, face_textures.shape[-1]) if textured else None
         return RenderOutput(alpha=alpha, rgb=rgb, pairs=0)
-    workers = 1 if verts.device.type != "cpu" else max(1, min(torch.get_num_threads(), _MAX_WORKERS))
+    workers = 1 if verts.device.type != "cpu" else (_WORKERS or max(1, min(torch.get_num_threads(), _MAX_WORKERS)))
     cfg = _Config(faces=faces, S=S, sigma=sigma, gamma=gamma, theta=math.log(1.0 / eps - 1.0),
                   radius=cull_radius(sigma, eps), T=T, workers=workers,
-                  texture_shared=textured and face_textures.shape[0] == 1 and B > 1)
+                  texture_shared=textured and face_textures.shape[0] == 1 and B > 1, cull_backfaces=cull_backfaces)
     out = _SoftRasterFunction.apply(verts, face_textures, cfg)
     alpha, rgb = out if textured else (out, None)
     return RenderOutput(alpha=alpha, rgb=rgb, pairs=cfg.pairs)

@@ -27,23 +27,24 @@ class FitConfig:
     grid: tuple[int, int] = (8, 5)   # (n_az, n_el); 8x5 = 40 hypotheses
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
     prune_to: int = 4
-    prune_round: int = 3             # rounds at the coarse resolution before pruning
-    prune_min_angle: float = 15.0    # kept hypotheses are at least this far apart (degrees; 0 = plain top-k)
+    prune_round: int = 2             # rounds at the coarse resolution before pruning
+    prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
+    prune_min_angle: float = 0.0     # kept hypotheses at least this far apart (degrees); 0 = plain top-k (SPEC 2.3)
     softmin_peakiness: float = 20.0  # SPEC 3
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)
     restart_collapse_deg: float = 10.0   # a hypothesis this close to a better one is re-seeded
     restart_poor_r: float = 0.6          # ... or one whose normalised loss stays above this
     restart_patience: int = 2            # ... for this many consecutive rounds
-    restart_max_evals: int = 60          # nlopt evaluations per restart
-    restart_every: int = 2               # rounds between restart checks (after pruning)
+    restart_max_evals: int = 40          # nlopt evaluations per restart
+    restart_every: int = 3               # rounds between restart checks (after pruning)
     restart_size: int = 48               # resolution of the restart searches
     # --- resolution and schedule ----------------------------------------------------------------------------
     size: int = 128                  # final fitting resolution
     coarse_size: int = 64            # resolution before pruning
     init_sizes: tuple[int, ...] = (32, 64)
-    init_steps: tuple[int, ...] = (30, 15)
-    rounds: int = 14                 # alternation rounds in total (including the coarse ones)
+    init_steps: tuple[int, ...] = (15, 5)
+    rounds: int = 12                 # alternation rounds in total (including the coarse ones)
     passes_per_round: int = 2        # passes over the collection per round
     batch_renders: int = 960         # instances per mini-batch = batch_renders // K
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
@@ -64,6 +65,7 @@ class FitConfig:
     lr_cam_trans: float = 0.01
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06
+    lr_decay: float = 0.85           # per round after pruning
     lr_coef: float = 0.05
     lr_residual: float = 2e-3
     lr_tex_code: float = 0.05

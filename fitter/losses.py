@@ -13,6 +13,7 @@ __all__ = [
     "mask_loss",
     "pixel_l1_loss",
     "ssim_loss",
+    "box_filter",
     "laplacian_loss",
     "deformation_loss",
     "soft_iou",
@@ -50,19 +51,44 @@ def pixel_l1_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor) ->
     return err / (3.0 * mask.sum(dim=(-2, -1))).clamp_min(1.0)
 
 
-def _gaussian_window(size: int, sigma: float, dtype: torch.dtype, device) -> torch.Tensor:
-    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
-    w = torch.exp(-0.5 * (x / sigma) ** 2)
-    return w / w.sum()
+def box_filter(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean over a ``window x window`` box around each pixel, windows clipped at the border.
+
+    Args:
+        x: (N, C, H, W)
+    Returns:
+        (N, C, H, W)
+    """
+    r = window // 2
+
+    def along(v: torch.Tensor, dim: int) -> torch.Tensor:
+        n = v.shape[dim]
+        c = v.cumsum(dim)
+        last = c.narrow(dim, n - 1, 1)
+        # window sum at i = c[min(i + r, n - 1)] - c[i - r - 1] (0 before the start)
+        ahead = torch.cat([c.narrow(dim, r, n - r)] + [last] * r, dim) if r < n else last.expand_as(c)
+        zeros = torch.zeros_like(c.narrow(dim, 0, min(r + 1, n)))
+        behind = torch.cat((zeros, c.narrow(dim, 0, n - r - 1)), dim) if r + 1 < n else zeros.narrow(dim, 0, n)
+        idx = torch.arange(n, device=v.device, dtype=v.dtype)
+        count = ((idx + r).clamp(max=n - 1) - (idx - r).clamp(min=0) + 1).view((-1, 1) if dim == 2 else (-1,))
+        return (ahead - behind) / count
+
+    return along(along(x, 2), 3)
 
 
-def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window: int = 7,
-              sigma: float = 1.5) -> torch.Tensor:
+def box_filter_reference(x: torch.Tensor, window: int) -> torch.Tensor:
+    """:func:`box_filter` by average pooling (O(window^2) per pixel), for tests."""
+    return F.avg_pool2d(x, window, stride=1, padding=window // 2, count_include_pad=False)
+
+
+def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window: int = 7) -> torch.Tensor:
     """Structural term ``1 - SSIM`` of the masked images, averaged over the mask (Wang et al. 2004).
 
     Replaces the reference's ImageNet AlexNet distance, which cannot be downloaded here (SPEC 4.2):
     SSIM compares local means, contrasts and correlations, so it rewards texture structure aligned with the
-    image rather than mean colour alone.
+    image rather than mean colour alone. It is computed on luminance (Rec. 601 weights), since colour is already
+    in the L1 term, with a square ``window`` (the box-window variant of SSIM): through cumulative sums a box filter
+    costs the same for any window, many times less than a Gaussian depthwise convolution and its backward.
 
     Args:
         rgb: (..., H, W, 3), image: (..., H, W, 3), mask: (..., H, W)
@@ -71,15 +97,11 @@ def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window
     """
     lead = rgb.shape[:-3]
     H, W = rgb.shape[-3:-1]
-    m = mask[..., None]
-    a = (rgb * m).reshape(-1, H, W, 3).permute(0, 3, 1, 2)
-    b = (image * m).expand_as(rgb).reshape(-1, H, W, 3).permute(0, 3, 1, 2)
-    g = _gaussian_window(window, sigma, rgb.dtype, rgb.device)
-    C = a.shape[1]
+    luma = rgb.new_tensor([0.299, 0.587, 0.114])
+    a = ((rgb @ luma) * mask).reshape(-1, 1, H, W)
+    b = ((image @ luma) * mask).expand(rgb.shape[:-1]).reshape(-1, 1, H, W)
 
-    def blur(x: torch.Tensor) -> torch.Tensor:
-        x = F.conv2d(x, g.view(1, 1, 1, -1).expand(C, 1, 1, window), padding=(0, window // 2), groups=C)
-        return F.conv2d(x, g.view(1, 1, -1, 1).expand(C, 1, window, 1), padding=(window // 2, 0), groups=C)
+    blur = lambda x: box_filter(x, window)  # noqa: E731
 
     mu_a, mu_b = blur(a), blur(b)
     var_a = blur(a * a) - mu_a ** 2
@@ -88,7 +110,7 @@ def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     ssim = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))
     mm = mask.expand(rgb.shape[:-1]).reshape(-1, 1, H, W)
-    per = ((1.0 - ssim).mean(dim=1, keepdim=True) * mm).sum(dim=(1, 2, 3)) / mm.sum(dim=(1, 2, 3)).clamp_min(1.0)
+    per = ((1.0 - ssim) * mm).sum(dim=(1, 2, 3)) / mm.sum(dim=(1, 2, 3)).clamp_min(1.0)
     return per.reshape(lead)
 
 

@@ -161,7 +161,7 @@ def axis_angle_to_quat(omega: torch.Tensor) -> torch.Tensor:
 
 def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
                       image_size: int, sigma: float, gamma: float, face_textures: torch.Tensor | None = None,
-                      flip: bool = False):
+                      flip: bool = False, cull_backfaces: bool = True):
     """Render every instance under each of its hypotheses.
 
     Args:
@@ -170,6 +170,7 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor,
         s: (B, K), t: (B, K, 2), q: (B, K, 4) NDC cameras.
         face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
         flip: render with the reflection cameras of SPEC 1.6 (the mirrored image of the mirrored object).
+        cull_backfaces: skip faces turned away from the camera (the template is closed and outward-oriented).
     Returns:
         alpha (B, K, S, S) and rgb (B, K, S, S, 3) or None.
     """
@@ -184,7 +185,8 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor,
     if face_textures is not None:
         ft = face_textures if face_textures.dim() == 5 else face_textures[:, None]
         tex = ft.expand(B, K, *ft.shape[2:]).reshape(B * K, *ft.shape[2:])
-    out = soft_rasterize(proj, faces, image_size, sigma=sigma, gamma=gamma, face_textures=tex)
+    out = soft_rasterize(proj, faces, image_size, sigma=sigma, gamma=gamma, face_textures=tex,
+                         cull_backfaces=cull_backfaces)
     S = image_size
     alpha = out.alpha.reshape(B, K, S, S)
     rgb = None if out.rgb is None else out.rgb.reshape(B, K, S, S, -1)
@@ -207,7 +209,7 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
     K = q.shape[0]
     s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
     proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=verts.dtype), q)
-    alpha = soft_rasterize(proj, faces, image_size, sigma=sigma).alpha        # (K, S0, S0)
+    alpha = soft_rasterize(proj, faces, image_size, sigma=sigma, cull_backfaces=True).alpha   # (K, S0, S0)
     area_k, cen_k = _moments(alpha)
     area_m, cen_m = _moments(masks.to(verts.dtype))
     ratio = (area_m[:, None] / area_k[None].clamp_min(1e-8)).sqrt()            # (N, K)

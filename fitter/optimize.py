@@ -317,6 +317,18 @@ class CollectionFitter:
     # ------------------------------------------------------------------------------------------------------------
     # the whole schedule
     # ------------------------------------------------------------------------------------------------------------
+    def _set_learning_rates(self, r: int, cam_opt, inst_opt, shared_opt) -> None:
+        """Learning rates decay geometrically after pruning, so hypotheses settle instead of oscillating at lr."""
+        cfg = self.cfg
+        f = cfg.lr_decay ** max(0, r - cfg.prune_round + 1)
+        cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr = \
+            f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale
+        base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex}
+        for name, o in inst_opt.items():
+            o.lr = f * base[name]
+        for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex)):
+            group["lr"] = f * lr
+
     def round_size(self, r: int) -> int:
         return self.cfg.coarse_size if r < self.cfg.prune_round else self.cfg.size
 
@@ -334,6 +346,10 @@ class CollectionFitter:
         if state.round == 0 and not state.history and initialise:
             t0 = time.time()
             self.initialise_multiplex(state)
+            # The mask-only losses already rule most grid cells out; keeping the best few of the 40 makes the
+            # texture-aware coarse rounds several times cheaper with almost no loss of the best hypothesis.
+            if cfg.prune_init_to < state.multiplex.k:
+                state.multiplex = state.multiplex.prune(cfg.prune_init_to, cfg.prune_min_angle)
             state.history.append(self._log_entry(state, -1, cfg.init_sizes[-1], {}, time.time() - t0))
             if on_round is not None:
                 on_round(state)
@@ -353,6 +369,7 @@ class CollectionFitter:
                 state.multiplex = state.multiplex.prune(cfg.prune_to, cfg.prune_min_angle)
                 cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot)
             size = self.round_size(r)
+            self._set_learning_rates(r, cam_opt, inst_opt, shared_opt)
             flip = cfg.texture and cfg.flip_texture and r >= cfg.prune_round
             stats = {}
             for p in _progress(range(cfg.passes_per_round), self.progress, desc=f"round {r + 1}/{cfg.rounds} {size}px",

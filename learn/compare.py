@@ -63,8 +63,8 @@ class CompareConfig:
 
     split: str = "test"
     methods: tuple[str, ...] = METHODS
-    refine_rounds: int = 2
-    refine_passes: int = 2
+    refine_rounds: int = 4
+    refine_passes: int = 3
     hypotheses: int = 4
     spread: float = 45.0
     optimize_overrides: dict = field(default_factory=dict)

@@ -70,7 +70,7 @@ class TrainConfig:
     aug_scale: float = 0.1
     aug_jitter: float = 0.05
     aug_mirror: float = 0.5
-    aug_rotate: float = 10.0           # degrees of in-plane rotation
+    aug_rotate: float = 0.0            # degrees of in-plane rotation (10 hurt g on the synthetic demo)
     mask_input: float = 0.75           # probability that a sample's background is whitened with its mask (inference
                                        # whitens it whenever a mask is given; the rest keeps clutter for mask-free use)
     # --- loss weights ---

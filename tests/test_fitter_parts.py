@@ -113,3 +113,10 @@ def test_prune_with_suppression_keeps_distinct_hypotheses():
     assert float(plain.pairwise_angles()[0, 0, 1]) < 31.0
     assert float(nms.pairwise_angles()[0, 0, 1]) >= 40.0
     assert rotation_error_deg(nms.q[0, 1], mp.q[0, 20]) < 1e-3
+
+
+def test_box_filter_matches_average_pooling():
+    from fitter.losses import box_filter, box_filter_reference
+    x = torch.rand(3, 2, 17, 12, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    for w in (3, 7):
+        assert torch.allclose(box_filter(x, w), box_filter_reference(x, w), atol=1e-12)

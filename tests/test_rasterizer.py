@@ -110,6 +110,33 @@ def test_fast_matches_dense_reference_values_and_gradients():
             assert float((a - b).abs().max()) <= 1e-6 * max(1.0, float(b.abs().max()))
 
 
+@pytest.mark.parametrize("shared_texture", [False, True])
+def test_many_chunks_over_several_workers_match_one_chunk(monkeypatch, shared_texture):
+    X, faces, s, t, q = _sphere(B=3, subdivisions=2, seed=12)
+    verts = project(X, s, t, q)
+    g = torch.Generator().manual_seed(13)
+    tex = torch.rand(1 if shared_texture else 3, faces.shape[0], 9, 3, generator=g, dtype=F64)
+    wa = torch.randn(3, 32, 32, generator=g, dtype=F64)
+    wc = torch.randn(3, 32, 32, 3, generator=g, dtype=F64)
+
+    def render():
+        v, tx = verts.clone().requires_grad_(), tex.clone().requires_grad_()
+        out = soft_rasterize(v, faces, 32, sigma=3e-4, face_textures=tx)
+        grads = torch.autograd.grad((out.alpha * wa).sum() + (out.rgb * wc).sum(), (v, tx))
+        return out, grads
+
+    monkeypatch.setattr(rz, "_WORKERS", 1)
+    one, g_one = render()
+    monkeypatch.setattr(rz, "_CHUNK_PAIRS", 200)  # dozens of chunks ...
+    monkeypatch.setattr(rz, "_WORKERS", 3)  # ... split over three worker threads
+    many, g_many = render()
+    assert many.pairs == one.pairs
+    assert torch.allclose(many.alpha, one.alpha, atol=1e-12)
+    assert torch.allclose(many.rgb, one.rgb, atol=1e-12)
+    for a, b in zip(g_many, g_one):
+        assert torch.allclose(a, b, atol=1e-9)
+
+
 def test_collinear_face_is_finite_and_matches_reference():
     verts, faces, _ = _random_mesh(B=1, V=10, F=4, seed=11)
     verts[:, 9] = 0.5 * (verts[:, 7] + verts[:, 8])
@@ -260,3 +287,24 @@ def test_cuda_matches_cpu():
     gpu = soft_rasterize(verts.cuda(), faces.cuda(), 20, sigma=2e-3, face_textures=tex.cuda())
     assert torch.allclose(gpu.alpha.cpu(), cpu.alpha, atol=1e-9)
     assert torch.allclose(gpu.rgb.cpu(), cpu.rgb, atol=1e-9)
+
+
+def test_backface_culling_matches_reference_and_keeps_the_silhouette():
+    import trimesh
+    from deformable.cameras import project, random_rotation_quats
+    from deformable.rasterizer import soft_rasterize, soft_rasterize_reference
+    sphere = trimesh.creation.icosphere(1)
+    v = torch.tensor(sphere.vertices, dtype=torch.float64)[None] * torch.tensor([0.6, 0.4, 0.5], dtype=torch.float64)
+    f = torch.tensor(sphere.faces, dtype=torch.long)
+    q = random_rotation_quats(2, torch.Generator().manual_seed(0), dtype=torch.float64)
+    proj = project(v.expand(2, -1, -1), torch.ones(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), q)
+    tex = torch.rand(2, f.shape[0], 1, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    full = soft_rasterize(proj, f, 24, sigma=1e-5, face_textures=tex)
+    fast = soft_rasterize(proj, f, 24, sigma=1e-5, face_textures=tex, cull_backfaces=True)
+    ref = soft_rasterize_reference(proj, f, 24, sigma=1e-5, face_textures=tex, cull_backfaces=True)
+    assert torch.allclose(fast.alpha, ref.alpha, atol=1e-6) and torch.allclose(fast.rgb, ref.rgb, atol=1e-6)
+    assert fast.pairs < 0.65 * full.pairs
+    # the silhouette (and the visible colour inside it) is the same; only the blur band differs slightly
+    assert ((fast.alpha > 0.5) != (full.alpha > 0.5)).float().mean() < 0.01
+    inside = fast.alpha > 0.99
+    assert torch.allclose(fast.rgb[inside], full.rgb[inside], atol=1e-3)
