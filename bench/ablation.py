@@ -50,13 +50,18 @@ def main() -> int:
         t0 = time.time()
         s = fit_collection(col, Path(a.out) / key, cfg, device=a.device, report=False, progress=False)
         m = s.get("metrics", {})
-        rows[name] = {"seconds": round(time.time() - t0, 1), **{k: m.get(k) for k in (
-            "rot_err_mean", "rot_err_median", "w_az", "w_az_wrap", "w_el", "entropy", "iou_soft", "shape_error",
-            "shape_error_template")}, "restarts": s.get("restarts"), "restarts_improved": s.get("restarts_improved")}
+        cam, masks, shape = m.get("cameras") or {}, m.get("masks") or {}, m.get("shape") or {}
+        rows[name] = {"seconds": round(time.time() - t0, 1), "rot_err_mean": cam.get("rotation_mean"),
+                      "rot_err_median": cam.get("rotation_median"), "w_az": cam.get("w_az"),
+                      "w_az_wrap": cam.get("w_az_wrap"), "w_el": cam.get("w_el"), "entropy": cam.get("entropy_pred"),
+                      "entropy_gt": cam.get("entropy_gt"), "iou_soft": masks.get("soft"),
+                      "shape_error": shape.get("mean"), "shape_error_template": shape.get("template_mean"),
+                      "restarts": s.get("restarts"), "restarts_final_best": s.get("restarts_final_best")}
         print(name, json.dumps(rows[name]), flush=True)
     Path(a.out).mkdir(parents=True, exist_ok=True)
     (Path(a.out) / "ablation.json").write_text(json.dumps(rows, indent=2))
-    cols = ["rot_err_mean", "rot_err_median", "w_az", "w_el", "entropy", "iou_soft", "shape_error", "restarts", "seconds"]
+    cols = ["rot_err_mean", "rot_err_median", "w_az", "w_az_wrap", "w_el", "entropy", "iou_soft", "shape_error",
+            "shape_error_template", "restarts", "seconds"]
     print("\n| variant | " + " | ".join(cols) + " |")
     print("|---" * (len(cols) + 1) + "|")
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731

@@ -83,6 +83,7 @@ class Prepared:
     collection: Path
     template: Path
     overrides: dict = field(default_factory=dict)
+    config_file: Path | None = None  # the category's FitConfig file, used when --config is not given
     notes: list[str] = field(default_factory=list)
     extra: dict = field(default_factory=dict)  # whatever the analysis step needs
 
@@ -113,6 +114,7 @@ def prepare_ners_car(data: Path, out: Path, args) -> Prepared:
     ids = write_ners_collection(src, out / "collection", camera="camera_optimized", frame=P)
     tmpl = write_reoriented_mesh(car, out / "templates" / "car_reoriented.obj", P)
     return Prepared(out / "collection", tmpl, overrides={"grid": (8, 1), "elevation": 20.0},
+                    config_file=ROOT / "configs" / "car.json",
                     notes=["cameras.json = NeRS camera_optimized (estimates, not ground truth), in the template frame",
                            f"{len(ids)} photos"],
                     extra={"P": P, "annotations": src / "annotations_ners.json"})
@@ -187,6 +189,16 @@ def _round(x, nd=2):
     return x
 
 
+def azel_errors(R_fit: np.ndarray, R_ref: np.ndarray) -> dict:
+    """Viewing-sphere errors: median |azimuth| (wrapped) and |elevation| differences, and the elevation gain
+    (least-squares slope of fitted on reference elevation; > 1 means elevations are exaggerated)."""
+    a, b = _azel(R_fit), _azel(R_ref)
+    daz = (a[:, 0] - b[:, 0] + 180.0) % 360.0 - 180.0
+    gain = float(np.polyfit(b[:, 1], a[:, 1], 1)[0]) if np.ptp(b[:, 1]) > 1.0 else None
+    return {"az_median": float(np.median(np.abs(daz))), "el_median": float(np.median(np.abs(a[:, 1] - b[:, 1]))),
+            "el_bias": float(np.mean(a[:, 1] - b[:, 1])), "el_gain": gain}
+
+
 def compare_rotations(R_fit: np.ndarray, R_ref: np.ndarray, hyps: list[np.ndarray] | None = None) -> dict:
     """Absolute (same frame), relative (frame free) and aligned errors of fitted against reference rotations."""
     from fitter.thirdparty import geodesic_deg
@@ -201,6 +213,7 @@ def compare_rotations(R_fit: np.ndarray, R_ref: np.ndarray, hyps: list[np.ndarra
         "n_pairs": rel["n_pairs"],
         "aligned": al.summary(), "alignment_angle_deg": float(geodesic_deg(al.Q, np.eye(3))),
         "per_view_relative_median": rel["per_view"].tolist(), "per_view_aligned": al.errors.tolist(),
+        "azel_aligned": azel_errors(R_fit, R_ref @ al.Q),
     }
     if hyps is not None:  # the best hypothesis of each multiplex against the aligned reference: was it there?
         orc = np.array([geodesic_deg(H, R_ref[i] @ al.Q).min() for i, H in enumerate(hyps)])
@@ -261,15 +274,29 @@ ANALYSE = {"ners_car": analyse_ners_car, "softras_car": analyse_softras_car}
 # ----------------------------------------------------------------------------------------------------------------
 # Running and printing
 # ----------------------------------------------------------------------------------------------------------------
-def _config(args, overrides: dict) -> FitConfig:
-    cfg = FitConfig.load(args.config) if args.config else FitConfig()
+def _config(args, prep: Prepared) -> tuple[FitConfig, str]:
+    """The FitConfig of one collection and where its base came from."""
+    base = args.config or (prep.config_file if prep.config_file is not None and prep.config_file.is_file() else None)
+    cfg = FitConfig.load(base) if base else FitConfig()
     if args.fast:
         for k, v in FAST.items():
             setattr(cfg, k, v)
-    for k, v in overrides.items():
+    for k, v in prep.overrides.items():
         setattr(cfg, k, v)
     cfg.symmetry_axis = 0  # every template here is in our frame (x = left-right)
-    return cfg
+    return cfg, str(base) if base else "FitConfig defaults"
+
+
+def _git_state() -> str:
+    """The commit the fitter ran at, with '+dirty' when fitter/ or deformable/ have uncommitted changes."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "fitter", "deformable"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return head + ("+dirty" if dirty else "") if head else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 def run_one(name: str, data: Path, out_root: Path, args) -> dict:
@@ -284,16 +311,17 @@ def run_one(name: str, data: Path, out_root: Path, args) -> dict:
     except Skip as e:
         print(f"[{name}] skipped: {e}", flush=True)
         return {**rec, "status": "skipped", "reason": str(e)}
-    cfg = _config(args, prep.overrides)
+    cfg, base = _config(args, prep)
     run = out / "run"
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out / "fit_config.json")
     cmd = (f"OMP_NUM_THREADS=1 python scripts/fit_collection.py {prep.collection} --out {run} "
            f"--template {prep.template} --config {out / 'fit_config.json'} --quiet")
     rec.update(collection=str(prep.collection), template=str(prep.template), run=str(run), command=cmd,
-               notes=prep.notes, config={k: getattr(cfg, k) for k in ("grid", "elevation", "size", "rounds",
+               notes=prep.notes, git=_git_state(), config_base=base, config={k: getattr(cfg, k) for k in ("grid", "elevation", "size", "rounds",
                                                                       "coarse_size", "prune_round", "init_sizes")})
-    print(f"[{name}] {'; '.join(prep.notes)}\n  $ {cmd}", flush=True)
+    print(f"[{name}] {'; '.join(prep.notes)}; config: {base}{' + --fast' if args.fast else ''}; "
+          f"code {rec['git']}\n  $ {cmd}", flush=True)
     try:
         summary = fit_collection(prep.collection, run, cfg, template=prep.template, device=args.device,
                                  report=not args.no_report, progress=False)
@@ -306,7 +334,15 @@ def run_one(name: str, data: Path, out_root: Path, args) -> dict:
     hist = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     rec["last_round"] = hist[-1] if hist else None
     ids = sorted(json.loads((run / "cameras.json").read_text()))
-    rec["azel_fit"] = _azel(_read_run_rotations(run, ids)).tolist()
+    R_fit = _read_run_rotations(run, ids)
+    rec["azel_fit"] = _azel(R_fit).tolist()
+    gt_path = prep.collection / "cameras.json"
+    if gt_path.is_file():  # every collection here with cameras.json has them in the template's frame
+        gt = json.loads(gt_path.read_text())
+        common = [k for k, i in enumerate(ids) if i in gt]
+        if common:
+            R_gt = np.stack([np.asarray(gt[ids[k]]["R"], dtype=np.float64) for k in common])
+            rec["azel_errors"] = azel_errors(R_fit[common], R_gt)
     if name in ANALYSE:
         try:
             rec["viewpoints"] = ANALYSE[name](prep, run)
@@ -346,6 +382,10 @@ def print_table(rec: dict) -> None:
     s = m.get("shape")
     if s:
         rows += [("shape error fit / template", f"{_fmt(s['mean'], '.4f')} / {_fmt(s['template_mean'], '.4f')}")]
+    ae = rec.get("azel_errors")
+    if ae:
+        rows += [("az / el error median, el bias, el gain", f"{_fmt(ae['az_median'])} / {_fmt(ae['el_median'])}, "
+                  f"{_fmt(ae['el_bias'])}, {_fmt(ae['el_gain'])}")]
     lr = rec.get("last_round") or {}
     if "rot_err_oracle" in lr:
         rows += [("multiplex oracle rotation error (deg)", _fmt(lr["rot_err_oracle"]))]

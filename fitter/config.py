@@ -39,6 +39,7 @@ class FitConfig:
     restart_max_evals: int = 40          # nlopt evaluations per restart
     restart_every: int = 3               # rounds between restart checks (after pruning)
     restart_size: int = 48               # resolution of the restart searches
+    restart_max_per_check: int = 16      # restarts per check at most (poor ones first)
     # --- resolution and schedule ----------------------------------------------------------------------------
     size: int = 128                  # final fitting resolution
     coarse_size: int = 64            # resolution before pruning

@@ -35,11 +35,12 @@ def _normalised_losses(mp, use_texture: bool) -> torch.Tensor:
 
 
 @torch.no_grad()
-def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, use_texture: bool):
+def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, use_texture: bool,
+                       max_restarts: int | None = None):
     """Which hypothesis of each instance to re-seed, if any.
 
-    Updates ``mp.poor_rounds``. At most one hypothesis per instance per check (the worst offender) keeps the
-    search cost bounded.
+    Updates ``mp.poor_rounds``. At most one hypothesis per instance per check (the worst offender), and at most
+    ``max_restarts`` in all (poor ones first, then collapsed ones, worst first), keep the search cost bounded.
 
     Returns:
         list of (instance, hypothesis, reason).
@@ -59,14 +60,16 @@ def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, us
         elif stale[n].any():
             k = int(torch.where(stale[n], r[n], torch.full_like(r[n], -1)).argmax())
             out.append((n, k, "poor"))
-    return out
+    out.sort(key=lambda c: (c[2] != "poor", -float(r[c[0], c[1]])))
+    return out if max_restarts is None else out[:max_restarts]
 
 
 @torch.no_grad()
 def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
     """Re-seed collapsed or poor hypotheses with an nlopt global search; returns one event per restart."""
     cfg, mp, model, inst = fitter.cfg, state.multiplex, state.model, state.instances
-    todo = restart_candidates(mp, cfg.restart_collapse_deg, cfg.restart_poor_r, cfg.restart_patience, cfg.texture)
+    todo = restart_candidates(mp, cfg.restart_collapse_deg, cfg.restart_poor_r, cfg.restart_patience, cfg.texture,
+                              cfg.restart_max_per_check)
     if not todo:
         return []
     d = fitter.at_size(size)

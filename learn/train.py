@@ -71,7 +71,7 @@ class TrainConfig:
     aug_jitter: float = 0.05
     aug_mirror: float = 0.5
     aug_rotate: float = 0.0            # degrees of in-plane rotation (10 hurt g on the synthetic demo)
-    mask_input: float = 0.75           # probability that a sample's background is whitened with its mask (inference
+    mask_input: float = 0.8            # probability that a sample's background is whitened with its mask (inference
                                        # whitens it whenever a mask is given; the rest keeps clutter for mask-free use)
     # --- loss weights ---
     w_coef: float = 1.0
@@ -82,6 +82,7 @@ class TrainConfig:
     w_mask: float = 1.0
     w_pixel: float = 0.5
     render_size: int = 32              # resolution of the render losses (0 disables them)
+    render_camera_grad: bool = False   # let the render losses move g too (off: they train f only; g is distilled)
     render_samples: int = 4            # samples of each batch that are rendered (the soft rasteriser dominates
                                        # the step time on a CPU); 0 = all
     seed: int = 0
@@ -186,7 +187,10 @@ class _Objective:
             r = slice(0, cfg.render_samples if cfg.render_samples > 0 else len(rows))
             R = cfg.render_size
             img_r, msk_r = resize_batch(batch.images[r], batch.masks[r], R)
-            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, pred.s[r], pred.t[r], pred.q[r], R)
+            cam = (pred.s[r], pred.t[r], pred.q[r])
+            if not cfg.render_camera_grad:
+                cam = tuple(x.detach() for x in cam)
+            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, *cam, R)
             n_r = alpha.shape[0]
             pad = total.new_zeros(len(rows) - n_r)
             scale = len(rows) / n_r  # so the batch mean weighs the rendered samples as the whole batch

@@ -25,7 +25,7 @@ def small_config(**kw) -> FitConfig:
 def collection(tmp_path_factory):
     out = tmp_path_factory.mktemp("syn")
     cams = CameraDistribution(width=(120, 150), height=(100, 130))
-    make_collection(out, SyntheticConfig(n=24, n_test=0, seed=3, camera=cams, mc_resolution=64), sheet=False)
+    make_collection(out, SyntheticConfig(n=20, n_test=0, seed=3, camera=cams, mc_resolution=64), sheet=False)
     return out
 
 
@@ -57,7 +57,7 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
     for name in ("cameras.json", "multiplex.json", "model/mean.obj", "model/model.npz", "log.jsonl",
                  "config.json", "checkpoint.pt"):
         assert (run / name).exists(), name
-    assert len(list((run / "instances").glob("*.obj"))) == 24
+    assert len(list((run / "instances").glob("*.obj"))) == 20
     mp = json.loads((run / "multiplex.json").read_text())
     assert all(abs(sum(h["weight"] for h in hyps) - 1.0) < 1e-4 for hyps in mp.values())
 

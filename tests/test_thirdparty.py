@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deformable.cameras import PixelCamera
 from fitter.collection import load_collection
 from fitter.thirdparty import (
     P3D_TO_CMFIT,
@@ -317,3 +316,48 @@ def test_softras_real_collection_masks(tmp_path):
     col = load_collection(tmp_path / "sr")
     for iid in ids:
         assert 20 < col.load(iid).mask.sum() < 64 * 64 / 2
+
+
+# ------------------------------------------------------------------------------------------------ the bench script
+def _bench_module():
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "bench" / "real_collections.py"
+    spec = importlib.util.spec_from_file_location("real_collections_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    import sys
+
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_skips_absent_data_and_refuses_repo_out(tmp_path, capsys):
+    bench = _bench_module()
+    assert bench.main(["--which", "shoes10,ners_car,softras_car,cub_synthetic", "--data", str(tmp_path / "none"),
+                       "--out", str(tmp_path / "out"), "--no-report"]) == 0
+    res = json.loads((tmp_path / "out" / "real_collections.json").read_text())
+    assert {r["status"] for r in res.values()} == {"skipped"}
+    assert all("data absent" in r["reason"] for r in res.values())
+    with pytest.raises(SystemExit):
+        bench.main(["--which", "shoes10", "--out", str(Path(__file__).parents[1] / "tmp_out")])
+    assert "inside the repository" in capsys.readouterr().err
+
+
+def test_bench_prepares_real_collections_in_our_frame(tmp_path):
+    """Without fitting: the prepared collections load, templates come out with x = left-right and z = up."""
+    _need(DATA / "collections" / "ners_car")
+    _need(DATA / "collections" / "shoes10")
+    bench = _bench_module()
+    from deformable.io import load_mesh
+
+    class A:
+        softras_stride, softras_template, cub_n = 40, "aeroplane", 6
+
+    for name, (lr, length, up) in {"ners_car": (0.78, 2.0, 0.58), "shoes10": (0.11, 0.31, 0.2)}.items():
+        prep = bench.PREPARE[name](DATA, tmp_path / name, A)
+        col = load_collection(prep.collection)
+        assert len(col.ids) in (8, 10)
+        ext = np.ptp(load_mesh(prep.template)[0], axis=0)
+        np.testing.assert_allclose(ext / ext.max(), np.array([lr, length, up]) / max(lr, length, up), atol=0.03)
+        assert not (Path(__file__).parents[1] in Path(prep.collection).resolve().parents)
