@@ -41,7 +41,7 @@ def _cpu_seconds() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, warmup: int = 1):
+def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, warmup: int = 1, cull: bool = False):
     """Median wall and process-CPU seconds of one call (forward, or forward + backward), and the pairs kept."""
     target_a = torch.rand(verts.shape[0], size, size, dtype=verts.dtype)
     walls, cpus, pairs = [], [], 0
@@ -49,7 +49,7 @@ def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, 
         v = verts.detach().requires_grad_(backward)
         tex = None if textures is None else textures.detach().requires_grad_(backward)
         c0, t0 = _cpu_seconds(), time.perf_counter()
-        out = soft_rasterize(v, faces, size, sigma=sigma, face_textures=tex)
+        out = soft_rasterize(v, faces, size, sigma=sigma, face_textures=tex, cull_backfaces=cull)
         if backward:
             loss = ((out.alpha - target_a) ** 2).mean()
             if out.rgb is not None:
@@ -72,6 +72,7 @@ def main() -> None:
     ap.add_argument("--texels", type=int, default=6, help="T: T*T texels per face")
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--float64", action="store_true")
+    ap.add_argument("--cull-backfaces", action="store_true", help="skip faces turned away (what the fitter uses)")
     ap.add_argument("--modes", nargs="+", default=["silhouette", "textured"], choices=["silhouette", "textured"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -88,8 +89,8 @@ def main() -> None:
                 if mode == "textured":
                     tex = torch.rand(batch, faces.shape[0], args.texels ** 2, 3, dtype=dtype)
                 reps = args.reps if batch > 1 else 3 * args.reps
-                tf, cf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps)
-                tb, cb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps)
+                tf, cf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps, cull=args.cull_backfaces)
+                tb, cb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps, cull=args.cull_backfaces)
                 fwd = f"{1e3 * tf / batch:.2f} ({1e3 * cf / batch:.2f})"
                 both = f"{1e3 * tb / batch:.2f} ({1e3 * cb / batch:.2f})"
                 print(f"{mode:10s} {size:4d} {batch:3d} {fwd:>15s} {both:>15s} {pairs / batch:13.0f}", flush=True)
