@@ -194,7 +194,7 @@ def azel_errors(R_fit: np.ndarray, R_ref: np.ndarray) -> dict:
     (least-squares slope of fitted on reference elevation; > 1 means elevations are exaggerated)."""
     a, b = _azel(R_fit), _azel(R_ref)
     daz = (a[:, 0] - b[:, 0] + 180.0) % 360.0 - 180.0
-    gain = float(np.polyfit(b[:, 1], a[:, 1], 1)[0]) if np.ptp(b[:, 1]) > 1.0 else None
+    gain = float(np.polyfit(b[:, 1], a[:, 1], 1)[0]) if np.ptp(b[:, 1]) > 20.0 else None
     return {"az_median": float(np.median(np.abs(daz))), "el_median": float(np.median(np.abs(a[:, 1] - b[:, 1]))),
             "el_bias": float(np.mean(a[:, 1] - b[:, 1])), "el_gain": gain}
 

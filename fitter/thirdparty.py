@@ -483,7 +483,8 @@ def write_softras_collection(source_npy: str | os.PathLike, camera_npy: str | os
     return ids
 
 
-def link_folder_collection(src: str | os.PathLike, out: str | os.PathLike, subdirs: Sequence[str] = ("images", "masks")) -> Path:
+def link_folder_collection(src: str | os.PathLike, out: str | os.PathLike,
+                           subdirs: Sequence[str] = ("images", "masks")) -> Path:
     """Make ``out`` a folder-layout collection whose ``images/`` and ``masks/`` are links to ``src``'s (nothing is
     copied, so third-party files stay where they are and their licences are respected).
 

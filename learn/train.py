@@ -85,6 +85,7 @@ class TrainConfig:
     render_camera_grad: bool = False   # let the render losses move g too (off: they train f only; g is distilled)
     render_samples: int = 4            # samples of each batch that are rendered (the soft rasteriser dominates
                                        # the step time on a CPU); 0 = all
+    bn_recalibrate: int = 4            # passes over the data to recompute BatchNorm statistics at the end (0: off)
     seed: int = 0
 
     def augmentation(self) -> Augmentation:
@@ -240,6 +241,34 @@ def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, ma
     return {"rot_err_mean": float(e.mean()), "rot_err_median": float(e.median()), "n": int(e.numel())}
 
 
+@torch.no_grad()
+def recalibrate_batchnorm(net: AmortizedNet, bank: CropBank, aug: Augmentation, mask_input: float, device,
+                          passes: int = 4, batch: int = 32, seed: int = 0) -> None:
+    """Replace every BatchNorm's running statistics by exact averages over ``passes`` augmented passes of the bank.
+
+    The running averages of training (momentum 0.1 over small batches) jitter from epoch to epoch, which on a
+    small collection moves g's predictions by tens of degrees; averaging over the whole data set removes that.
+    """
+    bns = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    net.train()
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(passes):
+        for rows in _batches(len(bank), batch, g):
+            b = bank.sample(rows, aug, g, device=device)
+            images = b.images
+            if mask_input > 0:
+                use = torch.rand(len(rows), generator=g) < mask_input
+                images = torch.where(use.to(images.device)[:, None, None, None], on_white(images, b.masks), images)
+            net(images)
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    net.eval()
+
+
 def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = None, out_dir: str | Path | None = None,
                     config: TrainConfig | None = None, device: str = "cpu", resume: bool = False,
                     progress: bool = True, val_split: str | None = None) -> dict:
@@ -351,6 +380,17 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         with open(out / "log.jsonl", "w") as f:
             for e in history:
                 f.write(json.dumps(e) + "\n")
+    if cfg.bn_recalibrate > 0 and cfg.epochs > 0 and start_epoch < cfg.epochs:
+        recalibrate_batchnorm(net, bank, aug, cfg.mask_input, dev, passes=cfg.bn_recalibrate, seed=cfg.seed)
+        final = {"epoch": cfg.epochs, "bn_recalibrated": True}
+        if val_bank is not None:
+            final["val"] = _evaluate_split(net, val_bank, col.cameras, dev, cfg.mask_input > 0)
+        history.append(final)
+        log.info("after BatchNorm recalibration: %s", json.dumps(final))
+        _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
+                      "epoch": cfg.epochs, "run": str(run)}, out / "weights.pt")
+        with open(out / "log.jsonl", "a") as f:
+            f.write(json.dumps(final) + "\n")
     if not (out / "weights.pt").is_file():  # zero epochs asked: still leave loadable (untrained) weights
         _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
                       "epoch": 0, "run": str(run)}, out / "weights.pt")

@@ -299,6 +299,8 @@ def test_tiny_training_run_loss_falls_and_resumes(toy, trained, tmp_path):
     cfg, summary = trained
     out = toy["run"] / "amortized"
     log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert log[-1].get("bn_recalibrated")
+    log = [e for e in log if "loss" in e]
     assert len(log) == cfg.epochs
     first, last = np.mean([e["loss"] for e in log[:2]]), np.mean([e["loss"] for e in log[-2:]])
     assert last < 0.6 * first, (first, last)
@@ -311,6 +313,7 @@ def test_tiny_training_run_loss_falls_and_resumes(toy, trained, tmp_path):
     more = dataclasses.replace(cfg, epochs=3)
     train_amortized(toy["run"], toy["coll"], tmp_path / "a", more, resume=True, progress=False)
     log2 = [json.loads(x) for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    log2 = [e for e in log2 if "loss" in e]
     assert [e["epoch"] for e in log2] == [0, 1, 2]
     with pytest.raises(ValueError, match="other settings"):
         train_amortized(toy["run"], toy["coll"], tmp_path / "a", dataclasses.replace(more, lr=1.0, epochs=4),
