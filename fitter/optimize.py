@@ -183,9 +183,9 @@ class CollectionFitter:
         return list(perm.split(max(1, n_per_batch)))
 
     def initialise_multiplex(self, state: FitState) -> None:
-        """Stage A: all hypotheses descend the template's silhouette loss, coarse to fine."""
+        """Stage A: all hypotheses descend the mean shape's (initially the template's) silhouette loss, coarse to fine."""
         cfg, mp = self.cfg, state.multiplex
-        verts = self.full_verts(self.template_free)
+        verts = self.full_verts(state.model.mean.detach())  # the template, or a learned mean shape
         K = mp.k
         opt = self._camera_optimisers(K, cfg.lr_init_rot)
         per_batch = max(1, cfg.batch_renders // K)

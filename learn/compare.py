@@ -63,7 +63,7 @@ class CompareConfig:
 
     split: str = "test"
     methods: tuple[str, ...] = METHODS
-    refine_rounds: int = 4
+    refine_rounds: int = 8
     refine_passes: int = 3
     hypotheses: int = 4
     spread: float = 45.0
@@ -172,7 +172,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         fitter, state = refine_instances(template, model, data, fit_cfg, [cams[i] for i in ids], inst,
                                          rounds=cfg.refine_rounds, hypotheses=cfg.hypotheses,
                                          passes=cfg.refine_passes, spread=cfg.spread, device=device,
-                                         progress=progress)
+                                         progress=progress, gt_q=gt_q)
         seconds["refined"] = (time.perf_counter() - t0) / n + t_amortized / n
         write_run(out / "refined", fitter, state, ids, fitter.cfg, skipped)
 

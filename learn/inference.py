@@ -149,7 +149,7 @@ class Predictor:
         p1, p2 = crop.to_original(np.array([x1, y1])), crop.to_original(np.array([x2, y2]))
         return np.array([p1[0], p1[1], p2[0], p2[1]])
 
-    def predict(self, image: np.ndarray, mask: np.ndarray | None = None, box=None, recrop: bool = True,
+    def predict(self, image: np.ndarray, mask: np.ndarray | None = None, box=None, recrop: int = 2,
                 refine_steps: int = 0, hypotheses: int = 4, progress: bool = False) -> ImagePrediction:
         """Predict one instance.
 
@@ -157,7 +157,8 @@ class Predictor:
             image: (H, W, 3) RGB in [0, 1] (e.g. :func:`fitter.collection.read_image`).
             mask: (H, W) object mask in {0, 1}, or None.
             box: (x1, y1, x2, y2) object box in pixels when there is no mask (default: the whole image).
-            recrop: without a mask, re-crop around the first prediction's silhouette and predict again.
+            recrop: without a mask, how many times to re-crop around the last prediction's silhouette and predict
+                again (stops early when the window no longer moves).
             refine_steps: test-time optimisation passes after the prediction (0: none).
             hypotheses: camera hypotheses the refinement starts from.
         Returns:
@@ -182,11 +183,16 @@ class Predictor:
         else:
             crop = whole_image_crop((H, W), self.size)
         pred = self.predict_crops(self.crop_tensor(image, crop, mask))
-        if mask is None and recrop:
+        for _ in range(int(recrop) if mask is None else 0):
             b = self._silhouette_box(pred, crop)
-            if b is not None:
-                crop = square_crop(b, padding=self.train_config.padding, size=self.size)
-                pred = self.predict_crops(self.crop_tensor(image, crop))
+            if b is None:
+                break
+            new = square_crop(b, padding=self.train_config.padding, size=self.size)
+            moved = max(abs(new.x0 - crop.x0), abs(new.y0 - crop.y0), abs(new.side - crop.side)) / crop.side
+            crop = new
+            pred = self.predict_crops(self.crop_tensor(image, crop))
+            if moved < 0.02:
+                break
         camera = self.pixel_camera(pred, crop)
         verts, uv = self.decode(pred)
         verts_np, uv_np = verts[0].cpu().numpy(), uv[0].permute(1, 2, 0).cpu().numpy()
@@ -254,13 +260,14 @@ class Predictor:
 
 def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | Path | None = None,
                  out_dir: str | Path | None = None, refine_steps: int = 0, weights: str | Path | None = None,
-                 device="cpu", view_size: int = 256) -> dict:
+                 device="cpu", view_size: int = 256, box=None) -> dict:
     """``scripts/predict.py``: predict one photo and write the results.
 
     Writes into ``out_dir`` (default ``<image stem>_pred`` beside the image): ``mesh.obj`` (+ ``mesh.mtl``,
     ``mesh.png`` texture; template frame), ``camera.json`` (original-image pixel camera), ``predicted_view.png``,
     ``overlay.png``, ``novel_90.png``, ``novel_180.png``, ``silhouette.png`` (the predicted object mask in the
-    original image) and ``prediction.json`` (summary).
+    original image) and ``prediction.json`` (summary). ``box`` (x1, y1, x2, y2) frames the object when there is no mask
+    (the network was trained on object-centred crops; the whole image is the fallback).
 
     Raises:
         ValueError / fitter.collection.CollectionError naming the file for unreadable inputs or a missing model.
@@ -285,7 +292,7 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     out = Path(out_dir) if out_dir is not None else image_path.with_name(image_path.stem + "_pred")
     out.mkdir(parents=True, exist_ok=True)
     predictor = Predictor.load(run_dir, weights=weights, device=device)
-    p = predictor.predict(image, mask, refine_steps=refine_steps)
+    p = predictor.predict(image, mask, box=box, refine_steps=refine_steps)
     tmpl = predictor.decoder.template
     save_obj(out / "mesh.obj", p.verts, p.faces, texture=p.uv, sphere=tmpl.sphere)
     (out / "camera.json").write_text(json.dumps(p.camera.to_json(), indent=1))

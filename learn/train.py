@@ -7,7 +7,11 @@ Per sample (augmented as :mod:`learn.data`), the objective is
     + w_mask L_mask(render(V, g(I)), S) + w_pixel L_pixel(render(V, T, g(I)), I)   (SPEC 4.1, 4.2 via fitter.losses)
 
 with starred targets from the RUN (mirrored for mirrored samples), V the mirror-completed vertices and T the UV
-image. Unlike the reference (SPEC 10.1) the encoder is trained, with f and g, end to end; Adam with a cosine-decayed
+image. The render terms use g's camera detached by default (``render_camera_grad``): on the synthetic demo their
+camera gradient destabilised g, which the distillation term alone trains well; they still shape f. A random
+``render_samples`` of each batch is rendered (the rasteriser dominates a CPU step). Inputs are whitened outside
+the mask with probability ``mask_input`` (inference whitens whenever a mask is given). At the end BatchNorm
+statistics are recomputed over the data (``bn_recalibrate``). Unlike the reference (SPEC 10.1) the encoder is trained, with f and g, end to end; Adam with a cosine-decayed
 learning rate and gradient-norm clipping (100, SPEC 4.8).
 
 Output folder (default ``RUN/amortized/``)::

@@ -36,7 +36,7 @@ def render_rgba(decoder: MeshDecoder, verts: np.ndarray, uv: np.ndarray, s: floa
     tt = torch.as_tensor(np.asarray(t, dtype=np.float32), device=dev).reshape(1, 2)
     qt = torch.as_tensor(np.asarray(q, dtype=np.float32), device=dev).reshape(1, 4)
     sig = sigma if sigma is not None else 0.25 * (2.0 / size) ** 2  # an edge about a quarter pixel wide
-    alpha, rgb = decoder.render(v, tex, st, tt, qt, size, sigma=sig)
+    alpha, rgb = decoder.render(v, tex, st, tt, qt, size, sigma=sig, cull_backfaces=False)
     return torch.cat((rgb[0], alpha[0, ..., None]), dim=-1).clamp(0, 1).cpu().numpy()
 
 

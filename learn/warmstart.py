@@ -126,7 +126,8 @@ def refine_config(base: FitConfig, rounds: int = 2, hypotheses: int = 4, passes:
 
 def refine_instances(template, model: MorphableModel, data, base_config: FitConfig, cameras: list[PixelCamera],
                      instances: InstanceState, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
-                     spread: float = 45.0, device="cpu", progress: bool = False) -> tuple[CollectionFitter, FitState]:
+                     spread: float = 45.0, device="cpu", progress: bool = False,
+                     gt_q: torch.Tensor | None = None) -> tuple[CollectionFitter, FitState]:
     """Amortised initialisation + refinement: fit prepared instances starting from predictions, model frozen.
 
     Args:
@@ -137,13 +138,14 @@ def refine_instances(template, model: MorphableModel, data, base_config: FitConf
         instances: predicted codes (coef (N, M), residual (N, P+L, 3), tex_code (N, Mt)).
         rounds, passes: refinement rounds and passes per round (one gradient step per instance each pass).
         hypotheses: K hypotheses from :func:`hypotheses_around`.
+        gt_q: optional (N, 4) ground-truth rotations, for the fitter's per-round log only.
     Returns:
         (fitter, final state).
     """
     cfg = refine_config(base_config, rounds=rounds, hypotheses=hypotheses, passes=passes)
     frozen = MorphableModel(model.mean.detach().clone(), model.basis.detach().clone(), model.basis.shape[0],
                             model.tex_mean.detach().clone(), model.tex_basis.detach().clone()).to(device)
-    fitter = CollectionFitter(template, data, cfg, device=device, progress=progress)
+    fitter = CollectionFitter(template, data, cfg, device=device, progress=progress, gt_q=gt_q)
     state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, hypotheses, spread) for c in cameras],
                                    instances)
     return fitter, fitter.fit(state, initialise=False)

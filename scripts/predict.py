@@ -22,6 +22,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("image")
     p.add_argument("--mask", default=None, help="object mask (white object); optional")
+    p.add_argument("--box", type=float, nargs=4, default=None, metavar=("X1", "Y1", "X2", "Y2"),
+                   help="object box in pixels when there is no mask (default: the whole image)")
     p.add_argument("--run", required=True, help="fit RUN with amortized/weights.pt")
     p.add_argument("--out", default=None, help="output folder (default IMAGE_STEM_pred beside the image)")
     p.add_argument("--refine", type=int, default=0, metavar="STEPS", help="test-time optimisation steps after the "
@@ -30,7 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
     try:
-        summary = predict_file(a.image, a.run, a.mask, a.out, a.refine, a.weights, a.device)
+        summary = predict_file(a.image, a.run, a.mask, a.out, a.refine, a.weights, a.device, box=a.box)
     except (ValueError, CollectionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
