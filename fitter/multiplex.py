@@ -17,6 +17,7 @@ from deformable.rasterizer import soft_rasterize
 __all__ = [
     "Multiplex",
     "softmin_weights",
+    "normalised_losses",
     "axis_angle_to_quat",
     "render_hypotheses",
     "moment_matched_scale_translation",
@@ -131,16 +132,28 @@ def softmin_weights(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None, pe
     Returns:
         (..., K) weights summing to 1.
     """
-    def normalise(x: torch.Tensor, eps: float) -> torch.Tensor:
-        lo = x.min(dim=-1, keepdim=True).values
-        hi = x.max(dim=-1, keepdim=True).values
-        return (x - lo) / (hi - lo + eps)
+    return torch.softmax(-peakiness * normalised_losses(mask_loss, pixel_loss), dim=-1)
 
-    c = normalise(mask_loss.detach(), 1e-4)
+
+def range_normalise(x: torch.Tensor, eps: float) -> torch.Tensor:
+    """``(x - min) / (max - min + eps)`` over the last dimension."""
+    lo = x.min(dim=-1, keepdim=True).values
+    hi = x.max(dim=-1, keepdim=True).values
+    return (x - lo) / (hi - lo + eps)
+
+
+def normalised_losses(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None) -> torch.Tensor:
+    """SPEC 3's combined loss r in [0, 1] over the last dimension (0 = the best hypothesis), detached.
+
+    Args:
+        mask_loss: (..., K); pixel_loss: (..., K) or None.
+    Returns:
+        (..., K)
+    """
+    c = range_normalise(mask_loss.detach(), 1e-4)
     if pixel_loss is not None:
-        c = 0.5 * c + 0.5 * normalise(pixel_loss.detach(), 1e-4)
-    r = normalise(c, 1e-6)
-    return torch.softmax(-peakiness * r, dim=-1)
+        c = 0.5 * c + 0.5 * range_normalise(pixel_loss.detach(), 1e-4)
+    return range_normalise(c, 1e-6)
 
 
 def axis_angle_to_quat(omega: torch.Tensor) -> torch.Tensor:

@@ -24,16 +24,12 @@ from __future__ import annotations
 
 import json
 import logging
-import math
-import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import numpy as np
 import torch
 
-from deformable.cameras import quat_mul, quat_normalize, rotation_error_deg
+from deformable.cameras import multiplex_grid, quat_mul, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
@@ -128,7 +124,6 @@ class CollectionFitter:
                                                  mean_colour.cpu(), generator=g).to(self.device)
         inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
         n_az, n_el = cfg.grid
-        from deformable.cameras import multiplex_grid
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
         s, t = moment_matched_scale_translation(self.full_verts(self.template_free), self.faces, q,
                                                 self.at_size(64).masks)

@@ -19,19 +19,9 @@ from deformable.cameras import base_quaternion, quat_from_azelcr, quat_mul, rota
 from deformable.uv import sample_face_textures
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 from fitter.model import instance_shapes, instance_textures
-from fitter.multiplex import moment_matched_scale_translation, render_hypotheses
+from fitter.multiplex import moment_matched_scale_translation, normalised_losses, render_hypotheses
 
 __all__ = ["restart_candidates", "restart_hypotheses"]
-
-
-def _normalised_losses(mp, use_texture: bool) -> torch.Tensor:
-    def norm(x):
-        lo, hi = x.min(1, keepdim=True).values, x.max(1, keepdim=True).values
-        return (x - lo) / (hi - lo + 1e-8)
-    c = norm(mp.mask_loss)
-    if use_texture:
-        c = 0.5 * c + 0.5 * norm(mp.pixel_loss)
-    return norm(c)
 
 
 @torch.no_grad()
@@ -45,7 +35,7 @@ def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, us
     Returns:
         list of (instance, hypothesis, reason).
     """
-    r = _normalised_losses(mp, use_texture)                           # (N, K), 0 = best
+    r = normalised_losses(mp.mask_loss, mp.pixel_loss if use_texture else None)  # (N, K), 0 = best
     ang = mp.pairwise_angles()                                        # (N, K, K)
     better = r[:, None, :] < r[:, :, None]                            # [n, k, j]: j better than k
     collapsed = ((ang < collapse_deg) & better).any(-1)               # (N, K)
