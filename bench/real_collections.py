@@ -22,9 +22,8 @@ softras_car    SoftRas's deformation-demo renders. NB: despite the folder name t
 cub_synthetic  ``scripts/make_synthetic.py --n 60 --template bird_ucmr555.obj --cameras-from cub_sfm/anno_train.mat``:
                the fitter's own metrics (rotation errors, Wasserstein, entropy, IoU, shape error).
 
-Why templates are reoriented rather than fitted with FitConfig.symmetry_axis: the multiplex grid turns azimuth
-about the object's +Z and the flip camera mirrors x (deformable/cameras.py), so a template must have x = left-right
-and z = up; symmetry_axis alone would keep the wrong up axis.
+Why templates are reoriented: the multiplex grid turns azimuth about the object's +Z and the flip camera mirrors
+x (deformable/cameras.py), so a template must have x = left-right and z = up.
 
 ``--fast`` uses the reduced development settings (init at 32 px, 6 rounds, final 64 px).
 """
@@ -283,7 +282,6 @@ def _config(args, prep: Prepared) -> tuple[FitConfig, str]:
             setattr(cfg, k, v)
     for k, v in prep.overrides.items():
         setattr(cfg, k, v)
-    cfg.symmetry_axis = 0  # every template here is in our frame (x = left-right)
     return cfg, str(base) if base else "FitConfig defaults"
 
 

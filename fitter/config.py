@@ -16,18 +16,25 @@ __all__ = ["FitConfig"]
 @dataclass
 class FitConfig:
     # --- what is fitted -------------------------------------------------------------------------------------
+    # The shared bases are deliberately small: every degree of freedom a shape or texture has is one it can use
+    # to explain a wrong camera (SPEC 11). On the demo collection, 8 texture modes at 32 x 64 left the median
+    # rotation error near 9 degrees where 2 modes at 16 x 32 reach about 6 (closing note of the fitter issue).
     n_modes: int = 8                 # shape basis size M (grown one mode at a time)
     grow_every: int = 2              # rounds between adding basis modes (Cashman & Fitzgibbon)
-    n_tex_modes: int = 8             # texture basis size
-    uv_size: tuple[int, int] = (32, 64)  # (H, W) of the UV textures
-    texels: int = 4                  # texels per face edge T
+    initial_modes: int = 8           # modes active from the first round
+    mode_amplitude: float = 0.3      # norm of the smooth random fields new modes start from (0: zeros)
+    residual_round: int = 1000       # per-instance residuals are learned from this round on (before: frozen at 0);
+                                     # free residuals reshape silhouettes to fit wrong cameras, so off by default
+    n_tex_modes: int = 2             # texture basis size
+    uv_size: tuple[int, int] = (16, 32)  # (H, W) of the UV textures
+    texels: int = 3                  # texels per face edge T
     texture: bool = True             # False: U-CMR noTex (mask loss only)
     free_texture: bool = False       # per-instance UV images without the shared basis (ablation)
     # --- camera-multiplex -----------------------------------------------------------------------------------
     grid: tuple[int, int] = (8, 5)   # (n_az, n_el); 8x5 = 40 hypotheses
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
     prune_to: int = 4
-    prune_round: int = 2             # rounds at the coarse resolution before pruning
+    prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
     prune_min_angle: float = 0.0     # kept hypotheses at least this far apart (degrees); 0 = plain top-k (SPEC 2.3)
     softmin_peakiness: float = 20.0  # SPEC 3
@@ -37,19 +44,23 @@ class FitConfig:
     restart_poor_r: float = 0.6          # ... or one whose normalised loss stays above this
     restart_patience: int = 2            # ... for this many consecutive rounds
     restart_max_evals: int = 40          # nlopt evaluations per restart
-    restart_every: int = 3               # rounds between restart checks (after pruning)
+    restart_every: int = 4               # rounds between restart checks (after pruning)
     restart_size: int = 48               # resolution of the restart searches
-    restart_max_per_check: int = 16      # restarts per check at most (poor ones first)
+    restart_max_per_check: int = 8       # restarts per check at most (poor ones first)
     # --- resolution and schedule ----------------------------------------------------------------------------
     size: int = 128                  # final fitting resolution
     coarse_size: int = 64            # resolution before pruning
     init_sizes: tuple[int, ...] = (32, 64)
-    init_steps: tuple[int, ...] = (15, 5)
-    rounds: int = 12                 # alternation rounds in total (including the coarse ones)
+    init_steps: tuple[int, ...] = (10, 4)
+    rounds: int = 24                 # alternation rounds in total (including the coarse ones)
     passes_per_round: int = 2        # passes over the collection per round
     batch_renders: int = 960         # instances per mini-batch = batch_renders // K
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
     gamma: float = 1e-2
+    # Front faces alone cover a closed mesh's silhouette at half the cost, but leave seams (alpha 0.75 on shared
+    # edges) inside it; with back faces the layers cover each other's seams (soft IoU of the true shape at the
+    # true camera, 64 px: 0.82 culled, 0.91 not), and the fit's mean rotation error is about 1 degree lower.
+    cull_backfaces: bool = False
     # --- loss weights (SPEC 4.8; L1 + SSIM replace the unavailable AlexNet distance) -----------------------
     w_mask: float = 10.0
     w_pixel: float = 1.0
@@ -66,18 +77,17 @@ class FitConfig:
     lr_cam_trans: float = 0.01
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06
-    lr_decay: float = 0.85           # per round after pruning
-    lr_coef: float = 0.05
+    lr_decay: float = 0.97           # per round after pruning
+    lr_coef: float = 0.1
     lr_residual: float = 2e-3
     lr_tex_code: float = 0.05
     lr_mean: float = 2e-3
-    lr_basis: float = 2e-3
+    lr_basis: float = 5e-3
     lr_tex: float = 0.05
     # --- misc -----------------------------------------------------------------------------------------------
     seed: int = 0
     padding: float = 0.05
     template_subdivisions: int = 3
-    symmetry_axis: int = 0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -93,6 +103,12 @@ class FitConfig:
     @classmethod
     def from_json(cls, d: dict) -> "FitConfig":
         names = {f.name for f in dataclasses.fields(cls)}
+        d = dict(d)
+        # Older runs recorded the template's mirror axis. Only x works: the multiplex grid and the flip camera
+        # assume the template frame x = left-right, z = up, so other templates must be rotated into it.
+        if d.pop("symmetry_axis", 0) != 0:
+            raise ValueError("symmetry_axis other than 0 is not supported: rotate the template into the frame "
+                             "x = left-right, z = up first (fitter.thirdparty.write_reoriented_mesh; README)")
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")

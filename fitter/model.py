@@ -16,7 +16,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "instance_textures", "grow_basis"]
+__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "instance_textures", "grow_basis", "smooth_modes"]
 
 
 @dataclass
@@ -39,12 +39,14 @@ class MorphableModel:
 
     @classmethod
     def from_template(cls, free_verts: torch.Tensor, n_modes: int, uv_size: tuple[int, int], n_tex_modes: int,
-                      mean_colour: torch.Tensor, generator: torch.Generator | None = None) -> "MorphableModel":
+                      mean_colour: torch.Tensor, generator: torch.Generator | None = None,
+                      basis: torch.Tensor | None = None) -> "MorphableModel":
         """A model whose mean shape is the template and whose mean texture is one colour.
 
         Args:
             free_verts: (P+L, 3) template free vertices.
             mean_colour: (3,) initial colour in [0, 1].
+            basis: (M, P+L, 3) initial (inactive) basis shapes, e.g. :func:`smooth_modes`; zeros if None.
         """
         dtype, device = free_verts.dtype, free_verts.device
         H, W = uv_size
@@ -52,7 +54,8 @@ class MorphableModel:
         tex_basis = 0.01 * torch.randn(n_tex_modes, 3, H, W, generator=generator, dtype=dtype)
         return cls(
             mean=free_verts.clone(),
-            basis=torch.zeros(n_modes, *free_verts.shape, dtype=dtype, device=device),
+            basis=(torch.zeros(n_modes, *free_verts.shape, dtype=dtype, device=device) if basis is None
+                   else basis.to(dtype=dtype, device=device).clone()),
             n_active=0,
             tex_mean=logit.view(3, 1, 1).expand(3, H, W).clone().to(device),
             tex_basis=tex_basis.to(device),
@@ -125,15 +128,48 @@ def instance_textures(tex_mean: torch.Tensor, tex_basis: torch.Tensor, code: tor
     return torch.sigmoid(tex_mean + torch.einsum("bm,mchw->bchw", code, tex_basis))
 
 
+def smooth_modes(laplacian, symmetry, n_modes: int, amplitude: float, generator: torch.Generator,
+                 smoothing: float = 20.0, iterations: int = 3) -> torch.Tensor:
+    """Random smooth, bilaterally symmetric deformation fields: the initial basis shapes.
+
+    White noise on the vertices is low-passed by ``iterations`` implicit diffusion steps
+    ``(I + smoothing L)^-1``, projected onto the symmetric shapes and scaled to norm ``amplitude``. Starting
+    the shared basis from such fields (rather than zeros) lets it learn by gradient from the first round: a
+    zero basis has no gradient while the coefficients are zero, and a basis grown from the residuals inherits
+    whatever the residuals absorbed of a wrong camera.
+
+    Args:
+        laplacian: (V, V) scipy sparse graph Laplacian of the template.
+        symmetry: the template's :class:`deformable.symmetry.Symmetry`.
+        generator: torch random generator (the fields are reproducible from its seed).
+    Returns:
+        (n_modes, P+L, 3) float64 free-vertex fields.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    V = laplacian.shape[0]
+    noise = torch.randn(V, 3 * n_modes, generator=generator, dtype=torch.float64).numpy()
+    solve = splu((sp.identity(V, format="csc") + smoothing * laplacian).tocsc())
+    for _ in range(iterations):
+        noise = solve.solve(noise)
+    fields = torch.from_numpy(noise.reshape(V, n_modes, 3).transpose(1, 0, 2).copy())
+    free = symmetry.to_free(fields)
+    norm = free.reshape(n_modes, -1).norm(dim=1).clamp_min(1e-12)
+    return free * (amplitude / norm)[:, None, None]
+
+
 @torch.no_grad()
 def grow_basis(model: MorphableModel, state: InstanceState) -> float:
-    """Add one basis shape: the principal direction of the current residuals (Cashman & Fitzgibbon).
+    """Activate one more basis shape (Cashman & Fitzgibbon add basis shapes one at a time).
 
-    The instances' shapes are unchanged: each residual loses its component along the new mode, which moves
-    into the coefficient. The new mode is scaled so its coefficients have unit variance.
+    When the residuals carry energy, the new mode is their principal direction: the instances' shapes are
+    unchanged, each residual loses its component along the mode, which moves into the coefficient, and the mode
+    is scaled so its coefficients have unit variance. Otherwise (residuals off or zero) the mode keeps its
+    initial value (:func:`smooth_modes`) with zero coefficients, and the gradient shapes it from there.
 
     Returns:
-        The fraction of residual energy the new mode explains (0 when the basis is full).
+        The fraction of residual energy the new mode explains (0 when the basis is full or the residuals are 0).
     """
     m = model.n_active
     if m >= model.basis.shape[0]:
@@ -141,6 +177,7 @@ def grow_basis(model: MorphableModel, state: InstanceState) -> float:
     R = state.residual.reshape(state.residual.shape[0], -1)
     total = R.pow(2).sum()
     if total <= 0:
+        model.n_active = m + 1
         return 0.0
     _, S, Vh = torch.linalg.svd(R, full_matrices=False)
     u = Vh[0]

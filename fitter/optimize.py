@@ -35,7 +35,8 @@ from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
-from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures
+from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
+                          smooth_modes)
 from fitter.multiplex import (Multiplex, axis_angle_to_quat, moment_matched_scale_translation, render_hypotheses,
                               softmin_weights)
 from fitter.preprocess import PreparedBatch
@@ -120,8 +121,13 @@ class CollectionFitter:
         m = d.masks[..., None]
         mean_colour = (d.images.permute(0, 2, 3, 1) * m).sum(dim=(0, 1, 2)) / m.sum().clamp_min(1.0)
         if model is None:
-            model = MorphableModel.from_template(self.template_free, cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
-                                                 mean_colour.cpu(), generator=g).to(self.device)
+            basis = None
+            if cfg.mode_amplitude > 0:
+                lap = graph_laplacian(self.template.faces, len(self.template.verts))
+                basis = smooth_modes(lap, self.sym, cfg.n_modes, cfg.mode_amplitude, g).to(self.dtype)
+            model = MorphableModel.from_template(self.template_free.cpu(), cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
+                                                 mean_colour.cpu(), generator=g, basis=basis).to(self.device)
+            model.n_active = min(cfg.initial_modes, cfg.n_modes)
         inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
         n_az, n_el = cfg.grid
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
@@ -192,7 +198,7 @@ class CollectionFitter:
                     q = quat_mul(axis_angle_to_quat(d_rot), mp.q[rows])
                     alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), self.faces,
                                                  mp.s[rows] * torch.exp(d_scale), mp.t[rows] + d_trans, q, size,
-                                                 self.sigma(size), cfg.gamma)
+                                                 self.sigma(size), cfg.gamma, cull_backfaces=cfg.cull_backfaces)
                     lm = mask_loss(alpha, d.masks[rows, None], d.dts[rows, None])
                     lm.sum().backward()
                     with torch.no_grad():
@@ -283,7 +289,8 @@ class CollectionFitter:
         """
         cfg = self.cfg
         sig = self.sigma(size)
-        alpha, rgb = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex)
+        alpha, rgb = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex,
+                                       cull_backfaces=cfg.cull_backfaces)
         masks, dts = d.masks[rows, None], d.dts[rows, None]
         lm = mask_loss(alpha, masks, dts)
         if face_tex is None:
@@ -291,7 +298,8 @@ class CollectionFitter:
         images = d.images[rows].permute(0, 2, 3, 1)[:, None]                       # (B, 1, S, S, 3)
         lp = pixel_l1_loss(rgb, images, masks) + cfg.w_ssim * ssim_loss(rgb, images, masks)
         if flip:
-            _, rgb_f = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex, flip=True)
+            _, rgb_f = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex, flip=True,
+                                         cull_backfaces=cfg.cull_backfaces)
             images_f, masks_f = images.flip(-2), masks.flip(-1)
             lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + cfg.w_ssim * ssim_loss(rgb_f, images_f, masks_f)
             lp = 0.5 * (lp + lp_f)
@@ -321,6 +329,8 @@ class CollectionFitter:
         base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex}
         for name, o in inst_opt.items():
             o.lr = f * base[name]
+        if r < cfg.residual_round:
+            inst_opt["residual"].lr = 0.0
         for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex)):
             group["lr"] = f * lr
 

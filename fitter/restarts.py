@@ -81,7 +81,8 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
 
         def camera_loss(q, s, t) -> float:
             """w_mask L_mask + w_pixel L_pixel of one camera: q (1, 4), s (1, 1), t (1, 1, 2)."""
-            alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex)
+            alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex,
+                                             cull_backfaces=cfg.cull_backfaces)
             lm = mask_loss(alpha[0, 0], mask, dt)
             val = cfg.w_mask * lm
             if rgb is not None:

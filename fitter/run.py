@@ -47,7 +47,7 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     template_path = template or col.template_path
     if template_path is None:
         raise CollectionError(f"{col.root}: no template.* in the collection; pass --template MESH")
-    tmpl = load_template(template_path, axis=config.symmetry_axis, subdivisions=config.template_subdivisions)
+    tmpl = load_template(template_path, subdivisions=config.template_subdivisions)
     data, skipped = prepare(col, ids, size=config.size, padding=config.padding, progress=progress)
     for what, why in skipped:
         log.warning("skipped %s: %s", what, why)

@@ -1,6 +1,7 @@
 """Pieces of the collection fitter: softmin weights, losses, basis growth, per-row Adam, manifold steps."""
 import math
 
+import numpy as np
 import torch
 
 from deformable.cameras import quat_from_axis_angle, rotation_error_deg
@@ -120,3 +121,45 @@ def test_box_filter_matches_average_pooling():
     x = torch.rand(3, 2, 17, 12, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     for w in (3, 7):
         assert torch.allclose(box_filter(x, w), box_filter_reference(x, w), atol=1e-12)
+
+
+def _icosphere_symmetry():
+    import trimesh
+
+    from deformable.symmetry import find_symmetry
+
+    ico = trimesh.creation.icosphere(subdivisions=2)
+    verts, faces = np.asarray(ico.vertices), np.asarray(ico.faces)
+    return verts, faces, find_symmetry(verts, 0, faces=faces)
+
+
+def test_smooth_modes_are_symmetric_smooth_and_scaled():
+    from deformable.laplacian import graph_laplacian
+    from fitter.model import smooth_modes
+
+    verts, faces, sym = _icosphere_symmetry()
+    L = graph_laplacian(faces, len(verts))
+    g = torch.Generator().manual_seed(3)
+    modes = smooth_modes(L, sym, 4, 0.3, g)                           # (4, P+L, 3)
+    assert modes.shape == (4, sym.n_free, 3)
+    assert torch.allclose(modes.reshape(4, -1).norm(dim=1), torch.full((4,), 0.3, dtype=modes.dtype))
+    full = sym.to_full(modes)                                        # (4, V, 3)
+    assert sym.max_asymmetry(full) < 1e-12
+    # smooth: far less Laplacian energy than white noise of the same norm
+    noise = torch.randn(full.shape, generator=g, dtype=full.dtype)
+    noise = noise / noise.reshape(4, -1).norm(dim=1)[:, None, None] * full.reshape(4, -1).norm(dim=1)[:, None, None]
+    Ld = torch.as_tensor(L.toarray())
+    energy = lambda X: float(torch.einsum("uv,mvc->muc", Ld, X).pow(2).sum())  # noqa: E731
+    assert energy(full) < 0.05 * energy(noise)
+    # reproducible from the generator's seed
+    assert torch.equal(modes, smooth_modes(L, sym, 4, 0.3, torch.Generator().manual_seed(3)))
+
+
+def test_grow_basis_without_residuals_activates_the_initial_mode():
+    g = torch.Generator().manual_seed(2)
+    mean = torch.randn(30, 3, generator=g)
+    init = torch.randn(3, 30, 3, generator=g)
+    model = MorphableModel.from_template(mean, 3, (4, 8), 2, torch.tensor([0.5, 0.5, 0.5]), generator=g, basis=init)
+    inst = InstanceState.zeros(10, model)
+    assert grow_basis(model, inst) == 0.0 and model.n_active == 1
+    assert torch.equal(model.basis, init) and not inst.coef.any()
