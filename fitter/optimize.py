@@ -11,7 +11,9 @@ Stages (SPEC 2, paper 3; a classical optimiser in the style of Cashman & Fitzgib
    (c) the shared model (mean shape, shape basis, texture mean and basis) descends the sum over instances.
    (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
    unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
-   The shape basis grows by one mode every ``grow_every`` rounds from the principal direction of the residuals.
+   The shape basis starts from smooth random symmetric fields (:func:`fitter.model.smooth_modes`) and is learned
+   by gradient like the rest of the shared model; with ``initial_modes < n_modes`` it grows by one mode every
+   ``grow_every`` rounds (the residuals' principal direction once residuals are on, see ``residual_round``).
 3. **Restarts**: hypotheses that collapse onto a better one or stay poor are re-seeded by an nlopt global
    search over the viewing sphere away from the other hypotheses (:mod:`fitter.restarts`).
 4. **Pruning** K -> ``prune_to`` by p_k after ``prune_round`` rounds, then the full resolution and the
