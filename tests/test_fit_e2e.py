@@ -58,6 +58,9 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
                  "config.json", "checkpoint.pt"):
         assert (run / name).exists(), name
     assert len(list((run / "instances").glob("*.obj"))) == 20
+    # residuals stay frozen at zero before config.residual_round; the basis carries every deformation
+    fitted = np.load(run / "model" / "model.npz")
+    assert not np.any(fitted["residual"]) and np.abs(fitted["coef"]).max() > 0
     mp = json.loads((run / "multiplex.json").read_text())
     assert all(abs(sum(h["weight"] for h in hyps) - 1.0) < 1e-4 for hyps in mp.values())
 
