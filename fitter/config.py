@@ -112,7 +112,6 @@ class FitConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")
-        d = dict(d)
         for key in ("uv_size", "grid", "init_sizes", "init_steps"):
             if key in d and d[key] is not None:
                 d[key] = tuple(d[key])

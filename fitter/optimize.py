@@ -89,7 +89,8 @@ class CollectionFitter:
         self.sym = template.symmetry
         self.faces = torch.as_tensor(template.faces, dtype=torch.long, device=self.device)
         self.template_free = torch.as_tensor(template.free_verts(), dtype=self.dtype, device=self.device)
-        self.L = to_torch_sparse(graph_laplacian(template.faces, len(template.verts)), self.dtype, self.device)
+        self.laplacian = graph_laplacian(template.faces, len(template.verts))      # scipy, for the initial basis
+        self.L = to_torch_sparse(self.laplacian, self.dtype, self.device)
         sphere = torch.as_tensor(template.sphere, dtype=self.dtype, device=self.device)
         self.texel_uv = face_texel_uv(sphere, self.faces, config.texels)
         self.data = data.to(self.device)
@@ -125,8 +126,7 @@ class CollectionFitter:
         if model is None:
             basis = None
             if cfg.mode_amplitude > 0:
-                lap = graph_laplacian(self.template.faces, len(self.template.verts))
-                basis = smooth_modes(lap, self.sym, cfg.n_modes, cfg.mode_amplitude, g).to(self.dtype)
+                basis = smooth_modes(self.laplacian, self.sym, cfg.n_modes, cfg.mode_amplitude, g).to(self.dtype)
             model = MorphableModel.from_template(self.template_free.cpu(), cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
                                                  mean_colour.cpu(), generator=g, basis=basis).to(self.device)
             model.n_active = min(cfg.initial_modes, cfg.n_modes)

@@ -126,11 +126,12 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         best_before = camera_loss(mp.q[n, b][None], mp.s[n, b].view(1, 1), mp.t[n, b].view(1, 1, 2))
         improved = best["val"] < before
         # a collapsed hypothesis is redundant, so it is always moved; a poor one only for something better
-        if reason == "collapsed" or improved:
+        accepted = reason == "collapsed" or improved
+        if accepted:
             mp.q[n, k], mp.s[n, k], mp.t[n, k] = best["q"], best["s"], best["t"]
         mp.poor_rounds[n, k] = 0
         events.append({"instance": n, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
                        "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),
                        "improved": bool(improved), "beats_best": bool(best["val"] < best_before),
-                       "accepted": bool(reason == "collapsed" or improved)})
+                       "accepted": bool(accepted)})
     return events
