@@ -54,7 +54,11 @@ class FitConfig:
     init_steps: tuple[int, ...] = (10, 4)
     rounds: int = 24                 # alternation rounds in total (including the coarse ones)
     passes_per_round: int = 2        # passes over the collection per round
-    batch_renders: int = 960         # instances per mini-batch = batch_renders // K
+    # Instances per mini-batch = batch_renders // K (// 2 with the flip loss). The shared model steps once per
+    # mini-batch, so smaller batches give it more steps a round: one step per pass (960) left the demo at 11.0 /
+    # 5.6 degrees mean / median, 240 gave 7.5 / 4.6, 120 gave 6.6 / 4.1, 60 gave 8.7 / 4.5 (fitter closing note).
+    batch_renders: int = 120
+    init_batch_renders: int = 960    # the same for the multiplex initialisation (no shared step there)
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
     gamma: float = 1e-2
     # Front faces alone cover a closed mesh's silhouette at half the cost, but leave seams (alpha 0.75 on shared

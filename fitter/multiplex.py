@@ -116,6 +116,13 @@ class Multiplex:
                          pixel_loss=take(self.pixel_loss), weights=w / w.sum(1, keepdim=True),
                          poor_rounds=take(self.poor_rounds))
 
+    @staticmethod
+    def cat(multiplexes: list["Multiplex"]) -> "Multiplex":
+        """The hypotheses of several multiplexes of the same N instances side by side, weights uniform."""
+        cat = {f.name: torch.cat([getattr(m, f.name) for m in multiplexes], dim=1) for f in fields(Multiplex)}
+        cat["weights"] = torch.full_like(cat["weights"], 1.0 / cat["weights"].shape[1])
+        return Multiplex(**cat)
+
     def pairwise_angles(self) -> torch.Tensor:
         """(N, K, K) rotation angles in degrees between the hypotheses of each instance."""
         return rotation_error_deg(self.q[:, :, None, :], self.q[:, None, :, :])

@@ -6,8 +6,9 @@ On a split the RUN never fitted (default ``test``):
 2. ``optimized``: test-time optimisation with the learned morphable model frozen: the RUN's whole schedule
    (fresh grid multiplex per image, multiplex initialisation, alternation, pruning, restarts) where only the
    per-instance coefficients, residuals, texture codes and cameras move (``FitConfig.freeze_shared``).
-3. ``refined``: amortised initialisation + a few refinement rounds: the codes from f and K hypotheses around
-   g's camera (:func:`learn.warmstart.hypotheses_around`), then ``fit(state, initialise=False)``, model frozen.
+3. ``refined``: amortised initialisation + a few refinement rounds: the codes from f, g's camera and its twin
+   (:func:`learn.warmstart.hypotheses_around`) beside the best cells of a mask-only grid initialisation, then
+   ``fit(state, initialise=False)``, model frozen (:func:`learn.warmstart.refine_instances`).
 
 Output (``RUN/compare/`` by default)::
 
@@ -54,18 +55,22 @@ class CompareConfig:
     Attributes:
         split: the held-out split.
         methods: which of :data:`METHODS` to run.
-        refine_rounds, refine_passes: refinement schedule (one gradient step per instance and pass).
-        hypotheses: K camera hypotheses the refinement starts from.
-        spread: azimuth step (degrees) between those hypotheses.
+        refine_rounds, refine_passes: refinement schedule (one gradient step per instance and pass; passes default
+            to the RUN's), :func:`learn.warmstart.refine_config`.
+        hypotheses: K camera hypotheses the refinement starts from (pruned as in the RUN's schedule).
+        predicted: how many of them come from g (its camera, its twin, then steps of ``spread``); the rest are the
+            best cells of a mask-only grid initialisation.
+        spread: azimuth step (degrees) between predicted hypotheses beyond the twin.
         optimize_overrides: FitConfig fields changed for the test-time optimisation (e.g. {"rounds": 8}).
         render_size: silhouette render side for the mask IoU (None: original resolution).
     """
 
     split: str = "test"
     methods: tuple[str, ...] = METHODS
-    refine_rounds: int = 8
-    refine_passes: int = 3
-    hypotheses: int = 4
+    refine_rounds: int = 16
+    refine_passes: int | None = None
+    hypotheses: int = 12
+    predicted: int = 2
     spread: float = 45.0
     optimize_overrides: dict = field(default_factory=dict)
     render_size: int | None = None
@@ -171,7 +176,8 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         t0 = time.perf_counter()
         fitter, state = refine_instances(template, model, data, fit_cfg, [cams[i] for i in ids], inst,
                                          rounds=cfg.refine_rounds, hypotheses=cfg.hypotheses,
-                                         passes=cfg.refine_passes, spread=cfg.spread, device=device,
+                                         passes=cfg.refine_passes, spread=cfg.spread, predicted=cfg.predicted,
+                                         device=device,
                                          progress=progress, gt_q=gt_q)
         seconds["refined"] = (time.perf_counter() - t0) / n + t_amortized / n
         write_run(out / "refined", fitter, state, ids, fitter.cfg, skipped)

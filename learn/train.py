@@ -58,13 +58,16 @@ __all__ = ["TrainConfig", "find_collection", "train_amortized", "load_amortized_
 class TrainConfig:
     """Everything that sets a training run (saved in ``config.json``; a resume must match it except ``epochs``)."""
 
-    epochs: int = 60
+    # 64 px crops train about twice as fast as 128 px (on a CPU the time goes into the encoder), so twice the
+    # epochs fit in the same time: g's held-out error on the demo was 29.8 degrees, against 30.3 for 60 epochs at
+    # 128 px (both with w_cam = 10; amortisation closing note).
+    epochs: int = 120
     batch_size: int = 16
     lr: float = 1e-3
     lr_final_fraction: float = 0.02    # cosine decay to lr * this at the last epoch
     grad_clip: float = 100.0
     # --- networks ---
-    size: int = 128                    # crop side fed to the encoder
+    size: int = 64                     # crop side fed to the encoder
     width: int = 64                    # ResNet-18 first-stage width (64 = the standard network)
     uv_residual: bool = False          # also predict a residual UV image
     rotation: str = "6d"               # g's rotation output: "6d" (continuous, Zhou et al.) or "quat" (SPEC 8.3)
@@ -82,7 +85,7 @@ class TrainConfig:
     w_shape: float = 10.0
     w_code: float = 1.0
     w_uv: float = 1.0
-    w_cam: float = 1.0
+    w_cam: float = 10.0                # 1 - |q . q*| ~ theta^2 / 8 is flat near the target: weigh it up
     w_mask: float = 1.0
     w_pixel: float = 0.5
     render_size: int = 32              # resolution of the render losses (0 disables them)

@@ -9,8 +9,10 @@ whose codes come from f and whose multiplex comes from g; this module builds one
   rotations of the prediction about the camera's vertical axis by +-``spread`` degrees, +-2 ``spread``, ...
 * :func:`fit_state_from_cameras` converts original-image pixel cameras into the NDC cameras of the fitter's crops
   (exact, :class:`deformable.cameras.CropTransform`) and stacks them with given instance codes.
-* :func:`test_time_config` / :func:`refine_config`: the learned model frozen (``freeze_shared``); refinement keeps
-  its K hypotheses (no pruning, no restarts) at the final resolution with the flip-camera texture loss.
+* :func:`test_time_config` / :func:`refine_config`: the learned model frozen (``freeze_shared``); refinement runs
+  the RUN's schedule cut short, without restarts (the prediction is the alternative they would search for).
+* :func:`refine_instances`: the refinement itself; its multiplex mixes hypotheses around the prediction with the
+  best cells of a mask-only grid initialisation.
 """
 from __future__ import annotations
 
@@ -116,8 +118,14 @@ def test_time_config(base: FitConfig, **overrides) -> FitConfig:
 
 def refine_config(base: FitConfig, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
                   **overrides) -> FitConfig:
-    """A short refinement from predictions: the final resolution from the start, K hypotheses kept, no restarts."""
-    kw = dict(freeze_shared=True, rounds=int(rounds), prune_round=0, prune_to=int(hypotheses), restarts=False)
+    """Refinement from predictions: the RUN's schedule cut to ``rounds``, model frozen, no restarts.
+
+    A refinement longer than the RUN's coarse stage keeps it (``hypotheses`` at the coarse resolution, pruned to
+    the RUN's ``prune_to`` after ``prune_round`` rounds); a shorter one starts at the final resolution.
+    """
+    rounds = int(rounds)
+    kw = dict(freeze_shared=True, rounds=rounds, restarts=False, prune_to=min(base.prune_to, int(hypotheses)),
+              prune_round=base.prune_round if rounds > base.prune_round else 0)
     if passes is not None:
         kw["passes_per_round"] = int(passes)
     kw.update(overrides)
@@ -126,9 +134,14 @@ def refine_config(base: FitConfig, rounds: int = 2, hypotheses: int = 4, passes:
 
 def refine_instances(template, model: MorphableModel, data, base_config: FitConfig, cameras: list[PixelCamera],
                      instances: InstanceState, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
-                     spread: float = 45.0, device="cpu", progress: bool = False,
+                     spread: float = 45.0, predicted: int = 2, device="cpu", progress: bool = False,
                      gt_q: torch.Tensor | None = None) -> tuple[CollectionFitter, FitState]:
     """Amortised initialisation + refinement: fit prepared instances starting from predictions, model frozen.
+
+    The multiplex holds ``predicted`` hypotheses from :func:`hypotheses_around` (the prediction, its twin, ...)
+    and, when ``hypotheses > predicted``, the best of a fresh grid multiplex after the fitter's mask-only
+    initialisation with the mean shape: g is wrong by far more than the refinement can correct often enough
+    (front-back and top-view confusions) that a cheap, prediction-independent alternative pays for itself.
 
     Args:
         template: the RUN's template; model: its learned model (copied, never modified).
@@ -137,15 +150,24 @@ def refine_instances(template, model: MorphableModel, data, base_config: FitConf
         cameras: one predicted pixel camera per instance.
         instances: predicted codes (coef (N, M), residual (N, P+L, 3), tex_code (N, Mt)).
         rounds, passes: refinement rounds and passes per round (one gradient step per instance each pass).
-        hypotheses: K hypotheses from :func:`hypotheses_around`.
+        hypotheses: K hypotheses in all.
+        predicted: how many of them come from the prediction (default: it and its twin; at most K).
         gt_q: optional (N, 4) ground-truth rotations, for the fitter's per-round log only.
     Returns:
         (fitter, final state).
     """
+    if predicted < 1:
+        raise ValueError(f"at least one hypothesis must come from the prediction, got {predicted}")
+    predicted = min(int(predicted), hypotheses)
     cfg = refine_config(base_config, rounds=rounds, hypotheses=hypotheses, passes=passes)
     frozen = MorphableModel(model.mean.detach().clone(), model.basis.detach().clone(), model.basis.shape[0],
                             model.tex_mean.detach().clone(), model.tex_basis.detach().clone()).to(device)
     fitter = CollectionFitter(template, data, cfg, device=device, progress=progress, gt_q=gt_q)
-    state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, hypotheses, spread) for c in cameras],
+    state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, predicted, spread) for c in cameras],
                                    instances)
+    if hypotheses > predicted:
+        grid = fitter.initial_state(model=frozen)
+        fitter.initialise_multiplex(grid)
+        state.multiplex = Multiplex.cat([state.multiplex, grid.multiplex.prune(hypotheses - predicted,
+                                                                                cfg.prune_min_angle)])
     return fitter, fitter.fit(state, initialise=False)

@@ -6,6 +6,7 @@ asymmetric blob, 8 instances of 96 x 128 px with known cameras), and a RUN writt
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -288,6 +289,28 @@ def test_fit_state_from_cameras_round_trips_pixel_cameras(toy):
     assert float(rotation_error_deg(q[2], q[0])) == pytest.approx(45.0, abs=1e-6)
     assert float(rotation_error_deg(q[3], q[0])) == pytest.approx(45.0, abs=1e-6)
     assert float(rotation_error_deg(q[1], q[0])) > 1.0
+
+
+def test_refinement_multiplex_holds_the_prediction_its_twin_and_grid_cells(toy):
+    """Zero rounds: the multiplex is exactly what refinement starts from."""
+    from learn.warmstart import refine_instances
+
+    fitter = toy["fitter"]
+    cfg = dataclasses.replace(fitter.cfg, init_steps=(2, 1), grid=(4, 2))
+    cams = [toy["cams"][i] for i in toy["train"]]
+    inst = toy["state"].instances
+    _, state = refine_instances(toy["tmpl"], toy["model"], fitter.data, cfg, cams, inst, rounds=0, hypotheses=4)
+    mp = state.multiplex
+    assert mp.k == 4
+    torch.testing.assert_close(mp.weights, torch.full_like(mp.weights, 0.25))
+    ndc = [crop.camera_to_ndc(c) for crop, c in zip(fitter.data.crops, cams)]
+    q_pred = torch.as_tensor(np.stack([c[2] for c in ndc]), dtype=mp.q.dtype)
+    assert float(rotation_error_deg(mp.q[:, 0], q_pred).max()) < 1e-3          # g's camera first
+    assert float(rotation_error_deg(mp.q[:, 1], q_pred).min()) > 1.0           # then its twin
+    # the grid cells: distinct from each other (NMS off: top-2 of 8 refined cells) and not copies of g's camera
+    assert float(rotation_error_deg(mp.q[:, 2], mp.q[:, 3]).min()) > 1e-3
+    with pytest.raises(ValueError, match="at least one"):
+        refine_instances(toy["tmpl"], toy["model"], fitter.data, cfg, cams, inst, rounds=0, predicted=0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
