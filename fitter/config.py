@@ -47,6 +47,7 @@ class FitConfig:
     restart_every: int = 4               # rounds between restart checks (after pruning)
     restart_size: int = 48               # resolution of the restart searches
     restart_max_per_check: int = 8       # restarts per check at most (poor ones first)
+    restart_polish_steps: int = 10       # Adam steps of the camera on the search's best point (torch gradients)
     # --- resolution and schedule ----------------------------------------------------------------------------
     size: int = 128                  # final fitting resolution
     coarse_size: int = 64            # resolution before pruning

@@ -5,7 +5,9 @@ pulls hypotheses into the same basins, so a hypothesis that has come within ``re
 better one, or whose normalised loss stays above ``restart_poor_r`` for ``restart_patience`` checks, is
 re-seeded by a global search (nlopt's deterministic DIRECT-L) over the viewing sphere: azimuth, elevation
 and a bounded cyclo-rotation, with scale and translation matched to the mask's moments for each candidate
-rotation, and a penalty for landing near the instance's other hypotheses.
+rotation, and a penalty for landing near the instance's other hypotheses. The best point is then polished by
+``restart_polish_steps`` Adam steps of the camera on the same loss with torch gradients (the local stage of a
+global-local search, as in MLSL).
 """
 from __future__ import annotations
 
@@ -15,11 +17,12 @@ import nlopt
 import numpy as np
 import torch
 
-from deformable.cameras import base_quaternion, quat_from_azelcr, quat_mul, rotation_error_deg
+from deformable.cameras import base_quaternion, quat_from_azelcr, quat_mul, quat_normalize, rotation_error_deg
 from deformable.uv import sample_face_textures
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 from fitter.model import instance_shapes, instance_textures
-from fitter.multiplex import moment_matched_scale_translation, normalised_losses, render_hypotheses
+from fitter.multiplex import (axis_angle_to_quat, moment_matched_scale_translation, normalised_losses,
+                              render_hypotheses)
 
 __all__ = ["restart_candidates", "restart_hypotheses"]
 
@@ -79,7 +82,7 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
         mask, dt, image = d.masks[n], d.dts[n], d.images[n].permute(1, 2, 0)
 
-        def camera_loss(q, s, t) -> float:
+        def camera_loss_tensor(q, s, t) -> torch.Tensor:
             """w_mask L_mask + w_pixel L_pixel of one camera: q (1, 4), s (1, 1), t (1, 1, 2)."""
             alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex,
                                              cull_backfaces=cfg.cull_backfaces)
@@ -88,7 +91,27 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
             if rgb is not None:
                 lp = pixel_l1_loss(rgb[0, 0], image, mask) + cfg.w_ssim * ssim_loss(rgb[0, 0], image, mask)
                 val = val + cfg.w_pixel * lp
-            return float(val)
+            return val
+
+        def camera_loss(q, s, t) -> float:
+            return float(camera_loss_tensor(q, s, t))
+
+        def polish(q, s, t):
+            """The local stage: Adam steps of the camera on the same loss, with torch gradients. The hypothesis
+            it replaces has been refined for rounds; an unrefined global-search point cannot compete with it."""
+            kw = dict(dtype=fitter.dtype, device=fitter.device, requires_grad=True)
+            d_rot, d_scale, d_trans = torch.zeros(1, 1, 3, **kw), torch.zeros(1, 1, **kw), torch.zeros(1, 1, 2, **kw)
+            opt = torch.optim.Adam([{"params": [d_rot], "lr": cfg.lr_cam_rot},
+                                    {"params": [d_scale], "lr": cfg.lr_cam_scale},
+                                    {"params": [d_trans], "lr": cfg.lr_cam_trans}])
+            with torch.enable_grad():
+                for _ in range(cfg.restart_polish_steps):
+                    opt.zero_grad()
+                    camera_loss_tensor(quat_mul(axis_angle_to_quat(d_rot), q[None])[0], s * torch.exp(d_scale),
+                                       t + d_trans).backward()
+                    opt.step()
+            return (quat_normalize(quat_mul(axis_angle_to_quat(d_rot.detach()), q[None])[0]),
+                    s * torch.exp(d_scale.detach()), t + d_trans.detach())
 
         def loss_of(x: np.ndarray):
             az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)
@@ -120,6 +143,11 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
             pass  # keep the best point found so far
         if not math.isfinite(best["f"]):
             continue
+        if cfg.restart_polish_steps > 0:
+            q, s_, t_ = polish(best["q"][None], best["s"].view(1, 1), best["t"].view(1, 1, 2))
+            val = camera_loss(q, s_, t_)
+            if val < best["val"]:
+                best.update(val=val, q=q[0], s=s_[0, 0], t=t_[0, 0])
         # the same loss at the same resolution for the hypothesis being replaced and the instance's best
         before = camera_loss(mp.q[n, k][None], mp.s[n, k].view(1, 1), mp.t[n, k].view(1, 1, 2))
         b = int(mp.weights[n].argmax())

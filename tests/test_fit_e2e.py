@@ -94,3 +94,32 @@ def test_shared_model_steps_once_per_mini_batch(collection, tmp_path):
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     steps = {int(s["step"]) for s in ckpt["optim"]["shared"]["state"].values()}
     assert steps == {2 * 4}, steps
+
+
+def test_restarts_move_collapsed_hypotheses_and_the_local_stage_lowers_their_loss(collection):
+    from deformable.template import load_template
+    from fitter.collection import load_collection
+    from fitter.optimize import CollectionFitter
+    from fitter.preprocess import prepare
+    from fitter.restarts import restart_hypotheses
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(4, 2), restart_max_evals=20, restart_max_per_check=4)
+    data, _ = prepare(col, col.subset("all")[:6], size=32, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    losses = {}
+    for steps in (0, 10):
+        cfg.restart_polish_steps = steps
+        state = fitter.initial_state()
+        mp = state.multiplex
+        mp.q[:, 1] = mp.q[:, 0]                               # hypothesis 1 collapses onto hypothesis 0 ...
+        mp.mask_loss[:, 0], mp.mask_loss[:, 1] = 0.1, 0.2     # ... which is better
+        mp.mask_loss[:, 2:] = 0.15
+        before = mp.q.clone()
+        events = restart_hypotheses(fitter, state, size=32, seed=0)
+        assert len(events) == 4 and all(e["reason"] == "collapsed" and e["accepted"] for e in events)
+        for e in events:
+            n, k = e["instance"], e["hypothesis"]
+            assert k == 1 and float(rotation_error_deg(mp.q[n, k], before[n, k])) > 1.0
+        losses[steps] = np.mean([e["loss_after"] for e in events])
+    assert losses[10] < losses[0], losses
