@@ -58,10 +58,10 @@ __all__ = ["TrainConfig", "find_collection", "train_amortized", "load_amortized_
 class TrainConfig:
     """Everything that sets a training run (saved in ``config.json``; a resume must match it except ``epochs``)."""
 
-    # 64 px crops train about twice as fast as 128 px (on a CPU the time goes into the encoder), so twice the
-    # epochs fit in the same time: g's held-out error on the demo was 29.8 degrees, against 30.3 for 60 epochs at
-    # 128 px (both with w_cam = 10; amortisation closing note).
-    epochs: int = 120
+    # 64 px crops train about twice as fast as 128 px (on a CPU the time goes into the encoder), so more epochs
+    # fit in the same time. g's held-out error on the demo (w_cam = 10): 30.3 degrees after 60 epochs at 128 px,
+    # 29.8 after 120 at 64 px, 25.4 after 240 at 64 px (9 minutes on 2 cores; amortisation closing note).
+    epochs: int = 240
     batch_size: int = 16
     lr: float = 1e-3
     lr_final_fraction: float = 0.02    # cosine decay to lr * this at the last epoch
