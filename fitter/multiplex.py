@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from deformable.cameras import flip_camera, multiplex_grid, project, rotation_error_deg
+from deformable.cameras import flip_camera, multiplex_grid, project, quat_mul, rotation_error_deg
 from deformable.rasterizer import soft_rasterize
 
 __all__ = [
@@ -19,6 +19,7 @@ __all__ = [
     "softmin_weights",
     "normalised_losses",
     "axis_angle_to_quat",
+    "offset_cameras",
     "render_hypotheses",
     "moment_matched_scale_translation",
 ]
@@ -177,6 +178,19 @@ def axis_angle_to_quat(omega: torch.Tensor) -> torch.Tensor:
     # sin(theta/2)/theta with its series near zero so gradients at omega = 0 are exact (= 1/2).
     k = torch.where(theta2 < 1e-8, 0.5 - theta2 / 48.0, torch.sin(half) / theta)
     return torch.cat((torch.cos(half), k * omega), dim=-1)
+
+
+def offset_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, d_rot: torch.Tensor, d_trans: torch.Tensor,
+                   d_scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Cameras moved by the offsets every camera step optimises: a rotation left-multiplied in the camera frame,
+    a translation added, a log-scale.
+
+    Args:
+        s: (...,), t: (..., 2), q: (..., 4); d_rot: (..., 3) axis-angle, d_trans: (..., 2), d_scale: (...,).
+    Returns:
+        ``(s exp(d_scale), t + d_trans, axis_angle_to_quat(d_rot) q)``; q is not renormalised.
+    """
+    return s * torch.exp(d_scale), t + d_trans, quat_mul(axis_angle_to_quat(d_rot), q)
 
 
 def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from deformable.cameras import multiplex_grid, quat_mul, quat_normalize, rotation_error_deg
+from deformable.cameras import multiplex_grid, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
@@ -42,7 +42,7 @@ from fitter.config import FitConfig
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes)
-from fitter.multiplex import (Multiplex, axis_angle_to_quat, moment_matched_scale_translation, render_hypotheses,
+from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
                               softmin_weights)
 from fitter.preprocess import PreparedBatch
 from fitter.row_adam import RowAdam
@@ -175,11 +175,12 @@ class CollectionFitter:
     # ------------------------------------------------------------------------------------------------------------
     @staticmethod
     def _apply_camera_update(mp: Multiplex, rows: torch.Tensor, d_rot, d_trans, d_scale) -> None:
-        mp.q[rows] = quat_normalize(quat_mul(axis_angle_to_quat(d_rot), mp.q[rows]))
-        mp.t[rows] = mp.t[rows] + d_trans
-        mp.s[rows] = mp.s[rows] * torch.exp(d_scale)
+        s, t, q = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
+        mp.s[rows], mp.t[rows], mp.q[rows] = s, t, quat_normalize(q)
 
-    def _camera_offsets(self, B: int, K: int):
+    def camera_offsets(self, B: int, K: int):
+        """Zero offsets (d_rot (B, K, 3), d_trans (B, K, 2), d_scale (B, K)) for one camera step
+        (:func:`fitter.multiplex.offset_cameras`)."""
         kw = dict(dtype=self.dtype, device=self.device, requires_grad=True)
         return torch.zeros(B, K, 3, **kw), torch.zeros(B, K, 2, **kw), torch.zeros(B, K, **kw)
 
@@ -199,10 +200,9 @@ class CollectionFitter:
             d = self.at_size(size)
             for step in _progress(range(steps), self.progress, desc=f"multiplex init {size}px", leave=False):
                 for rows in self._batches(per_batch, cfg.seed * 7919 + step + 1000 * size):
-                    d_rot, d_trans, d_scale = self._camera_offsets(len(rows), K)
-                    q = quat_mul(axis_angle_to_quat(d_rot), mp.q[rows])
-                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), self.faces,
-                                                 mp.s[rows] * torch.exp(d_scale), mp.t[rows] + d_trans, q, size,
+                    d_rot, d_trans, d_scale = self.camera_offsets(len(rows), K)
+                    s, t, q = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
+                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), self.faces, s, t, q, size,
                                                  self.sigma(size), cfg.gamma, cull_backfaces=cfg.cull_backfaces)
                     lm = mask_loss(alpha, d.masks[rows, None], d.dts[rows, None])
                     lm.sum().backward()
@@ -231,14 +231,12 @@ class CollectionFitter:
             residual = inst.residual[rows].clone().requires_grad_(True)
             code = inst.tex_code[rows].clone().requires_grad_(True)
             tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
-            d_rot, d_trans, d_scale = self._camera_offsets(B, K)
+            d_rot, d_trans, d_scale = self.camera_offsets(B, K)
 
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             verts = self.full_verts(free)                                           # (B, V, 3)
             p = mp.weights[rows]                                                    # (B, K), last pass's, detached
-            s_cam = mp.s[rows] * torch.exp(d_scale)
-            t_cam = mp.t[rows] + d_trans
-            q_cam = quat_mul(axis_angle_to_quat(d_rot), mp.q[rows])
+            s_cam, t_cam, q_cam = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
             # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
             V = verts.shape[1]
             v_cam = verts.detach()[:, None].expand(B, K, V, 3)

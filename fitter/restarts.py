@@ -21,7 +21,7 @@ from deformable.cameras import base_quaternion, quat_from_azelcr, quat_mul, quat
 from deformable.uv import sample_face_textures
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 from fitter.model import instance_shapes, instance_textures
-from fitter.multiplex import (axis_angle_to_quat, moment_matched_scale_translation, normalised_losses,
+from fitter.multiplex import (moment_matched_scale_translation, normalised_losses, offset_cameras,
                               render_hypotheses)
 
 __all__ = ["restart_candidates", "restart_hypotheses"]
@@ -99,19 +99,18 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         def polish(q, s, t):
             """The local stage: Adam steps of the camera on the same loss, with torch gradients. The hypothesis
             it replaces has been refined for rounds; an unrefined global-search point cannot compete with it."""
-            kw = dict(dtype=fitter.dtype, device=fitter.device, requires_grad=True)
-            d_rot, d_scale, d_trans = torch.zeros(1, 1, 3, **kw), torch.zeros(1, 1, **kw), torch.zeros(1, 1, 2, **kw)
+            d_rot, d_trans, d_scale = fitter.camera_offsets(1, 1)
             opt = torch.optim.Adam([{"params": [d_rot], "lr": cfg.lr_cam_rot},
                                     {"params": [d_scale], "lr": cfg.lr_cam_scale},
                                     {"params": [d_trans], "lr": cfg.lr_cam_trans}])
             with torch.enable_grad():
                 for _ in range(cfg.restart_polish_steps):
                     opt.zero_grad()
-                    camera_loss_tensor(quat_mul(axis_angle_to_quat(d_rot), q[None])[0], s * torch.exp(d_scale),
-                                       t + d_trans).backward()
+                    s_, t_, q_ = offset_cameras(s, t, q[None], d_rot, d_trans, d_scale)
+                    camera_loss_tensor(q_[0], s_, t_).backward()
                     opt.step()
-            return (quat_normalize(quat_mul(axis_angle_to_quat(d_rot.detach()), q[None])[0]),
-                    s * torch.exp(d_scale.detach()), t + d_trans.detach())
+            s_, t_, q_ = offset_cameras(s, t, q[None], d_rot.detach(), d_trans.detach(), d_scale.detach())
+            return quat_normalize(q_[0]), s_, t_
 
         def loss_of(x: np.ndarray):
             az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)

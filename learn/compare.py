@@ -177,8 +177,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         fitter, state = refine_instances(template, model, data, fit_cfg, [cams[i] for i in ids], inst,
                                          rounds=cfg.refine_rounds, hypotheses=cfg.hypotheses,
                                          passes=cfg.refine_passes, spread=cfg.spread, predicted=cfg.predicted,
-                                         device=device,
-                                         progress=progress, gt_q=gt_q)
+                                         device=device, progress=progress, gt_q=gt_q)
         seconds["refined"] = (time.perf_counter() - t0) / n + t_amortized / n
         write_run(out / "refined", fitter, state, ids, fitter.cfg, skipped)
 

@@ -163,3 +163,23 @@ def test_grow_basis_without_residuals_activates_the_initial_mode():
     inst = InstanceState.zeros(10, model)
     assert grow_basis(model, inst) == 0.0 and model.n_active == 1
     assert torch.equal(model.basis, init) and not inst.coef.any()
+
+
+def test_offset_cameras_identity_at_zero_and_rotate_by_the_offset_angle():
+    from deformable.cameras import random_rotation_quats
+    from fitter.multiplex import offset_cameras
+
+    g = torch.Generator().manual_seed(5)
+    q = random_rotation_quats(6, g, torch.float64).view(2, 3, 4)
+    s, t = torch.rand(2, 3, dtype=torch.float64) + 0.5, torch.randn(2, 3, 2, dtype=torch.float64)
+    z3, z2, z1 = torch.zeros(2, 3, 3, dtype=torch.float64), torch.zeros(2, 3, 2, dtype=torch.float64), \
+        torch.zeros(2, 3, dtype=torch.float64)
+    s0, t0, q0 = offset_cameras(s, t, q, z3, z2, z1)
+    assert torch.equal(s0, s) and torch.equal(t0, t) and torch.allclose(q0, q, atol=1e-15)
+    d_rot = torch.randn(2, 3, 3, generator=g, dtype=torch.float64) * 0.3
+    d_trans = torch.randn(2, 3, 2, generator=g, dtype=torch.float64)
+    d_scale = torch.randn(2, 3, generator=g, dtype=torch.float64)
+    s1, t1, q1 = offset_cameras(s, t, q, d_rot, d_trans, d_scale)
+    torch.testing.assert_close(s1, s * torch.exp(d_scale))
+    torch.testing.assert_close(t1, t + d_trans)
+    torch.testing.assert_close(rotation_error_deg(q1, q), torch.rad2deg(d_rot.norm(dim=-1)))
