@@ -82,7 +82,10 @@ class FitConfig:
     lr_cam_trans: float = 0.01
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06
-    lr_decay: float = 0.97           # per round after pruning
+    # Per-round factor on every learning rate after pruning. On the demo the shared model is still learning at
+    # the last round, so decay only slows it: 0.9 left 8.5 / 5.5 degrees mean / median at round 20, 0.97 gave
+    # 6.8 / 4.0 at the end, 1.0 (none) 6.4 / 3.9 and azimuth Wasserstein 3.3 instead of 3.8 (fitter closing note).
+    lr_decay: float = 1.0
     lr_coef: float = 0.1
     lr_residual: float = 2e-3
     lr_tex_code: float = 0.05

@@ -332,7 +332,7 @@ class CollectionFitter:
     # the whole schedule
     # ------------------------------------------------------------------------------------------------------------
     def _set_learning_rates(self, r: int, cam_opt, inst_opt, shared_opt) -> None:
-        """Learning rates decay geometrically after pruning, so hypotheses settle instead of oscillating at lr."""
+        """Learning rates of round ``r``: ``lr_decay ** (rounds since pruning)`` times the configured ones."""
         cfg = self.cfg
         f = cfg.lr_decay ** max(0, r - cfg.prune_round + 1)
         cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr = \

@@ -7,7 +7,9 @@ Per sample (augmented as :mod:`learn.data`), the objective is
     + w_mask L_mask(render(V, g(I)), S) + w_pixel L_pixel(render(V, T, g(I)), I)   (SPEC 4.1, 4.2 via fitter.losses)
 
 with starred targets from the RUN (mirrored for mirrored samples), V the mirror-completed vertices and T the UV
-image. The render terms use g's camera detached by default (``render_camera_grad``): on the synthetic demo their
+image. Each batch of photo crops is joined by ``novel_batch`` renders of fitted instances from new viewpoints
+(:mod:`learn.novel_views`, when ``novel_views`` > 0), whose camera targets are exact and which give g the
+viewpoint coverage a hundred photos lack. The render terms use g's camera detached by default (``render_camera_grad``): on the synthetic demo their
 camera gradient destabilised g, which the distillation term alone trains well; they still shape f. A random
 ``render_samples`` of each batch is rendered (the rasteriser dominates a CPU step). Inputs are whitened outside
 the mask with probability ``mask_input`` (inference whitens whenever a mask is given). At the end BatchNorm
@@ -43,11 +45,12 @@ from fitter.losses import mask_loss, pixel_l1_loss
 from fitter.outputs import load_run_template
 from fitter.preprocess import mask_distance_transform
 
-from .data import (Augmentation, CropBank, NO_AUGMENTATION, load_targets, mirrored_code_map, on_white,
+from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_targets, mirrored_code_map, on_white,
                    target_cameras)
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
+from .novel_views import NovelViewConfig, render_novel_views
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +96,13 @@ class TrainConfig:
     render_samples: int = 4            # samples of each batch that are rendered (the soft rasteriser dominates
                                        # the step time on a CPU); 0 = all
     bn_recalibrate: int = 4            # passes over the data to recompute BatchNorm statistics at the end (0: off)
+    # --- novel views of the fitted instances (learn.novel_views) ---
+    # g's held-out error on the demo (240 epochs): 25.4 degrees from the photos alone, 10.3 with 16 novel views
+    # of each instance (amortisation closing note)
+    novel_views: int = 16              # views rendered of each fitted instance (0: photos only)
+    novel_batch: int = 16              # novel views added to every batch of photos
+    novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
+    novel_tilt_deg: float = 10.0       # tilt about the camera's x axis
     seed: int = 0
 
     def augmentation(self) -> Augmentation:
@@ -162,16 +172,17 @@ class _Objective:
         self.A, self.b = mirrored_code_map(m.tex_mean, m.tex_basis)
         self.cameras = targets.cameras
 
-    def __call__(self, net: AmortizedNet, batch, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    def target_cameras(self, batch: SampleBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The fitted cameras of a batch of photo crops, moved into their windows (:func:`learn.data.target_cameras`)."""
+        return target_cameras([self.cameras[r] for r in batch.rows.tolist()], batch.windows, batch.mirrored,
+                              batch.angles, device=self.device)
+
+    def __call__(self, net: AmortizedNet, batch: SampleBatch, cameras: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, dict]:
+        """Loss of a batch whose target NDC cameras are ``cameras`` = (s (B,), t (B, 2), q (B, 4))."""
         cfg, dec = self.cfg, self.dec
         rows, mir = batch.rows, batch.mirrored
-        s_t, t_t, q_t = target_cameras([self.cameras[r] for r in rows.tolist()], batch.windows, mir, batch.angles,
-                                       device=self.device)
-        images = batch.images
-        if cfg.mask_input > 0:
-            use = torch.rand(len(rows), generator=generator, device="cpu") < cfg.mask_input
-            images = torch.where(use.to(images.device)[:, None, None, None], on_white(images, batch.masks), images)
-        pred = net(images)
+        s_t, t_t, q_t = cameras
+        pred = net(batch.images)
         coef_t, res_t, code_t = self.coef[rows], self.residual[rows], self.code[rows]
         code_mt = code_t @ self.A.T + self.b
         code_t = torch.where(mir[:, None], code_mt, code_t)
@@ -210,6 +221,24 @@ class _Objective:
         with torch.no_grad():
             terms["rot_err"] = rotation_error_deg(pred.q.detach(), q_t)
         return total.mean(), {k: v.detach() for k, v in terms.items()}
+
+
+def mask_inputs(batch: SampleBatch, probability: float, generator: torch.Generator | None = None) -> SampleBatch:
+    """The batch with each sample's background whitened by its mask with ``probability`` (inference whitens it
+    whenever a mask is given; the other samples keep their clutter, for mask-free use)."""
+    if probability <= 0:
+        return batch
+    use = torch.rand(len(batch.rows), generator=generator, device="cpu") < probability
+    images = torch.where(use.to(batch.images.device)[:, None, None, None], on_white(batch.images, batch.masks),
+                         batch.images)
+    return dataclasses.replace(batch, images=images)
+
+
+def concat_batches(a: SampleBatch, b: SampleBatch) -> SampleBatch:
+    """Samples of ``a`` then ``b`` (windows are those of ``a``: target cameras travel beside the batch)."""
+    return SampleBatch(rows=torch.cat((a.rows, b.rows)), images=torch.cat((a.images, b.images)),
+                       masks=torch.cat((a.masks, b.masks)), windows=list(a.windows) + list(b.windows),
+                       mirrored=torch.cat((a.mirrored, b.mirrored)), angles=torch.cat((a.angles, b.angles)))
 
 
 def _lr_at(cfg: TrainConfig, epoch: int) -> float:
@@ -321,6 +350,14 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                         uv_size=tuple(int(v) for v in model.tex_mean.shape[1:]), size=cfg.size, width=cfg.width,
                         uv_residual=cfg.uv_residual, scale_bias=float(np.mean(s_nominal)), weights=cfg.weights,
                         rotation=cfg.rotation)
+    novel = None
+    if cfg.novel_views > 0:
+        q_fit = torch.tensor(np.stack([cam.quaternion for cam in targets.cameras]), dtype=torch.float32)
+        inst = targets.instances
+        novel = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit,
+                                   NovelViewConfig(cfg.novel_views, cfg.novel_turn_deg, cfg.novel_tilt_deg),
+                                   cfg.size, cfg.padding, aug, torch.Generator().manual_seed(cfg.seed + 7),
+                                   progress=progress)
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
@@ -359,17 +396,25 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         batches = _batches(len(bank), cfg.batch_size, gen)
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, disable=not progress)
         for rows in bar:
-            batch = bank.sample(rows, aug, gen, device=dev)
-            loss, terms = objective(net, batch, gen)
+            batch = mask_inputs(bank.sample(rows, aug, gen, device=dev), cfg.mask_input, gen)
+            cameras = objective.target_cameras(batch)
+            if novel is not None:
+                nb, ncam = novel.sample(torch.randint(0, len(novel), (cfg.novel_batch,), generator=gen), aug.mirror,
+                                        gen, device=dev)
+                batch, cameras = concat_batches(batch, nb), tuple(torch.cat(x) for x in zip(cameras, ncam))
+            loss, terms = objective(net, batch, cameras)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
             opt.step()
+            # per-sample terms are logged over the photos; the views add their own rotation error
             B = len(rows)
             count += B
             sums["loss"] = sums.get("loss", 0.0) + float(loss.detach()) * B
             for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v.sum())
+                sums[k] = sums.get(k, 0.0) + float(v[:B].sum())
+            if novel is not None:
+                sums["rot_err_novel"] = sums.get("rot_err_novel", 0.0) + float(terms["rot_err"][B:].mean()) * B
             if progress:
                 bar.set_postfix(loss=f"{float(loss):.4f}", rot=f"{float(terms['rot_err'].mean()):.1f}")
         entry = {"epoch": epoch, "lr": opt.param_groups[0]["lr"], "seconds": round(time.time() - t0, 2)}

@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--rotation", choices=("6d", "quat"), default=d.rotation, help="g's rotation parametrisation")
     p.add_argument("--uv-residual", action="store_true", help="also predict a residual UV image")
     p.add_argument("--weights", default=None, help="local ResNet-18 weights file (torchvision key names)")
+    p.add_argument("--novel-views", type=int, default=d.novel_views,
+                   help="views of each fitted instance rendered from new viewpoints as extra samples (0: photos only)")
     p.add_argument("--val-split", default=None, help="log g's rotation error on this split each epoch (not trained on)")
     p.add_argument("--config", default=None, help="JSON file of TrainConfig fields (options above override it)")
     p.add_argument("--seed", type=int, default=d.seed)
@@ -41,7 +43,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = TrainConfig.from_json(json.loads(Path(a.config).read_text())) if a.config else TrainConfig()
-    for name in ("epochs", "batch_size", "lr", "size", "width", "render_size", "render_samples", "weights", "seed", "rotation"):
+    for name in ("epochs", "batch_size", "lr", "size", "width", "render_size", "render_samples", "weights", "seed", "rotation",
+                 "novel_views"):
         v = getattr(a, name)
         if v is not None and (a.config is None or v != getattr(d, name)):
             setattr(cfg, name, v)

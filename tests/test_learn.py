@@ -146,7 +146,7 @@ def trained(toy):
     from learn.train import TrainConfig, train_amortized
 
     cfg = TrainConfig(epochs=12, batch_size=6, lr=3e-3, size=64, width=8, render_size=32, aug_scale=0.05,
-                      aug_jitter=0.03)
+                      aug_jitter=0.03, novel_views=0)
     summary = train_amortized(toy["run"], toy["coll"], config=cfg, progress=False)
     return cfg, summary
 
@@ -217,6 +217,37 @@ def test_mirrored_code_map_is_exact_for_a_mirror_closed_basis():
     torch.testing.assert_close(tex_m, tex.flip(-1), atol=1e-4, rtol=1e-4)
 
 
+def test_mirror_average_returns_a_mirror_consistent_prediction_and_the_rotation_midpoint():
+    from learn.inference import mirror_average
+    from learn.networks import Prediction
+
+    g = torch.Generator().manual_seed(2)
+    mean = torch.randn(3, 8, 16, generator=g)
+    mean = 0.5 * (mean + mean.flip(-1))
+    b0 = torch.randn(3, 8, 16, generator=g)
+    A, b = mirrored_code_map(mean, torch.stack((b0, b0.flip(-1))))
+    B = 5
+    q = random_rotation_quats(B, g)
+    pred = Prediction(coef=torch.randn(B, 3, generator=g), residual=torch.randn(B, 7, 3, generator=g),
+                      tex_code=torch.randn(B, 2, generator=g), tex_residual=torch.randn(B, 3, 8, 16, generator=g),
+                      s=torch.rand(B, generator=g) + 0.5, t=torch.randn(B, 2, generator=g), q=q)
+    # the exact mirror image's prediction (its quaternion of the opposite sign) averages back to the prediction
+    fs, ft, fq = flip_camera(pred.s, pred.t, pred.q)
+    mirrored = Prediction(coef=pred.coef, residual=pred.residual, tex_code=pred.tex_code @ A.T + b,
+                          tex_residual=pred.tex_residual.flip(-1), s=fs, t=ft, q=-fq)
+    avg = mirror_average(pred, mirrored, (A, b))
+    for f in ("coef", "residual", "tex_code", "tex_residual", "s", "t"):
+        torch.testing.assert_close(getattr(avg, f), getattr(pred, f), atol=1e-5, rtol=1e-5)
+    assert float(rotation_error_deg(avg.q, pred.q).max()) < 1e-2
+    # a disagreeing mirror estimate: the rotation lands halfway between the two estimates
+    q2 = random_rotation_quats(B, g)
+    s2, t2, fq2 = flip_camera(pred.s, pred.t, q2)
+    avg = mirror_average(pred, dataclasses.replace(mirrored, q=fq2), (A, b))
+    half = 0.5 * rotation_error_deg(pred.q, q2)
+    torch.testing.assert_close(rotation_error_deg(avg.q, pred.q), half, atol=1e-2, rtol=1e-4)
+    torch.testing.assert_close(rotation_error_deg(avg.q, q2), half, atol=1e-2, rtol=1e-4)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Augmentation keeps the target camera exact
 # ----------------------------------------------------------------------------------------------------------------
@@ -264,6 +295,43 @@ def test_unaugmented_samples_are_the_nominal_crops(toy):
     assert (b.images - ref.images).abs().mean() < 0.02
     for w, c in zip(b.windows, ref.crops):
         assert math.isclose(w.side, c.side) and math.isclose(w.x0, c.x0) and math.isclose(w.y0, c.y0)
+
+
+@pytest.mark.parametrize("mirror", [0.0, 1.0])
+def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_crop(toy, mirror):
+    from fitter.preprocess import mask_bbox
+    from learn.decoder import MeshDecoder
+    from learn.novel_views import NovelViewConfig, render_novel_views
+
+    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    inst = toy["state"].instances
+    q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
+    S, pad = 64, 0.05
+    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, NovelViewConfig(2, 40.0, 15.0),
+                               S, pad, NO_AUGMENTATION, torch.Generator().manual_seed(0))
+    assert len(views) == 2 * len(toy["train"])
+    b, (s, t, q) = views.sample(torch.arange(len(views)), mirror, torch.Generator().manual_seed(1))
+    assert bool(b.mirrored.all()) == (mirror == 1.0)
+    # the views are new viewpoints: none is a fitted camera of its own instance
+    assert float(rotation_error_deg(views.q, q_fit[views.rows]).min()) > 1.0
+    faces = torch.as_tensor(toy["tmpl"].faces)
+    from deformable.cameras import project
+    V = dec.full_verts(inst.coef, inst.residual)
+    for k in range(len(views)):
+        r = int(b.rows[k])
+        alpha = soft_rasterize(project(V[r:r + 1], s[k:k + 1], t[k:k + 1], q[k:k + 1]), faces, S, sigma=1e-6).alpha[0]
+        mask = b.masks[k].numpy()
+        assert _hard_iou(alpha.numpy(), mask) > 0.93, k
+        # framed as square_crop frames a mask: the box's longer side spans S / (1 + 2 pad), centred
+        x1, y1, x2, y2 = mask_bbox(mask)
+        assert max(x2 - x1, y2 - y1) == pytest.approx(S / (1 + 2 * pad), abs=2.0)
+        assert 0.5 * (x1 + x2) == pytest.approx(S / 2, abs=1.5) and 0.5 * (y1 + y2) == pytest.approx(S / 2, abs=1.5)
+        if mirror:  # the unreflected camera does not explain the mirrored view
+            s0, t0, q0 = flip_camera(s[k:k + 1], t[k:k + 1], q[k:k + 1])
+            wrong = soft_rasterize(project(V[r:r + 1], s0, t0, q0), faces, S, sigma=1e-6).alpha[0]
+            assert _hard_iou(wrong.numpy(), mask) < 0.9
+    # on white, like a masked photo crop
+    assert float(b.images[:, :, :2, :2].min()) > 0.99
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -341,6 +409,18 @@ def test_tiny_training_run_loss_falls_and_resumes(toy, trained, tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         train_amortized(toy["run"], toy["coll"], tmp_path / "a", dataclasses.replace(more, lr=1.0, epochs=4),
                         resume=True, progress=False)
+
+
+def test_training_on_novel_views_lowers_their_rotation_error(toy, trained, tmp_path):
+    from learn.train import train_amortized
+
+    cfg, _ = trained
+    cfg = dataclasses.replace(cfg, novel_views=4, novel_batch=6, render_size=0)
+    train_amortized(toy["run"], toy["coll"], tmp_path / "nv", cfg, progress=False)
+    log = [json.loads(x) for x in (tmp_path / "nv" / "log.jsonl").read_text().splitlines()]
+    log = [e for e in log if "loss" in e]
+    first, last = np.mean([e["rot_err_novel"] for e in log[:2]]), np.mean([e["rot_err_novel"] for e in log[-2:]])
+    assert last < 0.8 * first, (first, last)
 
 
 def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
