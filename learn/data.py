@@ -36,7 +36,7 @@ from fitter.model import InstanceState, MorphableModel
 from fitter.preprocess import crop_image, square_crop
 
 __all__ = ["Augmentation", "RunTargets", "load_targets", "mirrored_code_map", "CropBank", "SampleBatch",
-           "sample_windows", "target_cameras", "on_white"]
+           "sample_framing", "mirror_cameras", "sample_windows", "target_cameras", "on_white"]
 
 
 @dataclass(frozen=True)
@@ -125,6 +125,35 @@ def mirrored_code_map(tex_mean: torch.Tensor, tex_basis: torch.Tensor) -> tuple[
     return sol[:, :Mt].to(tex_basis.dtype), sol[:, Mt].to(tex_basis.dtype)
 
 
+def sample_framing(n: int, aug: Augmentation, generator: torch.Generator | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The crop augmentation's random framing: how much a window grows and how far its centre moves.
+
+    Args:
+        n: number of samples.
+        aug: the augmentation (``scale`` and ``jitter`` are used here).
+    Returns:
+        a (n,) float64 side factors ``exp(U(-log(1 + scale), log(1 + scale)))``; j (n, 2) float64 centre shifts
+        ``U(-jitter, jitter)`` in nominal sides (x, y).
+    """
+    u = torch.rand(n, 3, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    return torch.exp(u[:, 0] * math.log1p(aug.scale)), u[:, 1:] * aug.jitter
+
+
+def mirror_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, mirrored: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """NDC cameras replaced by their flip cameras (SPEC 1.6) where ``mirrored``.
+
+    Args:
+        s: (N,), t: (N, 2), q: (N, 4); mirrored: (N,) bool, on the cameras' device.
+    Returns:
+        s (N,), t (N, 2), q (N, 4).
+    """
+    fs, ft, fq = flip_camera(s, t, q)
+    m = mirrored.to(torch.bool)
+    return torch.where(m, fs, s), torch.where(m[:, None], ft, t), torch.where(m[:, None], fq, q)
+
+
 def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: torch.Generator | None = None,
                    size: int | None = None) -> list[CropTransform]:
     """Randomly scaled and shifted windows around nominal crops (original-image pixels).
@@ -136,12 +165,10 @@ def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: tor
     Returns:
         One :class:`CropTransform` per crop.
     """
-    n = len(crops)
-    u = torch.rand(n, 3, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    zoom, shift = sample_framing(len(crops), aug, generator)
     out = []
-    for c, (ua, ux, uy) in zip(crops, u.tolist()):
-        a = math.exp(ua * math.log1p(aug.scale))
-        cx, cy = c.x0 + 0.5 * c.side + ux * aug.jitter * c.side, c.y0 + 0.5 * c.side + uy * aug.jitter * c.side
+    for c, a, (jx, jy) in zip(crops, zoom.tolist(), shift.tolist()):
+        cx, cy = c.x0 + 0.5 * c.side + jx * c.side, c.y0 + 0.5 * c.side + jy * c.side
         side = c.side * a
         out.append(CropTransform(x0=cx - 0.5 * side, y0=cy - 0.5 * side, side=side, size=int(size or c.size)))
     return out
@@ -173,9 +200,7 @@ def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mir
         c, sn = torch.cos(a), torch.sin(a)
         t = torch.stack((c * t[:, 0] - sn * t[:, 1], sn * t[:, 0] + c * t[:, 1]), dim=1)
         q = quat_mul(quat_from_axis_angle((0.0, 0.0, 1.0), a), q)
-    fs, ft, fq = flip_camera(s, t, q)
-    m = mirrored.to(torch.bool).cpu()
-    s, t, q = torch.where(m, fs, s), torch.where(m[:, None], ft, t), torch.where(m[:, None], fq, q)
+    s, t, q = mirror_cameras(s, t, q, mirrored.cpu())
     return s.to(dtype=dtype, device=device), t.to(dtype=dtype, device=device), q.to(dtype=dtype, device=device)
 
 

@@ -15,6 +15,7 @@ silhouette, so only the colour term adds information).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -152,8 +153,8 @@ class Predictor:
             return self.net(x)
         both = self.net(torch.cat((x, x.flip(-1))))
         B = x.shape[0]
-        half = [Prediction(**{f: (None if getattr(both, f) is None else getattr(both, f)[sl])
-                              for f in ("coef", "residual", "tex_code", "tex_residual", "s", "t", "q")})
+        half = [Prediction(**{f.name: (None if getattr(both, f.name) is None else getattr(both, f.name)[sl])
+                              for f in dataclasses.fields(Prediction)})
                 for sl in (slice(0, B), slice(B, 2 * B))]
         return mirror_average(half[0], half[1], self.code_map)
 

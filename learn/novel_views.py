@@ -18,33 +18,17 @@ shown to the networks) at twice the sample resolution and area-averaged, which a
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
-from deformable.cameras import flip_camera, quat_from_axis_angle, quat_mul, quat_to_matrix
+from deformable.cameras import quat_from_axis_angle, quat_mul, quat_to_matrix
 
-from .data import Augmentation, SampleBatch
+from .data import Augmentation, SampleBatch, mirror_cameras, sample_framing
 from .decoder import MeshDecoder
 
-__all__ = ["NovelViewConfig", "NovelViews", "frame_camera", "render_novel_views"]
-
-
-@dataclass(frozen=True)
-class NovelViewConfig:
-    """How many novel views are rendered and how far they depart from the fitted viewpoints.
-
-    Attributes:
-        per_instance: views rendered of each fitted instance (0: none).
-        turn_deg: half-range of the turn about the object's up axis.
-        tilt_deg: half-range of the tilt about the camera's x axis (elevation).
-    """
-
-    per_instance: int = 0
-    turn_deg: float = 30.0
-    tilt_deg: float = 10.0
+__all__ = ["NovelViews", "frame_camera", "render_novel_views"]
 
 
 def frame_camera(verts: torch.Tensor, q: torch.Tensor, padding: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -98,45 +82,46 @@ class NovelViews:
         msk = self.masks[index].float() / 255.0
         img = torch.where(mirrored[:, None, None, None], img.flip(-1), img)
         msk = torch.where(mirrored[:, None, None], msk.flip(-1), msk)
-        s, t, q = self.s[index], self.t[index], self.q[index]
-        fs, ft, fq = flip_camera(s, t, q)
-        s, t, q = torch.where(mirrored, fs, s), torch.where(mirrored[:, None], ft, t), torch.where(mirrored[:, None], fq, q)
+        s, t, q = mirror_cameras(self.s[index], self.t[index], self.q[index], mirrored)
         batch = SampleBatch(rows=self.rows[index].to(device), images=img.to(device), masks=msk.to(device), windows=[],
-                            mirrored=mirrored.to(device), angles=torch.zeros(len(index), device=device))
+                            mirrored=mirrored.to(device),
+                            angles=torch.zeros(len(index), dtype=torch.float64, device=device))
         return batch, (s.to(device), t.to(device), q.to(device))
 
 
 @torch.no_grad()
 def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
-                       q_fitted: torch.Tensor, config: NovelViewConfig, size: int, padding: float,
-                       augmentation: Augmentation, generator: torch.Generator | None = None,
-                       batch: int = 32, progress: bool = False) -> NovelViews:
-    """Render ``config.per_instance`` views of every fitted instance (module docstring).
+                       q_fitted: torch.Tensor, per_instance: int, size: int, padding: float,
+                       augmentation: Augmentation, turn_deg: float = 30.0, tilt_deg: float = 10.0,
+                       generator: torch.Generator | None = None, batch: int = 32, progress: bool = False
+                       ) -> NovelViews:
+    """Render ``per_instance`` views of every fitted instance (module docstring).
 
     Args:
         decoder: the RUN's :class:`MeshDecoder`.
         coef: (N, M), residual: (N, P+L, 3), tex_code: (N, Mt): the fitted instances.
         q_fitted: (N, 4) their fitted rotations (the viewpoints the views are drawn around).
+        per_instance: views of each instance.
         size: sample resolution S.
         padding: crop padding, as the photo crops.
         augmentation: its ``scale`` and ``jitter`` move the framing as they move a photo's crop window.
+        turn_deg, tilt_deg: half-ranges of the turn about the object's up axis and the tilt about the camera's
+            x axis.
     Returns:
         :class:`NovelViews` of ``N * per_instance`` views, on the CPU.
     """
     from tqdm.auto import tqdm
 
     N = coef.shape[0]
-    n = N * config.per_instance
+    n = N * per_instance
     dev = decoder.device
-    rows = torch.arange(N).repeat_interleave(config.per_instance)
+    rows = torch.arange(N).repeat_interleave(per_instance)
     others = torch.randint(0, N, (n,), generator=generator)
-    u = torch.rand(n, 4, generator=generator, dtype=torch.float64) * 2.0 - 1.0
-    turn = quat_from_axis_angle((0.0, 0.0, 1.0), torch.deg2rad(u[:, 0] * config.turn_deg))
-    tilt = quat_from_axis_angle((1.0, 0.0, 0.0), torch.deg2rad(u[:, 1] * config.tilt_deg))
+    u = torch.rand(n, 2, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    turn = quat_from_axis_angle((0.0, 0.0, 1.0), torch.deg2rad(u[:, 0] * turn_deg))
+    tilt = quat_from_axis_angle((1.0, 0.0, 0.0), torch.deg2rad(u[:, 1] * tilt_deg))
     q_all = quat_mul(tilt, quat_mul(q_fitted.detach().cpu().to(torch.float64)[others], turn)).to(torch.float32)
-    zoom = torch.exp(torch.rand(n, generator=generator, dtype=torch.float64) * 2 * math.log1p(augmentation.scale)
-                     - math.log1p(augmentation.scale)).to(torch.float32)
-    shift = (u[:, 2:] * augmentation.jitter).to(torch.float32)
+    zoom, shift = (x.to(torch.float32) for x in sample_framing(n, augmentation, generator))
     images, masks, cams = [], [], []
     S2 = 2 * size
     sigma = 0.25 * (2.0 / S2) ** 2  # an edge about a quarter of a (supersampled) pixel wide

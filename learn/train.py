@@ -50,7 +50,7 @@ from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_ta
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
-from .novel_views import NovelViewConfig, render_novel_views
+from .novel_views import render_novel_views
 
 log = logging.getLogger(__name__)
 
@@ -97,8 +97,8 @@ class TrainConfig:
                                        # the step time on a CPU); 0 = all
     bn_recalibrate: int = 4            # passes over the data to recompute BatchNorm statistics at the end (0: off)
     # --- novel views of the fitted instances (learn.novel_views) ---
-    # g's held-out error on the demo (240 epochs): 25.4 degrees from the photos alone, 10.3 with 16 novel views
-    # of each instance (amortisation closing note)
+    # g's held-out error on the demo (240 epochs): 25.4 degrees from the photos alone, 10.7 to 11.6 with 16 novel
+    # views of each instance (two fit RUNs; 9.9 to 10.5 with inference's mirror averaging; amortisation closing note)
     novel_views: int = 16              # views rendered of each fitted instance (0: photos only)
     novel_batch: int = 16              # novel views added to every batch of photos
     novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
@@ -354,10 +354,9 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
     if cfg.novel_views > 0:
         q_fit = torch.tensor(np.stack([cam.quaternion for cam in targets.cameras]), dtype=torch.float32)
         inst = targets.instances
-        novel = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit,
-                                   NovelViewConfig(cfg.novel_views, cfg.novel_turn_deg, cfg.novel_tilt_deg),
-                                   cfg.size, cfg.padding, aug, torch.Generator().manual_seed(cfg.seed + 7),
-                                   progress=progress)
+        novel = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, cfg.novel_views, cfg.size,
+                                   cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg,
+                                   torch.Generator().manual_seed(cfg.seed + 7), progress=progress)
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -301,14 +301,14 @@ def test_unaugmented_samples_are_the_nominal_crops(toy):
 def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_crop(toy, mirror):
     from fitter.preprocess import mask_bbox
     from learn.decoder import MeshDecoder
-    from learn.novel_views import NovelViewConfig, render_novel_views
+    from learn.novel_views import render_novel_views
 
     dec = MeshDecoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S, pad = 64, 0.05
-    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, NovelViewConfig(2, 40.0, 15.0),
-                               S, pad, NO_AUGMENTATION, torch.Generator().manual_seed(0))
+    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, 2, S, pad, NO_AUGMENTATION,
+                               turn_deg=40.0, tilt_deg=15.0, generator=torch.Generator().manual_seed(0))
     assert len(views) == 2 * len(toy["train"])
     b, (s, t, q) = views.sample(torch.arange(len(views)), mirror, torch.Generator().manual_seed(1))
     assert bool(b.mirrored.all()) == (mirror == 1.0)
