@@ -28,6 +28,8 @@ def main(argv=None) -> int:
     p.add_argument("--hypotheses", type=int, default=d.hypotheses, help="camera hypotheses the refinement starts from")
     p.add_argument("--predicted", type=int, default=d.predicted,
                    help="how many of those come from g (its camera, its twin, ...); the rest from a grid")
+    p.add_argument("--refine-codes", choices=("mean", "predicted"), default=d.refine_codes,
+                   help="the refinement's shape and texture codes start from the mean or from f's prediction")
     p.add_argument("--optimize-rounds", type=int, default=None, help="rounds of the test-time optimisation "
                    "(default: the RUN's)")
     p.add_argument("--render-size", type=int, default=None, help="mask-IoU render side (default: original size)")
@@ -38,7 +40,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = CompareConfig(split=a.split, methods=tuple(a.methods), refine_rounds=a.refine_rounds,
                         refine_passes=a.refine_passes, hypotheses=a.hypotheses, predicted=a.predicted,
-                        render_size=a.render_size,
+                        refine_codes=a.refine_codes, render_size=a.render_size,
                         optimize_overrides={} if a.optimize_rounds is None else {"rounds": a.optimize_rounds})
     try:
         result = compare(a.collection, a.run, a.out, cfg, device=a.device, progress=not a.quiet, weights=a.weights)

@@ -458,6 +458,21 @@ def test_inference_is_fast_and_matches_batch(toy, trained):
     assert t["ms_median"] > 0
 
 
+@pytest.mark.parametrize("codes", ["mean", "predicted"])
+def test_refined_method_starts_from_the_mean_or_fs_codes(toy, trained, tmp_path, codes):
+    from fitter.outputs import load_run_model
+    from learn.compare import CompareConfig, compare
+
+    cfg = CompareConfig(methods=("refined",), refine_rounds=0, hypotheses=2, refine_codes=codes, render_size=64)
+    compare(toy["coll"], toy["run"], tmp_path / "cmp", cfg, progress=False)
+    _, ids, inst = load_run_model(tmp_path / "cmp" / "refined")          # zero rounds: the starting codes
+    assert sorted(ids) == sorted(toy["test"])
+    start = float(inst.coef.abs().max() + inst.tex_code.abs().max())
+    assert (start == 0.0) == (codes == "mean"), start
+    with pytest.raises(ValueError, match="refine_codes"):
+        compare(toy["coll"], toy["run"], tmp_path / "bad", dataclasses.replace(cfg, refine_codes="f"), progress=False)
+
+
 def test_compare_writes_runs_of_all_three_methods(toy, trained, tmp_path):
     from fitter.evaluate import evaluate_run
     from learn.compare import CompareConfig, compare
