@@ -50,7 +50,7 @@ from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_ta
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
-from .novel_views import render_novel_views
+from .novel_views import NovelViews, render_novel_views
 
 log = logging.getLogger(__name__)
 
@@ -277,13 +277,34 @@ def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, ma
     return {"rot_err_mean": float(e.mean()), "rot_err_median": float(e.median()), "n": int(e.numel())}
 
 
+def sample_photos_and_views(bank: CropBank, rows: torch.Tensor, aug: Augmentation, mask_input: float,
+                            novel: NovelViews | None, n_views: int, generator: torch.Generator | None = None,
+                            device=None) -> tuple[SampleBatch, SampleBatch | None, tuple[torch.Tensor, ...] | None]:
+    """One training batch: augmented photo crops of ``rows`` (whitened with probability ``mask_input``, see
+    :func:`mask_inputs`) and ``n_views`` random novel views (none when ``novel`` is None).
+
+    Returns:
+        photos; views or None; the views' target cameras (s (V,), t (V, 2), q (V, 4)) or None.
+    """
+    photos = mask_inputs(bank.sample(rows, aug, generator, device=device), mask_input, generator)
+    if novel is None or n_views <= 0:
+        return photos, None, None
+    views, cameras = novel.sample(torch.randint(0, len(novel), (n_views,), generator=generator), aug.mirror,
+                                  generator, device=device)
+    return photos, views, cameras
+
+
 @torch.no_grad()
 def recalibrate_batchnorm(net: AmortizedNet, bank: CropBank, aug: Augmentation, mask_input: float, device,
-                          passes: int = 4, batch: int = 32, seed: int = 0) -> None:
+                          passes: int = 4, batch: int = 32, seed: int = 0, novel: NovelViews | None = None,
+                          views_per_photo: float = 0.0) -> None:
     """Replace every BatchNorm's running statistics by exact averages over ``passes`` augmented passes of the bank.
 
     The running averages of training (momentum 0.1 over small batches) jitter from epoch to epoch, which on a
     small collection moves g's predictions by tens of degrees; averaging over the whole data set removes that.
+    The batches mix photos and novel views as training did (``views_per_photo`` views per photo): the layers
+    after each BatchNorm learned under the statistics of that mix, and photo-only statistics cost g about 1.5
+    degrees on the demo's held-out split.
     """
     bns = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     saved = [m.momentum for m in bns]
@@ -294,12 +315,9 @@ def recalibrate_batchnorm(net: AmortizedNet, bank: CropBank, aug: Augmentation, 
     g = torch.Generator().manual_seed(seed)
     for _ in range(passes):
         for rows in _batches(len(bank), batch, g):
-            b = bank.sample(rows, aug, g, device=device)
-            images = b.images
-            if mask_input > 0:
-                use = torch.rand(len(rows), generator=g) < mask_input
-                images = torch.where(use.to(images.device)[:, None, None, None], on_white(images, b.masks), images)
-            net(images)
+            photos, views, _ = sample_photos_and_views(bank, rows, aug, mask_input, novel,
+                                                       int(round(views_per_photo * len(rows))), g, device)
+            net((photos if views is None else concat_batches(photos, views)).images)
     for m, mom in zip(bns, saved):
         m.momentum = mom
     net.eval()
@@ -395,12 +413,11 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         batches = _batches(len(bank), cfg.batch_size, gen)
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, disable=not progress)
         for rows in bar:
-            batch = mask_inputs(bank.sample(rows, aug, gen, device=dev), cfg.mask_input, gen)
+            batch, views, view_cameras = sample_photos_and_views(bank, rows, aug, cfg.mask_input, novel,
+                                                                 cfg.novel_batch, gen, dev)
             cameras = objective.target_cameras(batch)
-            if novel is not None:
-                nb, ncam = novel.sample(torch.randint(0, len(novel), (cfg.novel_batch,), generator=gen), aug.mirror,
-                                        gen, device=dev)
-                batch, cameras = concat_batches(batch, nb), tuple(torch.cat(x) for x in zip(cameras, ncam))
+            if views is not None:
+                batch, cameras = concat_batches(batch, views), tuple(torch.cat(x) for x in zip(cameras, view_cameras))
             loss, terms = objective(net, batch, cameras)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -412,7 +429,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             sums["loss"] = sums.get("loss", 0.0) + float(loss.detach()) * B
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v[:B].sum())
-            if novel is not None:
+            if views is not None:
                 sums["rot_err_novel"] = sums.get("rot_err_novel", 0.0) + float(terms["rot_err"][B:].mean()) * B
             if progress:
                 bar.set_postfix(loss=f"{float(loss):.4f}", rot=f"{float(terms['rot_err'].mean()):.1f}")
@@ -432,7 +449,8 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             for e in history:
                 f.write(json.dumps(e) + "\n")
     if cfg.bn_recalibrate > 0 and cfg.epochs > 0 and start_epoch < cfg.epochs:
-        recalibrate_batchnorm(net, bank, aug, cfg.mask_input, dev, passes=cfg.bn_recalibrate, seed=cfg.seed)
+        recalibrate_batchnorm(net, bank, aug, cfg.mask_input, dev, passes=cfg.bn_recalibrate, seed=cfg.seed,
+                              novel=novel, views_per_photo=cfg.novel_batch / cfg.batch_size)
         final = {"epoch": cfg.epochs, "bn_recalibrated": True}
         if val_bank is not None:
             final["val"] = _evaluate_split(net, val_bank, col.cameras, dev, cfg.mask_input > 0)

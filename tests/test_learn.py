@@ -423,6 +423,36 @@ def test_training_on_novel_views_lowers_their_rotation_error(toy, trained, tmp_p
     assert last < 0.8 * first, (first, last)
 
 
+def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_views(toy):
+    from learn.decoder import MeshDecoder
+    from learn.networks import AmortizedNet, NetConfig
+    from learn.novel_views import render_novel_views
+    from learn.train import recalibrate_batchnorm
+
+    col = load_collection(toy["coll"])
+    aug = Augmentation(scale=0.05, jitter=0.03)
+    bank = CropBank(col, toy["train"], 64, padding=0.05, margin=0.35)
+    inst = toy["state"].instances
+    q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
+    views = render_novel_views(MeshDecoder(toy["model"], toy["tmpl"]), inst.coef, inst.residual, inst.tex_code,
+                               q_fit, 2, 64, 0.05, aug, generator=torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    net = AmortizedNet(NetConfig(n_modes=2, n_free=int(toy["model"].mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),
+                                 size=64, width=8))
+    bn = next(m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    seen = []
+    hook = bn.register_forward_hook(lambda m, x, y: seen.append(x[0].detach()))
+    recalibrate_batchnorm(net, bank, aug, 0.8, "cpu", passes=2, batch=4, novel=views, views_per_photo=0.5)
+    hook.remove()
+    # every batch held its photos and half as many views
+    assert sorted({x.shape[0] for x in seen}) == [3, 6]   # 6 photos in batches of 4 -> (4 + 2), (2 + 1)
+    # the statistics are the exact average of the batches' means (the photo-only statistics are not)
+    mean = torch.stack([x.mean(dim=(0, 2, 3)) for x in seen]).mean(0)
+    torch.testing.assert_close(bn.running_mean, mean, atol=1e-5, rtol=1e-4)
+    photos_only = torch.stack([x[: (4 if x.shape[0] == 6 else 2)].mean(dim=(0, 2, 3)) for x in seen]).mean(0)
+    assert float((bn.running_mean - photos_only).abs().max()) > 1e-3
+
+
 def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
     from learn.inference import predict_file
 
