@@ -97,8 +97,9 @@ class TrainConfig:
                                        # the step time on a CPU); 0 = all
     bn_recalibrate: int = 4            # passes over the data to recompute BatchNorm statistics at the end (0: off)
     # --- novel views of the fitted instances (learn.novel_views) ---
-    # g's held-out error on the demo (240 epochs): 25.4 degrees from the photos alone, 10.7 to 11.6 with 16 novel
-    # views of each instance (two fit RUNs; 9.9 to 10.5 with inference's mirror averaging; amortisation closing note)
+    # g's held-out error on the demo (240 epochs): 25.4 degrees from the photos alone, 10.7 to 12.4 with 16 novel
+    # views of each instance (three trainings: two fit RUNs, two draws of the views; 9.9 to 12.1 with inference's
+    # mirror averaging; amortisation closing note)
     novel_views: int = 16              # views rendered of each fitted instance (0: photos only)
     novel_batch: int = 16              # novel views added to every batch of photos
     novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
@@ -303,8 +304,8 @@ def recalibrate_batchnorm(net: AmortizedNet, bank: CropBank, aug: Augmentation, 
     The running averages of training (momentum 0.1 over small batches) jitter from epoch to epoch, which on a
     small collection moves g's predictions by tens of degrees; averaging over the whole data set removes that.
     The batches mix photos and novel views as training did (``views_per_photo`` views per photo): the layers
-    after each BatchNorm learned under the statistics of that mix, and photo-only statistics cost g about 1.5
-    degrees on the demo's held-out split.
+    after each BatchNorm learned under the statistics of that mix, and photo-only statistics cost g 1.3 degrees
+    on the demo's held-out split (11.6 against 10.3 from the same weights).
     """
     bns = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     saved = [m.momentum for m in bns]
