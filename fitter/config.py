@@ -36,7 +36,11 @@ class FitConfig:
     prune_to: int = 4
     prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
-    prune_min_angle: float = 0.0     # kept hypotheses at least this far apart (degrees); 0 = plain top-k (SPEC 2.3)
+    # Both prunes (after the initialisation and after the coarse rounds) keep hypotheses at least this far apart
+    # (greedy non-maximum suppression; 0 = the reference's plain top-k, SPEC 2.3). Plain top-k often keeps two
+    # copies of one pose and drops the only hypothesis near the truth: on the demo, 20 degrees gave 4.9 / 6.4
+    # degrees mean error over seeds 0 / 1 against 6.4 / 10.4 for top-k; 40 keeps poor poses (14.4; fitter note).
+    prune_min_angle: float = 20.0
     softmin_peakiness: float = 20.0  # SPEC 3
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)

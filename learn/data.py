@@ -226,6 +226,8 @@ class SampleBatch:
         windows: B windows of the original images (before rotation and mirroring).
         mirrored: (B,) bool.
         angles: (B,) in-plane rotations of the content in radians (see :func:`target_cameras`).
+        tex_rows: (B,) long, the instances whose textures the samples show, where that is not ``rows`` (novel
+            views painted with another instance's texture); None: ``rows``.
     """
 
     rows: torch.Tensor
@@ -234,6 +236,11 @@ class SampleBatch:
     windows: list[CropTransform]
     mirrored: torch.Tensor
     angles: torch.Tensor
+    tex_rows: torch.Tensor | None = None
+
+    @property
+    def texture_rows(self) -> torch.Tensor:
+        return self.rows if self.tex_rows is None else self.tex_rows
 
 
 class CropBank:

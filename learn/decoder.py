@@ -69,17 +69,19 @@ class MeshDecoder:
         return torch.sigmoid(self.texture_logits(code, residual))
 
     def render(self, verts: torch.Tensor, uv: torch.Tensor | None, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
-               size: int, sigma: float | None = None, cull_backfaces: bool = True):
+               size: int, sigma: float | None = None, cull_backfaces: bool = True,
+               face_textures: torch.Tensor | None = None):
         """Soft renders of instances under NDC cameras of an ``size`` px crop.
 
         Args:
             verts: (B, V, 3); uv: (B, 3, H, W) or None (silhouette only); s: (B,), t: (B, 2), q: (B, 4).
+            face_textures: (B, F, T*T, 3) texel colours to render instead of ``uv``'s.
             cull_backfaces: skip faces turned away from the camera (as the fitter renders); pictures with a blur
                 much below a pixel should keep them, or the seams between front faces show (D = 1/2 on each side).
         Returns:
             alpha (B, S, S), rgb (B, S, S, 3) or None (black background).
         """
-        ft = None if uv is None else sample_face_textures(uv, self.texel_uv)
+        ft = face_textures if face_textures is not None or uv is None else sample_face_textures(uv, self.texel_uv)
         alpha, rgb = render_hypotheses(verts, self.faces, s[:, None], t[:, None], q[:, None], size,
                                        self.sigma(size) if sigma is None else sigma, self.gamma, ft,
                                        cull_backfaces=cull_backfaces)

@@ -15,6 +15,19 @@ Scale and translation frame the projected mesh the way :func:`fitter.preprocess.
 (square window of side ``max(w, h) (1 + 2 padding)`` around its box), then move by the crop augmentation's
 scale and jitter, so a view looks like a crop of a photo. Views are rendered on white (as a masked input is
 shown to the networks) at twice the sample resolution and area-averaged, which anti-aliases the edge.
+
+Photo textures
+    The fitted textures are low-rank (a few basis modes on a small UV image): a view painted with them is a
+    blurred bird, while the photos g is tested on carry sharp markings. :func:`photo_face_textures` paints
+    each instance with its own photo instead, projected through its fitted camera onto the texels it sees; a
+    texel the photo does not see takes the colour of its mirror texel where that one is seen (the category is
+    bilaterally symmetric), and the fitted texture elsewhere.
+
+Texture swaps
+    The collection shows each fitted shape with one texture only. A share of the views (``texture_swap``)
+    paints an instance's shape with another instance's texture (the texels of every instance share the
+    template's layout), so g and f see shape and texture pairs beyond the hundred of the collection; f's
+    texture target for such a view is the donor's.
 """
 from __future__ import annotations
 
@@ -23,12 +36,16 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from deformable.cameras import quat_from_axis_angle, quat_mul, quat_to_matrix
+from deformable.cameras import project, quat_from_axis_angle, quat_mul, quat_to_matrix
+from deformable.rasterizer import soft_rasterize
+from deformable.texels import texel_barycentrics
+from deformable.uv import sample_face_textures
 
 from .data import Augmentation, SampleBatch, mirror_cameras, sample_framing
 from .decoder import MeshDecoder
 
-__all__ = ["NovelViews", "frame_camera", "render_novel_views"]
+__all__ = ["NovelViews", "frame_camera", "instance_photo_textures", "mirror_texel_map", "photo_face_textures",
+           "render_novel_views"]
 
 
 def frame_camera(verts: torch.Tensor, q: torch.Tensor, padding: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,6 +65,108 @@ def frame_camera(verts: torch.Tensor, q: torch.Tensor, padding: float) -> tuple[
     return s, -s[:, None] * 0.5 * (lo + hi)
 
 
+def mirror_texel_map(verts: torch.Tensor, faces: torch.Tensor, T: int) -> torch.Tensor:
+    """For every texel of a bilaterally symmetric mesh (mirror plane x = 0), the index of its mirror texel.
+
+    Args:
+        verts: (V, 3) a symmetric shape (the template); faces: (F, 3) long; T: texels per face edge.
+    Returns:
+        (F * T * T,) long: texel ``i`` (flattened ``face * T * T + texel``) mirrors onto texel ``map[i]``.
+    """
+    from scipy.spatial import cKDTree
+
+    bary = texel_barycentrics(T, dtype=torch.float64)
+    pts = torch.einsum("tk,fkc->ftc", bary, verts.double().cpu()[faces.cpu()]).reshape(-1, 3).numpy()
+    mirrored = pts * (-1.0, 1.0, 1.0)
+    _, idx = cKDTree(pts).query(mirrored)
+    return torch.as_tensor(idx, dtype=torch.long)
+
+
+@torch.no_grad()
+def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, s: torch.Tensor, t: torch.Tensor,
+                        q: torch.Tensor, photos: torch.Tensor, masks: torch.Tensor, fallback: torch.Tensor,
+                        mirror: torch.Tensor, depth_tol: float = 0.03) -> torch.Tensor:
+    """Face textures sampled from each instance's photo through its camera (module docstring, photo textures).
+
+    A texel is seen with weight ``w = facing * mask * visible``: ``facing`` ramps from 0 for faces at grazing
+    angles (whose projections smear a pixel over the face) to 1 beyond about 50 degrees from grazing, ``mask``
+    is the photo's mask at the texel's projection, and ``visible`` is 1 when the texel is no farther than
+    ``depth_tol`` (a fraction of the instance's depth extent) behind the front surface there, read from a
+    near-hard depth render at the photo's resolution. The colour is then
+
+        w photo + (1 - w) (w' photo' + (1 - w') fallback),    ' = the mirror texel.
+
+    Args:
+        verts: (B, V, 3) fitted shapes; faces: (F, 3) long; T: texels per face edge.
+        s: (B,), t: (B, 2), q: (B, 4): NDC cameras of the photos' crops.
+        photos: (B, 3, S, S) crops in [0, 1]; masks: (B, S, S) in [0, 1].
+        fallback: (B, F, T*T, 3) colours where neither a texel nor its mirror is seen (the fitted texture).
+        mirror: (F*T*T,) long from :func:`mirror_texel_map`.
+    Returns:
+        (B, F, T*T, 3) face textures in [0, 1].
+    """
+    B, n_faces = verts.shape[0], faces.shape[0]
+    TT, S = T * T, photos.shape[-1]
+    bary = texel_barycentrics(T, dtype=verts.dtype).to(verts.device)
+    tri = verts[:, faces]                                                  # (B, F, 3, 3)
+    p = project(torch.einsum("tk,bfkc->bftc", bary, tri).reshape(B, n_faces * TT, 3), s, t, q)  # (B, F*TT, 3)
+    normal = torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0], dim=-1)
+    normal = torch.einsum("bij,bfj->bfi", quat_to_matrix(q).to(verts.dtype), normal)
+    # the camera looks along +z, so an outward normal facing it has a negative z
+    facing = (-normal[..., 2] / normal.norm(dim=-1).clamp_min(1e-12)).repeat_interleave(TT, dim=1)
+    w_facing = (facing / 0.3).clamp(0.0, 1.0)
+    # depth in [0, 1] over each instance, rendered with a second channel of ones that gives the faces' total
+    # weight at a pixel (the rest is the background's)
+    z = p[..., 2]
+    zlo, zhi = z.amin(dim=1, keepdim=True), z.amax(dim=1, keepdim=True)
+    z01 = (z - zlo) / (zhi - zlo).clamp_min(1e-12)
+    tex = torch.stack((z01, torch.ones_like(z01)), dim=-1).reshape(B, n_faces, TT, 2)
+    pv = project(verts, s, t, q)
+    depth = soft_rasterize(pv, faces, S, sigma=1e-3 * (2.0 / S) ** 2, gamma=1e-4, face_textures=tex).rgb
+    depth = (depth[..., 0] / depth[..., 1].clamp_min(1e-6))[:, None]      # (B, 1, S, S)
+    grid = p[:, None, :, :2].to(photos.dtype)                              # (B, 1, F*TT, 2), NDC = align_corners False
+    front = F.grid_sample(depth.to(photos.dtype), grid, mode="bilinear", padding_mode="border",
+                          align_corners=False)[:, 0, 0]
+    visible = (z01 <= front.to(z01.dtype) + depth_tol).to(w_facing.dtype)
+    colour = F.grid_sample(photos, grid, mode="bilinear", padding_mode="border", align_corners=False)[:, :, 0]
+    inside = F.grid_sample(masks[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0, 0]
+    w = (w_facing * inside.to(w_facing.dtype) * visible)[..., None]        # (B, F*TT, 1)
+    c = colour.permute(0, 2, 1).to(fallback.dtype)                          # (B, F*TT, 3)
+    fb = fallback.reshape(B, n_faces * TT, 3)
+    wm, cm = w[:, mirror], c[:, mirror]
+    out = w * c + (1.0 - w) * (wm * cm + (1.0 - wm) * fb)
+    return out.reshape(B, n_faces, TT, 3).clamp(0.0, 1.0)
+
+
+@torch.no_grad()
+def instance_photo_textures(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
+                            s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, photos: torch.Tensor,
+                            masks: torch.Tensor, batch: int = 16) -> torch.Tensor:
+    """:func:`photo_face_textures` of fitted instances, their fitted textures as the fallback.
+
+    Args:
+        decoder: the RUN's :class:`MeshDecoder`.
+        coef: (N, M), residual: (N, P+L, 3), tex_code: (N, Mt): the fitted instances.
+        s: (N,), t: (N, 2), q: (N, 4): their fitted cameras in the NDC of the photo crops.
+        photos: (N, 3, S, S) uint8 or float in [0, 1]; masks: (N, S, S) likewise.
+    Returns:
+        (N, F, T*T, 3) float32 face textures, on the CPU.
+    """
+    dev = decoder.device
+    T = int(round(decoder.texel_uv.shape[1] ** 0.5))
+    mirror = mirror_texel_map(torch.as_tensor(decoder.template.verts), decoder.faces, T).to(dev)
+    scale = 255.0 if photos.dtype == torch.uint8 else 1.0
+    out = []
+    for start in range(0, coef.shape[0], batch):
+        r = torch.arange(start, min(start + batch, coef.shape[0]))
+        V = decoder.full_verts(coef[r].to(dev), residual[r].to(dev))
+        fallback = sample_face_textures(decoder.textures(tex_code[r].to(dev)), decoder.texel_uv)
+        out.append(photo_face_textures(V, decoder.faces, T, s[r].to(dev), t[r].to(dev), q[r].to(dev),
+                                       photos[r].to(dev).float() / scale, masks[r].to(dev).float() / scale,
+                                       fallback, mirror).float().cpu())
+    return torch.cat(out)
+
+
 @dataclass
 class NovelViews:
     """Rendered views held in memory as 8-bit, with their exact NDC cameras.
@@ -56,6 +175,7 @@ class NovelViews:
         rows: (N,) long, the fitted instance each view shows (index into the RUN's instances).
         images: (N, 3, S, S) uint8 on white; masks: (N, S, S) uint8 alpha.
         s: (N,), t: (N, 2), q: (N, 4) float32 NDC cameras of the views.
+        tex_rows: (N,) long, the instance whose texture paints each view (``rows`` unless swapped).
     """
 
     rows: torch.Tensor
@@ -64,6 +184,7 @@ class NovelViews:
     s: torch.Tensor
     t: torch.Tensor
     q: torch.Tensor
+    tex_rows: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.rows.shape[0])
@@ -85,7 +206,8 @@ class NovelViews:
         s, t, q = mirror_cameras(self.s[index], self.t[index], self.q[index], mirrored)
         batch = SampleBatch(rows=self.rows[index].to(device), images=img.to(device), masks=msk.to(device), windows=[],
                             mirrored=mirrored.to(device),
-                            angles=torch.zeros(len(index), dtype=torch.float64, device=device))
+                            angles=torch.zeros(len(index), dtype=torch.float64, device=device),
+                            tex_rows=self.tex_rows[index].to(device))
         return batch, (s.to(device), t.to(device), q.to(device))
 
 
@@ -93,8 +215,8 @@ class NovelViews:
 def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
                        q_fitted: torch.Tensor, per_instance: int, size: int, padding: float,
                        augmentation: Augmentation, turn_deg: float = 30.0, tilt_deg: float = 10.0,
-                       generator: torch.Generator | None = None, batch: int = 32, progress: bool = False
-                       ) -> NovelViews:
+                       generator: torch.Generator | None = None, batch: int = 32, progress: bool = False,
+                       face_textures: torch.Tensor | None = None, texture_swap: float = 0.0) -> NovelViews:
     """Render ``per_instance`` views of every fitted instance (module docstring).
 
     Args:
@@ -107,6 +229,11 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
         augmentation: its ``scale`` and ``jitter`` move the framing as they move a photo's crop window.
         turn_deg, tilt_deg: half-ranges of the turn about the object's up axis and the tilt about the camera's
             x axis.
+        face_textures: (N, F, T*T, 3) colours to paint the instances with (:func:`photo_face_textures`); default
+            their fitted UV textures.
+        texture_swap: probability that a view shows its instance's shape painted with the texture of another
+            instance (drawn uniformly): new shape and texture pairs, where the collection holds each shape with
+            one texture only.
     Returns:
         :class:`NovelViews` of ``N * per_instance`` views, on the CPU.
     """
@@ -122,6 +249,8 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
     tilt = quat_from_axis_angle((1.0, 0.0, 0.0), torch.deg2rad(u[:, 1] * tilt_deg))
     q_all = quat_mul(tilt, quat_mul(q_fitted.detach().cpu().to(torch.float64)[others], turn)).to(torch.float32)
     zoom, shift = (x.to(torch.float32) for x in sample_framing(n, augmentation, generator))
+    swap = torch.rand(n, generator=generator) < texture_swap
+    tex_rows = torch.where(swap, torch.randint(0, N, (n,), generator=generator), rows)
     images, masks, cams = [], [], []
     S2 = 2 * size
     sigma = 0.25 * (2.0 / S2) ** 2  # an edge about a quarter of a (supersampled) pixel wide
@@ -129,13 +258,17 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
         idx = torch.arange(start, min(start + batch, n))
         r = rows[idx]
         V = decoder.full_verts(coef[r].to(dev), residual[r].to(dev))
-        uv = decoder.textures(tex_code[r].to(dev))
+        tr = tex_rows[idx]
+        if face_textures is None:
+            ft = sample_face_textures(decoder.textures(tex_code[tr].to(dev)), decoder.texel_uv)
+        else:
+            ft = face_textures[tr].to(dev)
         q = q_all[idx].to(dev)
         s, t = frame_camera(V, q, padding)
         # a window a times the nominal side, centred (jx, jy) nominal sides away: x -> (x - 2 j) / a in NDC
         a, j = zoom[idx].to(dev), shift[idx].to(dev)
         s, t = s / a, (t - 2.0 * j) / a[:, None]
-        alpha, rgb = decoder.render(V, uv, s, t, q, S2, sigma=sigma, cull_backfaces=False)
+        alpha, rgb = decoder.render(V, None, s, t, q, S2, sigma=sigma, cull_backfaces=False, face_textures=ft)
         img = rgb * alpha[..., None] + (1.0 - alpha[..., None])
         img = F.avg_pool2d(img.permute(0, 3, 1, 2), 2)
         alpha = F.avg_pool2d(alpha[:, None], 2)[:, 0]
@@ -144,4 +277,4 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
         cams.append((s.cpu(), t.cpu(), q.cpu()))
     return NovelViews(rows=rows, images=torch.cat(images), masks=torch.cat(masks),
                       s=torch.cat([c[0] for c in cams]), t=torch.cat([c[1] for c in cams]),
-                      q=torch.cat([c[2] for c in cams]))
+                      q=torch.cat([c[2] for c in cams]), tex_rows=tex_rows)

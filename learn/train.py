@@ -50,7 +50,7 @@ from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_ta
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
-from .novel_views import NovelViews, render_novel_views
+from .novel_views import NovelViews, instance_photo_textures, render_novel_views
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +88,9 @@ class TrainConfig:
     w_shape: float = 10.0
     w_code: float = 1.0
     w_uv: float = 1.0
-    w_cam: float = 10.0                # 1 - |q . q*| ~ theta^2 / 8 is flat near the target: weigh it up
+    # 1 - |q . q*| ~ theta^2 / 8 is flat near the target: weigh it up. g's held-out error on the demo (mirror
+    # averaged, 240 epochs): 10.2 degrees with 10, 9.7 and 9.8 with 30 (two seeds; amortisation closing note)
+    w_cam: float = 30.0
     w_mask: float = 1.0
     w_pixel: float = 0.5
     render_size: int = 32              # resolution of the render losses (0 disables them)
@@ -104,6 +106,14 @@ class TrainConfig:
     novel_batch: int = 16              # novel views added to every batch of photos
     novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
     novel_tilt_deg: float = 10.0       # tilt about the camera's x axis
+    # Paint the views with each instance's photo projected through its fitted camera (mirror-completed), not with
+    # its low-rank fitted texture, whose views are blurred birds unlike the photos (learn.novel_views). On the
+    # demo g's held-out error moved within its noise (10.2 against 10.6 degrees, one training each); the fitted
+    # textures of real photos are blurrier still (amortisation closing note).
+    novel_photo_textures: bool = True
+    # probability that a view paints its shape with another instance's texture (learn.novel_views); on the demo
+    # g reached 9.5 degrees held out with 0.5, against 9.7 and 9.8 without (amortisation closing note)
+    novel_texture_swap: float = 0.5
     seed: int = 0
 
     def augmentation(self) -> Augmentation:
@@ -184,13 +194,14 @@ class _Objective:
         rows, mir = batch.rows, batch.mirrored
         s_t, t_t, q_t = cameras
         pred = net(batch.images)
-        coef_t, res_t, code_t = self.coef[rows], self.residual[rows], self.code[rows]
+        tex_rows = batch.texture_rows
+        coef_t, res_t, code_t = self.coef[rows], self.residual[rows], self.code[tex_rows]
         code_mt = code_t @ self.A.T + self.b
         code_t = torch.where(mir[:, None], code_mt, code_t)
         V = dec.full_verts(pred.coef, pred.residual)
         with torch.no_grad():
             V_t = dec.full_verts(coef_t, res_t)
-            uv_t = dec.textures(self.code[rows])
+            uv_t = dec.textures(self.code[tex_rows])
             uv_t = torch.where(mir[:, None, None, None], uv_t.flip(-1), uv_t)
         uv = dec.textures(pred.tex_code, pred.tex_residual)
         terms = {
@@ -237,9 +248,11 @@ def mask_inputs(batch: SampleBatch, probability: float, generator: torch.Generat
 
 def concat_batches(a: SampleBatch, b: SampleBatch) -> SampleBatch:
     """Samples of ``a`` then ``b`` (windows are those of ``a``: target cameras travel beside the batch)."""
+    tex_rows = None if a.tex_rows is None and b.tex_rows is None else torch.cat((a.texture_rows, b.texture_rows))
     return SampleBatch(rows=torch.cat((a.rows, b.rows)), images=torch.cat((a.images, b.images)),
                        masks=torch.cat((a.masks, b.masks)), windows=list(a.windows) + list(b.windows),
-                       mirrored=torch.cat((a.mirrored, b.mirrored)), angles=torch.cat((a.angles, b.angles)))
+                       mirrored=torch.cat((a.mirrored, b.mirrored)), angles=torch.cat((a.angles, b.angles)),
+                       tex_rows=tex_rows)
 
 
 def _lr_at(cfg: TrainConfig, epoch: int) -> float:
@@ -373,9 +386,18 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
     if cfg.novel_views > 0:
         q_fit = torch.tensor(np.stack([cam.quaternion for cam in targets.cameras]), dtype=torch.float32)
         inst = targets.instances
+        face_textures = None
+        if cfg.novel_photo_textures:
+            # photos at twice the sample resolution, so the texels read detail finer than a sample's pixel
+            photos = CropBank(col, targets.ids, 2 * cfg.size, cfg.padding, margin=0.0)
+            cams = [c.camera_to_ndc(cam) for c, cam in zip(photos.nominal, targets.cameras)]
+            face_textures = instance_photo_textures(
+                dec, inst.coef, inst.residual, inst.tex_code, torch.tensor([c[0] for c in cams], dtype=torch.float32),
+                torch.tensor(np.stack([c[1] for c in cams]), dtype=torch.float32), q_fit, photos.images, photos.masks)
         novel = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, cfg.novel_views, cfg.size,
                                    cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg,
-                                   torch.Generator().manual_seed(cfg.seed + 7), progress=progress)
+                                   torch.Generator().manual_seed(cfg.seed + 7), progress=progress,
+                                   face_textures=face_textures, texture_swap=cfg.novel_texture_swap)
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_azelcr, quat_mul, quat_to_matrix,
+from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_axis_angle, quat_from_azelcr,
+                                quat_mul, quat_to_matrix,
                                 random_rotation_quats, rotation_error_deg)
 from deformable.io import load_mesh, save_obj
 from deformable.rasterizer import soft_rasterize
@@ -332,6 +333,84 @@ def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_
             assert _hard_iou(wrong.numpy(), mask) < 0.9
     # on white, like a masked photo crop
     assert float(b.images[:, :, :2, :2].min()) > 0.99
+
+
+def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symmetry(toy):
+    from deformable.uv import sample_face_textures
+    from learn.decoder import MeshDecoder
+    from learn.novel_views import mirror_texel_map, photo_face_textures
+
+    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    inst = toy["state"].instances
+    col = load_collection(toy["coll"])
+    S = 128
+    bank = CropBank(col, toy["train"], S, 0.05, margin=0.0)
+    ndc = [c.camera_to_ndc(toy["cams"][i]) for c, i in zip(bank.nominal, toy["train"])]
+    s = torch.tensor([c[0] for c in ndc], dtype=torch.float32)
+    t = torch.tensor(np.stack([c[1] for c in ndc]), dtype=torch.float32)
+    q = torch.tensor(np.stack([c[2] for c in ndc]), dtype=torch.float32)
+    V = dec.full_verts(inst.coef, inst.residual)
+    true_ft = sample_face_textures(dec.textures(inst.tex_code), dec.texel_uv)
+    grey = torch.full_like(true_ft, 0.5)
+    faces = dec.faces
+    mirror = mirror_texel_map(torch.as_tensor(toy["tmpl"].verts), faces, 4)
+    # the map is an involution that mirrors texel points
+    assert bool((mirror[mirror] == torch.arange(len(mirror))).float().mean() > 0.99)
+    ft = photo_face_textures(V, faces, 4, s, t, q, bank.images.float() / 255, bank.masks.float() / 255, grey, mirror)
+    assert ft.shape == true_ft.shape
+
+    def err(tex, s_, t_, q_):
+        alpha, rgb = dec.render(V, None, s_, t_, q_, S, sigma=1e-6, cull_backfaces=False, face_textures=tex)
+        _, ref = dec.render(V, None, s_, t_, q_, S, sigma=1e-6, cull_backfaces=False, face_textures=true_ft)
+        inner = (alpha > 0.99)[..., None].expand_as(rgb)
+        return float((rgb - ref).abs()[inner].mean())
+
+    # seen from its own camera, the photo-painted instance is the photo (the toy's photos are exact renders)
+    near, near_grey = err(ft, s, t, q), err(grey, s, t, q)
+    assert near < 0.03 and near < 0.2 * near_grey, (near, near_grey)
+    # under the flip camera (SPEC 1.6) the instance shows the side the photo did not: its texels take the colours
+    # of their mirror texels, which is the truth for a symmetric texture, where the fallback is not
+    far, far_grey = err(ft, *flip_camera(s, t, q)), err(grey, *flip_camera(s, t, q))
+    assert far < 0.03 and far < 0.2 * far_grey, (far, far_grey)
+
+
+def test_texture_swapped_views_show_the_donor_texture_and_train_f_towards_the_donor_code(toy):
+    from deformable.uv import sample_face_textures
+    from learn.decoder import MeshDecoder
+    from learn.novel_views import render_novel_views
+    from learn.train import TrainConfig, _Objective, load_targets
+
+    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    inst = toy["state"].instances
+    q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
+    S = 32
+    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, 3, S, 0.05, NO_AUGMENTATION,
+                               generator=torch.Generator().manual_seed(0), texture_swap=1.0)
+    swapped = views.tex_rows != views.rows
+    assert int(swapped.sum()) >= len(views) // 2
+    V = dec.full_verts(inst.coef[views.rows], inst.residual[views.rows])
+    errs = {}
+    for name, rows in (("donor", views.tex_rows), ("own", views.rows)):
+        ft = sample_face_textures(dec.textures(inst.tex_code[rows]), dec.texel_uv)
+        alpha, rgb = dec.render(V, None, views.s, views.t, views.q, 2 * S, sigma=0.25 * (1.0 / S) ** 2,
+                                cull_backfaces=False, face_textures=ft)
+        img = rgb * alpha[..., None] + (1.0 - alpha[..., None])
+        img = torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), 2)
+        errs[name] = (img - views.images.float() / 255).abs().mean(dim=(1, 2, 3))
+    assert float(errs["donor"].max()) < 0.01
+    assert float(errs["own"][swapped].min()) > float(errs["donor"][swapped].max())
+    # f's texture target is the donor's code, its shape target the shown instance's
+    model, targets = load_targets(toy["run"])
+    objective = _Objective(TrainConfig(render_size=0), dec, targets, "cpu")
+    batch, cams = views.sample(torch.arange(len(views)), 0.0)
+    from learn.networks import AmortizedNet, NetConfig
+    net = AmortizedNet(NetConfig(n_modes=2, n_free=int(model.mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),
+                                 size=S, width=8)).eval()
+    with torch.no_grad():
+        pred = net(batch.images)
+    _, terms = objective(net, batch, cams)
+    code_t = targets.instances.tex_code[views.tex_rows]
+    assert torch.allclose(terms["code"], ((pred.tex_code - code_t) ** 2).mean(-1), atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------------------------
