@@ -111,9 +111,9 @@ class TrainConfig:
     # demo g's held-out error moved within its noise (10.2 against 10.6 degrees, one training each); the fitted
     # textures of real photos are blurrier still (amortisation closing note).
     novel_photo_textures: bool = True
-    # probability that a view paints its shape with another instance's texture (learn.novel_views); on the demo
-    # g reached 9.5 degrees held out with 0.5, against 9.7 and 9.8 without (amortisation closing note)
-    novel_texture_swap: float = 0.5
+    # Probability that a view paints its shape with another instance's texture (learn.novel_views). On the demo
+    # g's held-out error was 9.5 and 10.6 degrees with 0.5 (two seeds), 9.8 and 9.7 with 0 (amortisation closing note)
+    novel_texture_swap: float = 0.0
     seed: int = 0
 
     def augmentation(self) -> Augmentation:
