@@ -36,8 +36,9 @@ class MeshDecoder:
         self.sym = template.symmetry
         self.faces = torch.as_tensor(template.faces, dtype=torch.long, device=self.device)
         self.sphere = template.sphere
+        self.texels = int(texels)
         self.texel_uv = face_texel_uv(torch.as_tensor(template.sphere, dtype=torch.float32, device=self.device),
-                                      self.faces, texels)
+                                      self.faces, self.texels)
         self.sigma0, self.gamma = float(sigma), float(gamma)
         if model.mean.shape[0] != self.sym.n_free:
             raise ValueError(f"model has {model.mean.shape[0]} free vertices but the template has {self.sym.n_free}")
@@ -81,7 +82,9 @@ class MeshDecoder:
         Returns:
             alpha (B, S, S), rgb (B, S, S, 3) or None (black background).
         """
-        ft = face_textures if face_textures is not None or uv is None else sample_face_textures(uv, self.texel_uv)
+        ft = face_textures
+        if ft is None and uv is not None:
+            ft = sample_face_textures(uv, self.texel_uv)
         alpha, rgb = render_hypotheses(verts, self.faces, s[:, None], t[:, None], q[:, None], size,
                                        self.sigma(size) if sigma is None else sigma, self.gamma, ft,
                                        cull_backfaces=cull_backfaces)

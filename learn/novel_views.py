@@ -152,8 +152,7 @@ def instance_photo_textures(decoder: MeshDecoder, coef: torch.Tensor, residual: 
     Returns:
         (N, F, T*T, 3) float32 face textures, on the CPU.
     """
-    dev = decoder.device
-    T = int(round(decoder.texel_uv.shape[1] ** 0.5))
+    dev, T = decoder.device, decoder.texels
     mirror = mirror_texel_map(torch.as_tensor(decoder.template.verts), decoder.faces, T).to(dev)
     scale = 255.0 if photos.dtype == torch.uint8 else 1.0
     out = []

@@ -390,10 +390,10 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         if cfg.novel_photo_textures:
             # photos at twice the sample resolution, so the texels read detail finer than a sample's pixel
             photos = CropBank(col, targets.ids, 2 * cfg.size, cfg.padding, margin=0.0)
-            cams = [c.camera_to_ndc(cam) for c, cam in zip(photos.nominal, targets.cameras)]
-            face_textures = instance_photo_textures(
-                dec, inst.coef, inst.residual, inst.tex_code, torch.tensor([c[0] for c in cams], dtype=torch.float32),
-                torch.tensor(np.stack([c[1] for c in cams]), dtype=torch.float32), q_fit, photos.images, photos.masks)
+            unmirrored = torch.zeros(len(photos), dtype=torch.bool)
+            s_ph, t_ph, q_ph = target_cameras(targets.cameras, photos.nominal, unmirrored)
+            face_textures = instance_photo_textures(dec, inst.coef, inst.residual, inst.tex_code, s_ph, t_ph, q_ph,
+                                                    photos.images, photos.masks)
         novel = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, cfg.novel_views, cfg.size,
                                    cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg,
                                    torch.Generator().manual_seed(cfg.seed + 7), progress=progress,

@@ -345,10 +345,8 @@ def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symm
     col = load_collection(toy["coll"])
     S = 128
     bank = CropBank(col, toy["train"], S, 0.05, margin=0.0)
-    ndc = [c.camera_to_ndc(toy["cams"][i]) for c, i in zip(bank.nominal, toy["train"])]
-    s = torch.tensor([c[0] for c in ndc], dtype=torch.float32)
-    t = torch.tensor(np.stack([c[1] for c in ndc]), dtype=torch.float32)
-    q = torch.tensor(np.stack([c[2] for c in ndc]), dtype=torch.float32)
+    s, t, q = target_cameras([toy["cams"][i] for i in toy["train"]], bank.nominal,
+                             torch.zeros(len(bank), dtype=torch.bool))
     V = dec.full_verts(inst.coef, inst.residual)
     true_ft = sample_face_textures(dec.textures(inst.tex_code), dec.texel_uv)
     grey = torch.full_like(true_ft, 0.5)
