@@ -57,7 +57,9 @@ class FitConfig:
     coarse_size: int = 64            # resolution before pruning
     init_sizes: tuple[int, ...] = (32, 64)
     init_steps: tuple[int, ...] = (10, 4)
-    rounds: int = 24                 # alternation rounds in total (including the coarse ones)
+    # Alternation rounds in total (including the coarse ones). The error still falls at round 24: resuming the
+    # demo's 24-round fits to 32 took them from 4.9 / 6.6 / 6.4 degrees mean to 4.2 / 4.5 / 5.8 (fitter closing note)
+    rounds: int = 32
     passes_per_round: int = 2        # passes over the collection per round
     # Instances per mini-batch = batch_renders // K (// 2 with the flip loss). The shared model steps once per
     # mini-batch, so smaller batches give it more steps a round: one step per pass (960) left the demo at 11.0 /

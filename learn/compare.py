@@ -73,7 +73,7 @@ class CompareConfig:
     split: str = "test"
     methods: tuple[str, ...] = METHODS
     # from the mean codes on the demo's held-out split: 4.9 / 4.7 degrees mean / median after 16 rounds, 4.9 / 4.5
-    # after 20, 4.6 / 3.4 after 24 (the RUN's schedule), at 4.0, 5.1 and 5.8 s per image on one thread
+    # after 20, 4.6 / 3.4 after 24, at 4.0, 5.1 and 5.8 s per image on one thread
     refine_rounds: int = 24
     refine_passes: int | None = None
     hypotheses: int = 12

@@ -213,7 +213,7 @@ class NovelViews:
 @torch.no_grad()
 def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
                        q_fitted: torch.Tensor, per_instance: int, size: int, padding: float,
-                       augmentation: Augmentation, turn_deg: float = 30.0, tilt_deg: float = 10.0,
+                       augmentation: Augmentation, turn_deg: float = 30.0, tilt_deg: float = 40.0,
                        generator: torch.Generator | None = None, batch: int = 32, progress: bool = False,
                        face_textures: torch.Tensor | None = None, texture_swap: float = 0.0) -> NovelViews:
     """Render ``per_instance`` views of every fitted instance (module docstring).

@@ -69,6 +69,9 @@ class TrainConfig:
     lr: float = 1e-3
     lr_final_fraction: float = 0.02    # cosine decay to lr * this at the last epoch
     grad_clip: float = 100.0
+    # AdamW's decoupled weight decay (0: plain Adam). On the demo g's held-out error was 7.8 and 9.5 degrees with
+    # 0.5 (two seeds), 8.6 with 2, against 8.4 and 9.0 with 0: within the noise (amortisation closing note)
+    weight_decay: float = 0.0
     # --- networks ---
     size: int = 64                     # crop side fed to the encoder
     width: int = 64                    # ResNet-18 first-stage width (64 = the standard network)
@@ -105,7 +108,10 @@ class TrainConfig:
     novel_views: int = 16              # views rendered of each fitted instance (0: photos only)
     novel_batch: int = 16              # novel views added to every batch of photos
     novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
-    novel_tilt_deg: float = 10.0       # tilt about the camera's x axis
+    # Tilt about the camera's x axis. Views stay within this of the fitted elevations, and g regresses towards
+    # them: on the demo's held-out images 10 gave g 10.7 degrees and a +4.1 degree elevation bias (low views
+    # were seen higher), 40 gave 8.4 and 9.0 (two seeds) with +1.7 and +2.3, 60 gave 9.2 (amortisation closing note)
+    novel_tilt_deg: float = 40.0
     # Paint the views with each instance's photo projected through its fitted camera (mirror-completed), not with
     # its low-rank fitted texture, whose views are blurred birds unlike the photos (learn.novel_views). On the
     # demo g's held-out error moved within its noise (10.2 against 10.6 degrees, one training each); the fitted
@@ -400,7 +406,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                                    face_textures=face_textures, texture_swap=cfg.novel_texture_swap)
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     objective = _Objective(cfg, dec, targets, dev)
     history: list[dict] = []
     start_epoch = 0
