@@ -23,6 +23,13 @@ Photo textures
     texel the photo does not see takes the colour of its mirror texel where that one is seen (the category is
     bilaterally symmetric), and the fitted texture elsewhere.
 
+Model samples
+    The views above show the hundred fitted shapes only, and g and f then meet new shapes first at test time.
+    :func:`sample_model_shapes` draws new instances of the learned morphable model: coefficients from the
+    Gaussian of the fitted ones (their mean and covariance), the per-instance residual of a random fitted
+    instance, painted with that instance's texture. Their views are rendered as above, and f's shape targets
+    for them are the drawn coefficients.
+
 Texture swaps
     The collection shows each fitted shape with one texture only. A share of the views (``texture_swap``)
     paints an instance's shape with another instance's texture (the texels of every instance share the
@@ -31,6 +38,7 @@ Texture swaps
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -45,7 +53,7 @@ from .data import Augmentation, SampleBatch, mirror_cameras, sample_framing
 from .decoder import MeshDecoder
 
 __all__ = ["NovelViews", "frame_camera", "instance_photo_textures", "mirror_texel_map", "photo_face_textures",
-           "render_novel_views"]
+           "render_novel_views", "sample_model_shapes", "join_views"]
 
 
 def frame_camera(verts: torch.Tensor, q: torch.Tensor, padding: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -166,12 +174,38 @@ def instance_photo_textures(decoder: MeshDecoder, coef: torch.Tensor, residual: 
     return torch.cat(out)
 
 
+def sample_model_shapes(coef: torch.Tensor, n: int, generator: torch.Generator | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """New instances of a morphable model: coefficients from the Gaussian of fitted ones (module docstring).
+
+    Each draw is ``mean + z (coef - mean) / sqrt(N - 1)`` with ``z ~ N(0, I_N)`` a row: the draws have exactly the
+    fitted coefficients' mean and covariance without factorising it (and stay in their span).
+
+    Args:
+        coef: (N, M) fitted coefficients, N >= 2.
+        n: instances to draw.
+    Returns:
+        coef (n, M) drawn coefficients; donors (n,) long, the fitted instance each one takes its residual and
+        texture from.
+    """
+    N = coef.shape[0]
+    if N < 2:
+        raise ValueError(f"sampling the morphable model needs at least 2 fitted instances, got {N}")
+    c = coef.detach().cpu().to(torch.float64)
+    mean = c.mean(dim=0)
+    z = torch.randn(n, N, generator=generator, dtype=torch.float64)
+    drawn = mean + z @ (c - mean) / math.sqrt(N - 1)
+    donors = torch.randint(0, N, (n,), generator=generator)
+    return drawn.to(coef.dtype), donors
+
+
 @dataclass
 class NovelViews:
     """Rendered views held in memory as 8-bit, with their exact NDC cameras.
 
     Attributes:
-        rows: (N,) long, the fitted instance each view shows (index into the RUN's instances).
+        rows: (N,) long, the shape each view shows: an index into the RUN's instances, then (after them) into
+            the model samples trained on beside them (:func:`join_views`).
         images: (N, 3, S, S) uint8 on white; masks: (N, S, S) uint8 alpha.
         s: (N,), t: (N, 2), q: (N, 4) float32 NDC cameras of the views.
         tex_rows: (N,) long, the instance whose texture paints each view (``rows`` unless swapped).
@@ -215,24 +249,28 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
                        q_fitted: torch.Tensor, per_instance: int, size: int, padding: float,
                        augmentation: Augmentation, turn_deg: float = 30.0, tilt_deg: float = 40.0,
                        generator: torch.Generator | None = None, batch: int = 32, progress: bool = False,
-                       face_textures: torch.Tensor | None = None, texture_swap: float = 0.0) -> NovelViews:
+                       face_textures: torch.Tensor | None = None, texture_swap: float = 0.0,
+                       texture_rows: torch.Tensor | None = None) -> NovelViews:
     """Render ``per_instance`` views of every fitted instance (module docstring).
 
     Args:
         decoder: the RUN's :class:`MeshDecoder`.
-        coef: (N, M), residual: (N, P+L, 3), tex_code: (N, Mt): the fitted instances.
-        q_fitted: (N, 4) their fitted rotations (the viewpoints the views are drawn around).
+        coef: (N, M), residual: (N, P+L, 3): the shapes to show.
+        tex_code: (Nt, Mt): the fitted instances' texture codes.
+        q_fitted: (Nq, 4) the fitted rotations (the viewpoints the views are drawn around).
         per_instance: views of each instance.
         size: sample resolution S.
         padding: crop padding, as the photo crops.
         augmentation: its ``scale`` and ``jitter`` move the framing as they move a photo's crop window.
         turn_deg, tilt_deg: half-ranges of the turn about the object's up axis and the tilt about the camera's
             x axis.
-        face_textures: (N, F, T*T, 3) colours to paint the instances with (:func:`photo_face_textures`); default
-            their fitted UV textures.
+        face_textures: (Nt, F, T*T, 3) colours to paint the instances with (:func:`photo_face_textures`);
+            default their fitted UV textures.
         texture_swap: probability that a view shows its instance's shape painted with the texture of another
             instance (drawn uniformly): new shape and texture pairs, where the collection holds each shape with
             one texture only.
+        texture_rows: (N,) long, the texture each shape is painted with (default ``arange(N)``: the shapes are
+            the fitted instances; model samples name their donors).
     Returns:
         :class:`NovelViews` of ``N * per_instance`` views, on the CPU.
     """
@@ -242,14 +280,15 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
     n = N * per_instance
     dev = decoder.device
     rows = torch.arange(N).repeat_interleave(per_instance)
-    others = torch.randint(0, N, (n,), generator=generator)
+    others = torch.randint(0, q_fitted.shape[0], (n,), generator=generator)
     u = torch.rand(n, 2, generator=generator, dtype=torch.float64) * 2.0 - 1.0
     turn = quat_from_axis_angle((0.0, 0.0, 1.0), torch.deg2rad(u[:, 0] * turn_deg))
     tilt = quat_from_axis_angle((1.0, 0.0, 0.0), torch.deg2rad(u[:, 1] * tilt_deg))
     q_all = quat_mul(tilt, quat_mul(q_fitted.detach().cpu().to(torch.float64)[others], turn)).to(torch.float32)
     zoom, shift = (x.to(torch.float32) for x in sample_framing(n, augmentation, generator))
     swap = torch.rand(n, generator=generator) < texture_swap
-    tex_rows = torch.where(swap, torch.randint(0, N, (n,), generator=generator), rows)
+    own = rows if texture_rows is None else torch.as_tensor(texture_rows, dtype=torch.long).cpu()[rows]
+    tex_rows = torch.where(swap, torch.randint(0, tex_code.shape[0], (n,), generator=generator), own)
     images, masks, cams = [], [], []
     S2 = 2 * size
     sigma = 0.25 * (2.0 / S2) ** 2  # an edge about a quarter of a (supersampled) pixel wide
@@ -277,3 +316,11 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
     return NovelViews(rows=rows, images=torch.cat(images), masks=torch.cat(masks),
                       s=torch.cat([c[0] for c in cams]), t=torch.cat([c[1] for c in cams]),
                       q=torch.cat([c[2] for c in cams]), tex_rows=tex_rows)
+
+
+def join_views(views: list[NovelViews], row_offsets: list[int]) -> NovelViews:
+    """One :class:`NovelViews` of several, the ``rows`` of ``views[k]`` moved by ``row_offsets[k]`` (so that views
+    of fitted instances and of model samples index one table of shapes)."""
+    cat = lambda name: torch.cat([getattr(v, name) for v in views])  # noqa: E731
+    return NovelViews(rows=torch.cat([v.rows + o for v, o in zip(views, row_offsets)]), images=cat("images"),
+                      masks=cat("masks"), s=cat("s"), t=cat("t"), q=cat("q"), tex_rows=cat("tex_rows"))

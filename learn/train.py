@@ -50,7 +50,7 @@ from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_ta
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
-from .novel_views import NovelViews, instance_photo_textures, render_novel_views
+from .novel_views import NovelViews, instance_photo_textures, join_views, render_novel_views, sample_model_shapes
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +63,11 @@ class TrainConfig:
 
     # 64 px crops train about twice as fast as 128 px (on a CPU the time goes into the encoder), so more epochs
     # fit in the same time. g's held-out error on the demo (w_cam = 10): 30.3 degrees after 60 epochs at 128 px,
-    # 29.8 after 120 at 64 px, 25.4 after 240 at 64 px (9 minutes on 2 cores; amortisation closing note).
-    epochs: int = 240
+    # 29.8 after 120 at 64 px, 25.4 after 240 at 64 px. With novel views g still underfits at 240 epochs (8 to 10
+    # degrees from the targets of its own augmented training samples, 5 to 6 after 960): 8.4 and 9.0 degrees
+    # held out (two seeds), 7.4 and 8.1 after 480, 6.9 and 7.6 after 960 (about 2 s an epoch on 2 cores;
+    # amortisation closing note).
+    epochs: int = 960
     batch_size: int = 16
     lr: float = 1e-3
     lr_final_fraction: float = 0.02    # cosine decay to lr * this at the last epoch
@@ -120,6 +123,11 @@ class TrainConfig:
     # Probability that a view paints its shape with another instance's texture (learn.novel_views). On the demo
     # g's held-out error was 9.5 and 10.6 degrees with 0.5 (two seeds), 9.8 and 9.7 with 0 (amortisation closing note)
     novel_texture_swap: float = 0.0
+    # New shapes drawn from the learned morphable model (learn.novel_views, model samples), each shown in
+    # novel_views views; f's shape targets for them are the drawn coefficients (0: the fitted shapes only). On
+    # the demo (240 epochs) 100 gave g 9.5 and 9.0 degrees held out (two seeds), against 8.4 and 9.0 without: its
+    # errors there are not the new shapes' (amortisation closing note)
+    novel_shapes: int = 0
     seed: int = 0
 
     def augmentation(self) -> Augmentation:
@@ -181,10 +189,15 @@ def _distance_transforms(masks: torch.Tensor) -> torch.Tensor:
 class _Objective:
     """The per-batch loss (module docstring) over one RUN's targets."""
 
-    def __init__(self, cfg: TrainConfig, decoder: MeshDecoder, targets, device):
+    def __init__(self, cfg: TrainConfig, decoder: MeshDecoder, targets, device,
+                 samples: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """``samples`` = (coef (K, M), residual (K, P+L, 3)): model samples whose rows follow the instances'."""
         self.cfg, self.dec, self.device = cfg, decoder, device
         inst = targets.instances
-        self.coef, self.residual, self.code = (x.to(device) for x in (inst.coef, inst.residual, inst.tex_code))
+        coef, residual = inst.coef, inst.residual
+        if samples is not None:
+            coef, residual = torch.cat((coef, samples[0])), torch.cat((residual, samples[1]))
+        self.coef, self.residual, self.code = (x.to(device) for x in (coef, residual, inst.tex_code))
         m = decoder.model
         self.A, self.b = mirrored_code_map(m.tex_mean, m.tex_basis)
         self.cameras = targets.cameras
@@ -388,7 +401,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                         uv_size=tuple(int(v) for v in model.tex_mean.shape[1:]), size=cfg.size, width=cfg.width,
                         uv_residual=cfg.uv_residual, scale_bias=float(np.mean(s_nominal)), weights=cfg.weights,
                         rotation=cfg.rotation)
-    novel = None
+    novel, samples = None, None
     if cfg.novel_views > 0:
         q_fit = torch.tensor(np.stack([cam.quaternion for cam in targets.cameras]), dtype=torch.float32)
         inst = targets.instances
@@ -404,17 +417,27 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                                    cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg,
                                    torch.Generator().manual_seed(cfg.seed + 7), progress=progress,
                                    face_textures=face_textures, texture_swap=cfg.novel_texture_swap)
+        if cfg.novel_shapes > 0:
+            gen = torch.Generator().manual_seed(cfg.seed + 11)
+            coef_k, donors = sample_model_shapes(inst.coef, cfg.novel_shapes, gen)
+            samples = (coef_k, inst.residual[donors])
+            sampled = render_novel_views(dec, *samples, inst.tex_code, q_fit, cfg.novel_views, cfg.size,
+                                         cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg, gen,
+                                         progress=progress, face_textures=face_textures,
+                                         texture_swap=cfg.novel_texture_swap, texture_rows=donors)
+            novel = join_views([novel, sampled], [0, len(targets.ids)])
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    objective = _Objective(cfg, dec, targets, dev)
+    objective = _Objective(cfg, dec, targets, dev, samples)
     history: list[dict] = []
     start_epoch = 0
     ckpt = out / "checkpoint.pt"
     if resume and ckpt.is_file():
         d = torch.load(ckpt, map_location=dev, weights_only=False)
         saved, now = d["train_config"], cfg.to_json()
-        diff = sorted(k for k in now if k != "epochs" and json.dumps(saved.get(k)) != json.dumps(now[k]))
+        defaults = TrainConfig().to_json()  # a key the checkpoint predates had its default
+        diff = sorted(k for k in now if k != "epochs" and json.dumps(saved.get(k, defaults[k])) != json.dumps(now[k]))
         if diff or d["ids"] != targets.ids:
             what = f"other settings ({', '.join(diff)})" if diff else "other instances"
             raise ValueError(f"{ckpt}: checkpoint was made with {what}; resume with the same options or use another out")

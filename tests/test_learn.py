@@ -372,11 +372,27 @@ def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symm
     assert far < 0.03 and far < 0.2 * far_grey, (far, far_grey)
 
 
+def _objective_on_views(toy, dec, views, S, samples=None):
+    """The training objective's per-sample terms on unmirrored views, for an untrained tiny network: (targets,
+    its predictions, the terms)."""
+    from learn.networks import AmortizedNet, NetConfig
+    from learn.train import TrainConfig, _Objective, load_targets
+
+    model, targets = load_targets(toy["run"])
+    objective = _Objective(TrainConfig(render_size=0), dec, targets, "cpu", samples)
+    batch, cams = views.sample(torch.arange(len(views)), 0.0)
+    net = AmortizedNet(NetConfig(n_modes=2, n_free=int(model.mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),
+                                 size=S, width=8)).eval()
+    with torch.no_grad():
+        pred = net(batch.images)
+    _, terms = objective(net, batch, cams)
+    return targets, pred, terms
+
+
 def test_texture_swapped_views_show_the_donor_texture_and_train_f_towards_the_donor_code(toy):
     from deformable.uv import sample_face_textures
     from learn.decoder import MeshDecoder
     from learn.novel_views import render_novel_views
-    from learn.train import TrainConfig, _Objective, load_targets
 
     dec = MeshDecoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
@@ -398,17 +414,59 @@ def test_texture_swapped_views_show_the_donor_texture_and_train_f_towards_the_do
     assert float(errs["donor"].max()) < 0.01
     assert float(errs["own"][swapped].min()) > float(errs["donor"][swapped].max())
     # f's texture target is the donor's code, its shape target the shown instance's
-    model, targets = load_targets(toy["run"])
-    objective = _Objective(TrainConfig(render_size=0), dec, targets, "cpu")
-    batch, cams = views.sample(torch.arange(len(views)), 0.0)
-    from learn.networks import AmortizedNet, NetConfig
-    net = AmortizedNet(NetConfig(n_modes=2, n_free=int(model.mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),
-                                 size=S, width=8)).eval()
-    with torch.no_grad():
-        pred = net(batch.images)
-    _, terms = objective(net, batch, cams)
+    targets, pred, terms = _objective_on_views(toy, dec, views, S)
     code_t = targets.instances.tex_code[views.tex_rows]
     assert torch.allclose(terms["code"], ((pred.tex_code - code_t) ** 2).mean(-1), atol=1e-5)
+
+
+def test_model_samples_have_the_fitted_coefficients_mean_and_covariance():
+    from learn.novel_views import sample_model_shapes
+
+    g = torch.Generator().manual_seed(0)
+    coef = torch.randn(12, 3, generator=g, dtype=torch.float64) @ torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.3, 0.0],
+                                                                                 [0.0, 0.2, 0.1]], dtype=torch.float64)
+    coef = coef + torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64)
+    drawn, donors = sample_model_shapes(coef, 40000, torch.Generator().manual_seed(1))
+    assert drawn.shape == (40000, 3) and drawn.dtype == coef.dtype
+    assert int(donors.min()) >= 0 and int(donors.max()) == 11
+    torch.testing.assert_close(drawn.mean(0), coef.mean(0), atol=0.02, rtol=0)
+    torch.testing.assert_close(torch.cov(drawn.T), torch.cov(coef.T), atol=0.02, rtol=0.05)
+    with pytest.raises(ValueError, match="at least 2"):
+        sample_model_shapes(coef[:1], 3)
+
+
+def test_model_sample_views_show_the_drawn_shape_and_train_f_towards_it(toy):
+    from learn.decoder import MeshDecoder
+    from learn.novel_views import join_views, render_novel_views, sample_model_shapes
+
+    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    inst = toy["state"].instances
+    N = inst.coef.shape[0]
+    q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
+    S = 32
+    gen = torch.Generator().manual_seed(0)
+    coef_k, donors = sample_model_shapes(inst.coef, 3, gen)
+    residual_k = inst.residual[donors]
+    fitted = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, 1, S, 0.05, NO_AUGMENTATION,
+                                generator=gen)
+    sampled = render_novel_views(dec, coef_k, residual_k, inst.tex_code, q_fit, 2, S, 0.05, NO_AUGMENTATION,
+                                 generator=gen, texture_rows=donors)
+    views = join_views([fitted, sampled], [0, N])
+    assert len(views) == N + 6
+    assert views.rows[N:].tolist() == [N, N, N + 1, N + 1, N + 2, N + 2]
+    assert views.tex_rows[N:].tolist() == donors.repeat_interleave(2).tolist()
+    # a sampled view is the drawn shape under its camera: its silhouette, re-rendered, matches
+    V = dec.full_verts(coef_k, residual_k).repeat_interleave(2, dim=0)
+    alpha, _ = dec.render(V, None, views.s[N:], views.t[N:], views.q[N:], 2 * S, sigma=0.25 * (1.0 / S) ** 2,
+                          cull_backfaces=False)
+    alpha = torch.nn.functional.avg_pool2d(alpha[:, None], 2)[:, 0]
+    assert float((alpha - views.masks[N:].float() / 255).abs().max()) < 0.02
+    # f's shape targets for those views are the drawn coefficients, its texture targets the donors' codes
+    targets, pred, terms = _objective_on_views(toy, dec, views, S, (coef_k, residual_k))
+    coef_t = torch.cat((targets.instances.coef, coef_k))[views.rows]
+    code_t = targets.instances.tex_code[views.tex_rows]
+    torch.testing.assert_close(terms["coef"], ((pred.coef - coef_t) ** 2).mean(-1), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(terms["code"], ((pred.tex_code - code_t) ** 2).mean(-1), atol=1e-5, rtol=1e-4)
 
 
 # ----------------------------------------------------------------------------------------------------------------
