@@ -26,6 +26,7 @@ Output folder (default ``RUN/amortized/``)::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -413,19 +414,18 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             s_ph, t_ph, q_ph = target_cameras(targets.cameras, photos.nominal, unmirrored)
             face_textures = instance_photo_textures(dec, inst.coef, inst.residual, inst.tex_code, s_ph, t_ph, q_ph,
                                                     photos.images, photos.masks)
-        novel = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, cfg.novel_views, cfg.size,
-                                   cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg,
-                                   torch.Generator().manual_seed(cfg.seed + 7), progress=progress,
-                                   face_textures=face_textures, texture_swap=cfg.novel_texture_swap)
+        # views of the fitted shapes and of model samples are drawn alike: only the shapes and generators differ
+        render = functools.partial(render_novel_views, dec, tex_code=inst.tex_code, q_fitted=q_fit,
+                                   per_instance=cfg.novel_views, size=cfg.size, padding=cfg.padding,
+                                   augmentation=aug, turn_deg=cfg.novel_turn_deg, tilt_deg=cfg.novel_tilt_deg,
+                                   progress=progress, face_textures=face_textures,
+                                   texture_swap=cfg.novel_texture_swap)
+        novel = render(inst.coef, inst.residual, generator=torch.Generator().manual_seed(cfg.seed + 7))
         if cfg.novel_shapes > 0:
             gen = torch.Generator().manual_seed(cfg.seed + 11)
             coef_k, donors = sample_model_shapes(inst.coef, cfg.novel_shapes, gen)
             samples = (coef_k, inst.residual[donors])
-            sampled = render_novel_views(dec, *samples, inst.tex_code, q_fit, cfg.novel_views, cfg.size,
-                                         cfg.padding, aug, cfg.novel_turn_deg, cfg.novel_tilt_deg, gen,
-                                         progress=progress, face_textures=face_textures,
-                                         texture_swap=cfg.novel_texture_swap, texture_rows=donors)
-            novel = join_views([novel, sampled], [0, len(targets.ids)])
+            novel = join_views([novel, render(*samples, generator=gen, texture_rows=donors)], [0, len(targets.ids)])
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
