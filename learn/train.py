@@ -96,7 +96,8 @@ class TrainConfig:
     w_code: float = 1.0
     w_uv: float = 1.0
     # 1 - |q . q*| ~ theta^2 / 8 is flat near the target: weigh it up. g's held-out error on the demo (mirror
-    # averaged, 240 epochs): 10.2 degrees with 10, 9.7 and 9.8 with 30 (two seeds; amortisation closing note)
+    # averaged, 240 epochs): 10.2 degrees with 10, 9.7 and 9.8 with 30 (two seeds); at 960 epochs 100 gave 7.35
+    # against 6.88 with 30 (one seed each; amortisation closing note)
     w_cam: float = 30.0
     w_mask: float = 1.0
     w_pixel: float = 0.5
