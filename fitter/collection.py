@@ -9,11 +9,13 @@ Folder layout (the one users make)::
     root/template.obj|ply|off|glb    optional category template
     root/cameras.json                optional ground truth, {id: {"R": 3x3, "s": float, "t": [col, row]}}
     root/splits.json                 optional {"train": [ids], "test": [ids]}
+    root/keypoints.json              optional {id: [[x, y, visible], ...]} in original-image pixels (fitter/keypoints.py)
 
 CUB-200-2011 with the CMR / U-CMR annotations (SPEC 9)::
 
     root/images/<rel_path>                              the CUB images
-    root/cachedir/cub/data/{split}_cub_cleaned.mat      struct array ``images``: rel_path, bbox, full-image mask
+    root/cachedir/cub/data/{split}_cub_cleaned.mat      struct array ``images``: rel_path, bbox, full-image mask,
+                                                        optional parts (3 x 15 keypoints, fitter/keypoints.py)
     root/cachedir/cub/sfm/anno_{split}.mat              struct array ``sfm_anno``: rot, scale, trans (SfM cameras)
 
 Cameras are :class:`deformable.cameras.PixelCamera` in continuous pixel coordinates of the original image (see
@@ -37,6 +39,7 @@ import cv2
 import numpy as np
 
 from deformable.cameras import PixelCamera
+from fitter.keypoints import cub_parts_to_keypoints, read_keypoints_json
 
 __all__ = [
     "Sample",
@@ -379,6 +382,8 @@ class Collection:
         skipped: (file or id, reason) for every instance that could not be used.
         layout: "folder" or "cub".
         bboxes: id -> annotated box (x1, y1, x2, y2) in continuous pixel coordinates (CUB only).
+        keypoints: id -> (P, 3) annotated keypoints ``(x, y, visible)`` in continuous pixel coordinates of the
+            original image, the same P for every id (folder: keypoints.json; CUB: ``parts``); empty if none.
     """
 
     root: Path
@@ -391,6 +396,7 @@ class Collection:
     skipped: list[tuple[str, str]]
     layout: str
     bboxes: dict[str, np.ndarray] = field(default_factory=dict)
+    keypoints: dict[str, np.ndarray] = field(default_factory=dict)
     _masks: dict[str, _PackedMask] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
@@ -559,9 +565,12 @@ def _load_folder(root: Path, split_hint: str | None, validate: bool, full_check:
     cam_path = root / "cameras.json"
     if cam_path.is_file():
         cameras = {k: v for k, v in read_cameras_json(cam_path).items() if k in usable}
+    kp_path = root / "keypoints.json"
+    keypoints = read_keypoints_json(kp_path, usable) if kp_path.is_file() else {}
     return Collection(
         root=root, ids=ids, image_paths={i: images[i] for i in ids}, mask_paths={i: masks[i] for i in ids},
         template_path=_find_template(root), cameras=cameras, splits=splits, skipped=skipped, layout="folder",
+        keypoints=keypoints,
     )
 
 
@@ -572,6 +581,30 @@ def _cub_bbox(rec: object) -> np.ndarray | None:
         return np.array([float(b.x1) - 1.0, float(b.y1) - 1.0, float(b.x2), float(b.y2)])
     except (AttributeError, TypeError, ValueError):
         return None
+
+
+def _cub_parts(rec: object, where: str) -> np.ndarray | None:
+    """A record's ``parts`` as (P, 3) keypoints (fitter/keypoints.py), or None (absent or malformed: warned)."""
+    parts = getattr(rec, "parts", None)
+    if parts is None:
+        return None
+    try:
+        return cub_parts_to_keypoints(parts)
+    except (TypeError, ValueError) as e:
+        log.warning("%s: unusable parts (%s); no keypoints for this instance", where, e)
+        return None
+
+
+def _consistent_keypoints(keypoints: dict[str, np.ndarray], where: Path) -> dict[str, np.ndarray]:
+    """Keep the instances with the most common keypoint count (warning about the others)."""
+    if not keypoints:
+        return keypoints
+    P = int(np.bincount([len(a) for a in keypoints.values()]).argmax())
+    odd = sorted(k for k, a in keypoints.items() if len(a) != P)
+    if odd:
+        log.warning("%s: %d instances have parts with another count than %d, e.g. %s; no keypoints for them",
+                    where, len(odd), P, odd[:5])
+    return {k: a for k, a in keypoints.items() if len(a) == P}
 
 
 def _cub_dirs(root: Path) -> tuple[Path, Path]:
@@ -598,6 +631,7 @@ def _load_cub(root: Path, split_hint: str | None, validate: bool, full_check: bo
     packed: dict[str, _PackedMask] = {}
     bboxes: dict[str, np.ndarray] = {}
     cameras: dict[str, PixelCamera] = {}
+    keypoints: dict[str, np.ndarray] = {}
     splits: dict[str, list[str]] = {}
     for split, mat_path in files.items():
         recs = _struct_array(_loadmat(mat_path), "images", mat_path)
@@ -636,6 +670,9 @@ def _load_cub(root: Path, split_hint: str | None, validate: bool, full_check: bo
                 bboxes[iid] = bb
             if cams is not None:
                 cameras[iid] = cams[k]
+            kp = _cub_parts(rec, where)
+            if kp is not None:
+                keypoints[iid] = kp
             split_ids.append(iid)
         splits[split] = sorted(split_ids)
     ids = sorted(image_paths)
@@ -646,7 +683,8 @@ def _load_cub(root: Path, split_hint: str | None, validate: bool, full_check: bo
         )
     return Collection(
         root=root, ids=ids, image_paths=image_paths, mask_paths=mask_paths, template_path=_find_template(root),
-        cameras=cameras, splits=splits, skipped=skipped, layout="cub", bboxes=bboxes, _masks=packed,
+        cameras=cameras, splits=splits, skipped=skipped, layout="cub", bboxes=bboxes,
+        keypoints=_consistent_keypoints(keypoints, data_dir), _masks=packed,
     )
 
 

@@ -18,6 +18,16 @@ meet, and ``1 - prod(1 - D)`` over all of them lifts pixels just outside above 0
 centres (:func:`resample_mask`), as the rasteriser samples the silhouette. On a 12-instance synthetic
 collection, a run holding the ground truth itself scores soft IoU 0.997 at full resolution.
 
+Keypoint transfer
+-----------------
+When the collection has keypoints (``keypoints.json`` or CUB's ``parts``) and the run has instance meshes,
+``pck@<alpha>`` (default PCK@0.1) is the CSM keypoint-transfer accuracy over every ordered pair of the split's
+instances that have a fitted mesh (:func:`fitter.keypoints.keypoint_transfer_pck`): each keypoint is lifted
+onto the source's fitted surface at its pixel, carried by (face, barycentric) to the target's fitted mesh and
+projected with the target's fitted camera; correct within ``alpha * max(w, h)`` of the target's box (CUB's
+annotated box, else the mask's bounding box). Every mesh must share the first one's faces (the fitter's
+meshes do); a mesh with other faces is skipped.
+
 Shape error units
 -----------------
 Mean symmetric surface distance in units of the collection template's largest axis-aligned extent
@@ -179,6 +189,7 @@ def evaluate_run(
     n_samples: int = 4000,
     progress: bool = True,
     load_mesh_fn: Callable[[Path], tuple[np.ndarray, np.ndarray]] | None = None,
+    pck_alpha: float = 0.1,
 ) -> dict:
     """All SPEC 7 metrics of a run against a collection's ground truth.
 
@@ -190,13 +201,16 @@ def evaluate_run(
         n_samples: surface samples per mesh for the shape error.
         progress: show progress bars.
         load_mesh_fn: mesh reader (default :func:`load_mesh`).
+        pck_alpha: keypoint-transfer threshold as a fraction of the target's box size.
     Returns:
         JSON-serialisable dict: ``split``, ``n_split`` (instances in the split), ``n_fitted`` (of them with a
         fitted camera), ``cameras`` (:func:`fitter.metrics.evaluate_cameras`, or None without GT cameras),
         ``masks`` (soft / hard mean IoU, ``n``, ``missing_mesh``, ``failed``; None without instance meshes),
         ``shape`` (``mean``, ``median``, ``n``; ``template_mean`` the undeformed template's error over the same
         instances (over every GT mesh when none was fitted), ``template_n``, ``extent``, ``extent_from``; None
-        without ``gt/`` meshes), ``n_run_outside_split``, ``skipped`` (id -> reason for instances a metric could not use).
+        without ``gt/`` meshes), ``keypoints`` (:func:`fitter.keypoints.keypoint_transfer_pck`'s dict; None
+        without collection keypoints or instance meshes) with its PCK also as ``pck@<alpha>`` (e.g. ``pck@0.1``),
+        ``n_run_outside_split``, ``skipped`` (id -> reason for instances a metric could not use).
     Raises:
         EvaluationError / fitter.collection.CollectionError naming the file for a missing or malformed run
         cameras.json or an unreadable collection.
@@ -224,6 +238,7 @@ def evaluate_run(
     fitted = [i for i in ids if i in pred]
     with_mesh = [i for i in fitted if (inst_dir / f"{i}.obj").is_file()]
     meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    box_sizes: dict[str, float] = {}
     if with_mesh:
         alphas, gts, failed = [], [], 0
         for i in _progress(with_mesh, "mask IoU", progress):
@@ -236,10 +251,15 @@ def evaluate_run(
                 continue
             alphas.append(render_silhouette(*meshes[i], pred[i], mask.shape, render_size))
             gts.append(resample_mask(mask, render_size))
+            box_sizes[i] = _box_size(coll, i, mask)
         out["masks"] = {**metrics.mask_iou(alphas, gts), "missing_mesh": len(fitted) - len(with_mesh),
                         "failed": failed, "render_size": render_size}
     else:
         out["masks"] = None
+
+    out["keypoints"] = _keypoint_pck(coll, [i for i in ids if i in box_sizes], meshes, pred, box_sizes,
+                                     pck_alpha, skipped)
+    out[f"pck@{pck_alpha:g}"] = out["keypoints"]["pck"] if out["keypoints"] else None
 
     # Shapes against gt/<id>.obj, in units of the template extent
     gt_dir = collection_dir / "gt"
@@ -283,6 +303,40 @@ def evaluate_run(
     return out
 
 
+def _box_size(coll, id: str, mask: np.ndarray) -> float:
+    """max(w, h) of the PCK box: the annotated box where the collection has one (CUB), else the mask's."""
+    from fitter.keypoints import mask_box_size
+
+    bb = getattr(coll, "bboxes", {}).get(id)
+    if bb is not None:
+        return float(max(bb[2] - bb[0], bb[3] - bb[1]))
+    return max(mask_box_size(mask))
+
+
+def _keypoint_pck(coll, ids: list[str], meshes: dict, cams: dict, box_sizes: dict, alpha: float,
+                  skipped: dict) -> dict | None:
+    """PCK over the ids with keypoints and a fitted mesh of the shared topology (module docstring), or None."""
+    from fitter.keypoints import keypoint_transfer_pck
+
+    kps = getattr(coll, "keypoints", {}) or {}
+    use = [i for i in ids if i in kps and i in meshes]
+    if not kps or not use:
+        return None
+    faces = meshes[use[0]][1]
+    same = []
+    for i in use:
+        v, f = meshes[i]
+        if f.shape == faces.shape and np.array_equal(f, faces) and len(v) == len(meshes[use[0]][0]):
+            same.append(i)
+        else:
+            skipped.setdefault(i, f"instances/{i}.obj: {len(v)} vertices / {len(f)} faces, not the topology of "
+                                  f"instances/{use[0]}.obj; left out of the keypoint transfer")
+    res = keypoint_transfer_pck([meshes[i][0] for i in same], faces, [cams[i] for i in same],
+                                np.stack([kps[i] for i in same]), np.array([box_sizes[i] for i in same]), alpha)
+    res["missing_keypoints"] = sum(i not in kps for i in ids)
+    return res
+
+
 def format_report(result: dict) -> str:
     """A few human-readable lines summarising :func:`evaluate_run`'s result."""
 
@@ -305,6 +359,13 @@ def format_report(result: dict) -> str:
     lines.append(f"shape error     mean {f(s['mean'], '.4f')}, median {f(s['median'], '.4f')} (n={s['n']}); "
                  f"undeformed template {f(s['template_mean'], '.4f')} (units: extent of {s['extent_from']})"
                  if s else "shape error: no gt/ meshes")
+    k = result.get("keypoints")
+    if k:
+        lines.append(f"keypoints       PCK@{k['alpha']:g} {f(k['pck'], '.4f')} ({k['n_keypoints']} transfers, "
+                     f"{k['n_pairs']} pairs of {k['n_instances']} instances; {k['source_misses']} source "
+                     f"keypoints off their own silhouette)")
+    else:
+        lines.append("keypoints: none in the collection, or no instance meshes in the run")
     if result.get("skipped"):
         lines.append(f"skipped {len(result['skipped'])}: " + "; ".join(list(result["skipped"].values())[:3]))
     return "\n".join(lines)

@@ -10,6 +10,8 @@
 * ``splits.json`` (the last ``n_test`` ids are the test split),
 * ``gt/<id>.obj`` each instance's mesh (template vertex order and faces, template frame), ``gt/<id>_uv.png`` its
   UV texture (deformable/uv.py layout), ``gt/morphable.npz`` the shape space (mean, basis, coefficients, sphere),
+* ``keypoints.json`` 12 template vertices (:func:`keypoint_vertices`, listed in ``meta.json``) projected with
+  each instance's camera, visible where not occluded (fitter/keypoints.py format),
 * ``meta.json`` the generator settings and per-instance ground truth, ``README.md``, ``contact_sheet.png``.
 
 The pieces: a smooth union of signed-distance primitives (body, head, beak, tail) meshed by marching cubes and
@@ -1007,6 +1009,59 @@ def _json_floats(a) -> list:
     return np.vectorize(lambda v: float(f"{v:.10g}"), otypes=[float])(np.asarray(a, dtype=np.float64)).tolist()
 
 
+N_KEYPOINTS = 12
+# A keypoint vertex counts as occluded when the front-most surface at its pixel is nearer by more than this
+# fraction of the object's extent (in the depth units of the camera); below it, the surface found there is the
+# vertex's own neighbourhood.
+KEYPOINT_DEPTH_TOL = 1e-3
+
+
+def keypoint_vertices(verts: np.ndarray, n: int = N_KEYPOINTS) -> np.ndarray:
+    """Indices of ``n`` template vertices spread over the surface, deterministically.
+
+    Farthest-point sampling in 3-D, starting from the vertex with the smallest y (the bird's beak tip; ties by
+    index), so the keypoints reach the extremities first.
+
+    Args:
+        verts: (V, 3) template vertices.
+        n: number of keypoints (at most V).
+    Returns:
+        (n,) int64 vertex indices, in the order picked.
+    """
+    v = np.asarray(verts, dtype=np.float64)
+    n = min(int(n), len(v))
+    picked = [int(np.argmin(v[:, 1]))]
+    d = np.linalg.norm(v - v[picked[0]], axis=1)
+    while len(picked) < n:
+        k = int(np.argmax(d))
+        picked.append(k)
+        d = np.minimum(d, np.linalg.norm(v - v[k], axis=1))
+    return np.asarray(picked, dtype=np.int64)
+
+
+def synthetic_keypoints(verts: np.ndarray, faces: np.ndarray, camera: PixelCamera, index: np.ndarray) -> np.ndarray:
+    """Ground-truth keypoints of one instance: mesh vertices projected, visible where not occluded.
+
+    Visibility casts a ray at each vertex's pixel (:func:`fitter.keypoints.front_surface_points`): the vertex is
+    visible when the front-most surface there is no nearer than ``KEYPOINT_DEPTH_TOL`` times the object's
+    projected extent.
+
+    Args:
+        verts: (V, 3) the instance's mesh; faces: (F, 3); camera: its pixel camera; index: (P,) vertex ids.
+    Returns:
+        (P, 3) float64 ``(col, row, visible)``.
+    """
+    from fitter.keypoints import front_surface_points
+
+    proj = camera.project(verts)
+    pts = proj[index]
+    face, bary, _ = front_surface_points(verts, faces, camera, pts[:, :2])
+    front = np.einsum("pk,pk->p", bary, proj[np.asarray(faces)[face], 2])
+    extent = float(camera.s * (verts.max(axis=0) - verts.min(axis=0)).max())
+    visible = pts[:, 2] - front <= KEYPOINT_DEPTH_TOL * extent
+    return np.concatenate((pts[:, :2], visible[:, None].astype(np.float64)), axis=1)
+
+
 def _readme(cfg: SyntheticConfig, cat: SyntheticCategory, n_train: int) -> str:
     what = "the procedural bird" if cat.raw_bird else f"the template {cfg.template}"
     cams = f"real CUB SfM rotations from {cfg.cameras_from}" if cfg.cameras_from else "the built-in distribution"
@@ -1026,6 +1081,7 @@ image, (0, 0) its top-left corner |
 | `gt/<id>_uv.png` | each instance's UV texture ({cat.uv_size[0]} x {cat.uv_size[1]}, row 0 = the +Z pole, \
 left-right flip = mirror) |
 | `gt/morphable.npz` | the shape space: `mean + coefficients @ basis` gives the gt meshes; `sphere` the UV map |
+| `keypoints.json` | id -> {N_KEYPOINTS} x [col, row, visible]: the template vertices `meta.json` lists under `keypoints`, projected; visible = not occluded |
 | `meta.json` | settings, palette, per-instance coefficients, colours, image sizes and viewpoints |
 
 Frame: +X the object's left, +Y towards the tail, +Z up (CUB SfM); conventions in deformable/cameras.py.
@@ -1085,6 +1141,12 @@ def make_collection(
     n_train = cfg.n - cfg.n_test
     (out / "cameras.json").write_text(json.dumps(cams, indent=1))
     (out / "splits.json").write_text(json.dumps({"train": ids[:n_train], "test": ids[n_train:]}, indent=1))
+    # Computed from the instances already drawn: no random numbers, so everything else is unchanged.
+    kp_index = keypoint_vertices(tmpl.verts)
+    keypoints = {inst.id: synthetic_keypoints(inst.verts, tmpl.faces, inst.camera, kp_index) for inst in instances}
+    (out / "keypoints.json").write_text(json.dumps(
+        {i: [[float(f"{x:.10g}"), float(f"{y:.10g}"), int(v)] for x, y, v in kp] for i, kp in keypoints.items()},
+        indent=1))
     np.savez_compressed(
         out / "gt" / "morphable.npz", mean=tmpl.verts, basis=cat.model.basis, faces=tmpl.faces, sphere=tmpl.sphere,
         coefficients=np.stack([inst.coefficients for inst in instances]), ids=np.array(ids),
@@ -1115,6 +1177,13 @@ def make_collection(
         "rendering": {"renderer": "deformable.rasterizer.soft_rasterize", "sigma": cfg.sigma, "gamma": cfg.gamma,
                       "mask": "alpha > 0.5", "image": "rgb * alpha + background * (1 - alpha)"},
         "instances": per_inst,
+        "keypoints": {
+            "file": "keypoints.json: id -> [[col, row, visible], ...] (fitter/keypoints.py)",
+            "vertices": [int(k) for k in kp_index],
+            "method": "farthest-point sampling of the template vertices from the one with the smallest y",
+            "visible": f"not occluded: the front-most surface at the vertex's pixel is at most "
+                       f"{KEYPOINT_DEPTH_TOL:g} x the projected extent nearer than the vertex",
+        },
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     (out / "README.md").write_text(_readme(cfg, cat, n_train))

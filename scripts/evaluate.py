@@ -3,8 +3,9 @@
 
     python scripts/evaluate.py RUN COLLECTION [--split test|train|all] [--out metrics.json]
 
-Reads RUN/cameras.json and RUN/instances/<id>.obj, the collection's cameras.json (or CUB SfM), masks and
-gt/<id>.obj; prints a summary and optionally writes every number as JSON. See fitter/evaluate.py.
+Reads RUN/cameras.json and RUN/instances/<id>.obj, the collection's cameras.json (or CUB SfM), masks,
+keypoints (keypoints.json or CUB parts: keypoint-transfer PCK) and gt/<id>.obj; prints a summary and
+optionally writes every number as JSON. See fitter/evaluate.py.
 """
 from __future__ import annotations
 
@@ -27,11 +28,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render-size", type=int, default=None,
                     help="silhouette render side for the mask IoU (default: the original image resolution)")
     ap.add_argument("--samples", type=int, default=4000, help="surface samples per mesh for the shape error")
+    ap.add_argument("--pck-alpha", type=float, default=0.1,
+                    help="keypoint-transfer threshold as a fraction of the target's box size (default 0.1: PCK@0.1)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
         result = evaluate_run(args.run, args.collection, args.split, render_size=args.render_size,
-                              n_samples=args.samples, progress=not args.quiet)
+                              n_samples=args.samples, progress=not args.quiet, pck_alpha=args.pck_alpha)
     except (EvaluationError, CollectionError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
