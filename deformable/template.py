@@ -24,6 +24,7 @@ from scipy.optimize import minimize_scalar
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .frame import TemplateFrame
 from .io import MeshFileError, load_mesh_with_sphere
 from .laplacian import graph_laplacian
 from .symmetry import Symmetry, find_symmetry
@@ -87,10 +88,12 @@ class Template:
         source: the file it came from.
         homogenised: whether the file's mesh was replaced by an icosphere shrink-wrap.
         scale: factor applied to the file's coordinates after centring:
-            ``verts ~ scale * (file_verts - centre)`` (exactly so for a kept, already-symmetric mesh).
-        centre: (3,) the point of the file's frame that became the origin.
+            ``verts ~ scale * (P @ file_verts - centre)`` with ``P = frame.rotation`` (exactly so for a kept,
+            already-symmetric mesh).
+        centre: (3,) the point (in cmfit's axes) that became the origin.
         shrinkwrap: the homogenisation report, or None.
         notes: what was done to the file's mesh and why, for logs.
+        frame: the file's frame (:mod:`deformable.frame`); ``verts`` are in cmfit's frame, rotated from it.
     """
 
     verts: np.ndarray
@@ -103,6 +106,7 @@ class Template:
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     shrinkwrap: ShrinkWrap | None = None
     notes: tuple[str, ...] = ()
+    frame: TemplateFrame = field(default_factory=TemplateFrame)
 
     @property
     def n_verts(self) -> int:
@@ -500,6 +504,7 @@ def load_template(
     homogenise: str = "auto",
     subdivisions: int = 3,
     max_verts: int = 3000,
+    frame: TemplateFrame | None = None,
 ) -> Template:
     """Load a category template from any mesh file trimesh reads.
 
@@ -520,6 +525,9 @@ def load_template(
             error; a dense one is kept).
         subdivisions: icosphere level of the shrink-wrap (3: 642 vertices / 1280 faces).
         max_verts: density limit for "auto".
+        frame: the file's up and forward axes (:class:`deformable.frame.TemplateFrame`; None: cmfit's own, z up
+            and -y forward). The mesh is rotated into cmfit's frame before anything else, so ``axis`` and every
+            result refer to that frame.
     Returns:
         :class:`Template`
     Raises:
@@ -541,7 +549,14 @@ def load_template(
         raise TemplateError(str(exc)) from exc
     if float(np.ptp(verts, axis=0).max()) <= 0:
         raise TemplateError(f"{src}: all vertices coincide")
+    frame = frame or TemplateFrame()
     notes: list[str] = []
+    if not frame.is_default:
+        verts = frame.points_from_file(verts)
+        if file_sphere is not None:
+            file_sphere = frame.points_from_file(file_sphere)
+        notes.append(f"rotated from the file's frame (up {frame.up}, forward {frame.forward}) into cmfit's "
+                     f"(up z, forward -y)")
     st = mesh_stats(verts, faces)
     closed_g0 = st["watertight"] and st["components"] == 1 and st["euler"] == 2
     if closed_g0 and not st["consistent"]:
@@ -634,4 +649,5 @@ def load_template(
         sphere = X / r
     return Template(verts=X, faces=np.ascontiguousarray(faces, dtype=np.int64), symmetry=sym,
                     sphere=np.ascontiguousarray(sphere, dtype=np.float64), source=src,
-                    homogenised=wrap is not None, scale=scale, centre=centre, shrinkwrap=wrap, notes=tuple(notes))
+                    homogenised=wrap is not None, scale=scale, centre=centre, shrinkwrap=wrap, notes=tuple(notes),
+                    frame=frame)

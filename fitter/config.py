@@ -10,6 +10,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from deformable.frame import TemplateFrame
+
 __all__ = ["FitConfig"]
 
 
@@ -98,6 +100,9 @@ class FitConfig:
     lr_mean: float = 2e-3
     lr_basis: float = 5e-3
     lr_tex: float = 0.05
+    # --- the template file's frame (deformable.frame): its up and forward axes; outputs are written in it ------
+    up: str = "z"
+    forward: str = "-y"
     # --- misc -----------------------------------------------------------------------------------------------
     seed: int = 0
     padding: float = 0.05
@@ -107,6 +112,10 @@ class FitConfig:
     @property
     def n_cameras(self) -> int:
         return self.grid[0] * self.grid[1]
+
+    @property
+    def template_frame(self) -> "TemplateFrame":
+        return TemplateFrame(self.up, self.forward)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

@@ -231,7 +231,10 @@ def evaluate_run(
 
     # Cameras
     gt_cams = {i: coll.cameras[i] for i in ids if i in coll.cameras}
-    out["cameras"] = metrics.evaluate_cameras({i: pred[i] for i in ids if i in pred}, gt_cams) if gt_cams else None
+    from fitter.outputs import load_run_frame
+    frame = load_run_frame(run_dir)
+    out["cameras"] = (metrics.evaluate_cameras({i: pred[i] for i in ids if i in pred}, gt_cams, frame=frame)
+                      if gt_cams else None)
 
     # Masks: render each fitted instance with its fitted camera
     inst_dir = run_dir / "instances"

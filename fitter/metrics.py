@@ -522,7 +522,7 @@ def shape_error(verts_a, faces_a, verts_b, faces_b, n_samples: int = 4000, seed:
 # ----------------------------------------------------------------------------------------------------------------
 # Camera metrics bundled
 # ----------------------------------------------------------------------------------------------------------------
-def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCamera]) -> dict:
+def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCamera], frame=None) -> dict:
     """All camera metrics of SPEC 7 over the instances present in both ``pred`` and ``gt``.
 
     The distribution metrics (entropies, Wasserstein) use the same common instances for both sides, so the
@@ -530,7 +530,9 @@ def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCame
 
     Args:
         pred: id -> fitted camera.
-        gt: id -> ground-truth camera.
+        gt: id -> ground-truth camera, in the same frame as ``pred``.
+        frame: the :class:`deformable.frame.TemplateFrame` both are in (None: cmfit's own). Rotation errors do
+            not depend on it; azimuth and elevation are taken in cmfit's frame (z up).
     Returns:
         dict with ``n`` (common instances), ``missing`` (ids in gt without a prediction), ``extra`` (predictions
         without ground truth), ``rotation_mean``, ``rotation_median`` (degrees), ``entropy_pred``, ``entropy_gt``
@@ -545,6 +547,8 @@ def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCame
     Rp = np.stack([np.asarray(pred[i].R, dtype=np.float64) for i in ids])
     Rg = np.stack([np.asarray(gt[i].R, dtype=np.float64) for i in ids])
     summary = summarize_errors(rotation_errors(Rp, Rg))
+    if frame is not None:
+        Rp, Rg = frame.rotation_from_file(Rp), frame.rotation_from_file(Rg)
     azel_p, azel_g = azel_from_rotations(Rp), azel_from_rotations(Rg)
     w = wasserstein_azel(azel_p, azel_g)
     out.update(rotation_mean=summary["mean"], rotation_median=summary["median"],

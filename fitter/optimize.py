@@ -362,11 +362,13 @@ class CollectionFitter:
         if state.round == 0 and not state.history and initialise:
             t0 = time.time()
             self.initialise_multiplex(state)
+            grid_oracle = self._oracle_each(state)
             # The mask-only losses already rule most grid cells out; keeping the best few of the 40 makes the
             # texture-aware coarse rounds several times cheaper with almost no loss of the best hypothesis.
             if cfg.prune_init_to < state.multiplex.k:
                 state.multiplex = state.multiplex.prune(cfg.prune_init_to, cfg.prune_min_angle)
-            state.history.append(self._log_entry(state, -1, cfg.init_sizes[-1], {}, time.time() - t0))
+            info = {} if grid_oracle is None else {"rot_err_oracle_grid_each": grid_oracle}
+            state.history.append(self._log_entry(state, -1, cfg.init_sizes[-1], info, time.time() - t0))
             if on_round is not None:
                 on_round(state)
         shared_opt = self._shared_optimiser(state.model)
@@ -427,8 +429,18 @@ class CollectionFitter:
             e["rot_err_median"] = float(err.median())
             allerr = rotation_error_deg(mp.q, self.gt_q[:, None])
             e["rot_err_oracle"] = float(allerr.min(1).values.mean())
-        log.info("round %s: %s", r, json.dumps(e))
+            # per instance, for the failure analysis of bench/categories.py (right view never found, lost, beaten)
+            e["rot_err_each"] = [round(float(v), 2) for v in err]
+            e["rot_err_oracle_each"] = [round(float(v), 2) for v in allerr.min(1).values]
+        log.info("round %s: %s", r, json.dumps({k: v for k, v in e.items() if not k.endswith("_each")}))
         return e
+
+    def _oracle_each(self, state: FitState) -> list[float] | None:
+        """Per instance, the rotation error of the hypothesis nearest the ground truth (None without it)."""
+        if self.gt_q is None:
+            return None
+        err = rotation_error_deg(state.multiplex.q, self.gt_q[:, None])
+        return [round(float(v), 2) for v in err.min(1).values]
 
 
 

@@ -6,10 +6,17 @@
     RUN/model/mean.obj|.png   the mean shape with the mean texture
     RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry
     RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
+    RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, and notes
     RUN/config.json, RUN/log.jsonl (one line per round), RUN/restarts.json, RUN/skipped.json
     RUN/checkpoint.pt         resumable state (written atomically after every round)
 
 Projecting ``instances/<id>.obj`` with ``cameras.json[id]`` reproduces the fitted silhouette in the original image.
+
+Frames: the cameras (``cameras.json``, ``multiplex.json``) and meshes (``*.obj``) are in the axes of the template
+*file's* frame (``config.json``'s ``up`` / ``forward``, :mod:`deformable.frame`), centred and scaled as the fitted
+template, so they compare directly with a user's ground truth. ``model/model.npz`` holds the model in cmfit's own
+frame (z up, -y forward), which the amortisation and the report work in; :func:`read_run_cameras` gives the
+cameras in either frame.
 """
 from __future__ import annotations
 
@@ -20,11 +27,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deformable.cameras import PixelCamera
+from deformable.frame import TemplateFrame
 from deformable.io import save_obj
-from fitter.collection import write_cameras_json
+from fitter.collection import read_cameras_json, write_cameras_json
 from fitter.model import instance_shapes, instance_textures
 
-__all__ = ["save_checkpoint", "load_checkpoint", "instance_meshes", "pixel_cameras", "write_run", "load_run_model", "load_run_template"]
+__all__ = ["save_checkpoint", "load_checkpoint", "instance_meshes", "pixel_cameras", "write_run", "load_run_model",
+           "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file"]
 
 
 def _atomic_write_bytes(path: Path, writer) -> None:
@@ -88,12 +98,24 @@ def pixel_cameras(state, crops) -> list[list]:
     return [[crops[i].camera_from_ndc(s[i, k], t[i, k], q[i, k]) for k in range(mp.k)] for i in range(mp.n)]
 
 
+def camera_to_file(cam: PixelCamera, frame: TemplateFrame) -> PixelCamera:
+    """A camera on cmfit-frame points as the same camera on the template file's frame."""
+    return PixelCamera(frame.rotation_to_file(cam.R), cam.s, cam.t)
+
+
+def camera_from_file(cam: PixelCamera, frame: TemplateFrame) -> PixelCamera:
+    """Inverse of :func:`camera_to_file`."""
+    return PixelCamera(frame.rotation_from_file(cam.R), cam.s, cam.t)
+
+
 def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_instances: bool = True) -> None:
     """Write the RUN folder described in the module docstring."""
     out = Path(out)
     (out / "model").mkdir(parents=True, exist_ok=True)
     mp, model = state.multiplex, state.model
-    cams = pixel_cameras(state, fitter.data.crops)
+    frame = config.template_frame
+    cams = [[camera_to_file(c, frame) for c in row] for row in pixel_cameras(state, fitter.data.crops)]
+    to_file = frame.points_to_file
     best = mp.best().cpu().numpy()
     write_cameras_json(out / "cameras.json", {i: cams[n][best[n]] for n, i in enumerate(ids)})
     multiplex = {
@@ -105,9 +127,9 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
     faces = fitter.template.faces
     sphere = fitter.template.sphere
     # Everything in RUN is in the normalised template frame (centred, scaled, symmetrised): model/template.obj
-    save_obj(out / "model" / "template.obj", fitter.template.verts, faces, sphere=sphere)
+    save_obj(out / "model" / "template.obj", to_file(fitter.template.verts), faces, sphere=sphere)
     mean_full = fitter.full_verts(model.mean.detach()[None])[0].cpu().numpy()
-    save_obj(out / "model" / "mean.obj", mean_full, faces,
+    save_obj(out / "model" / "mean.obj", to_file(mean_full), faces,
              texture=torch.sigmoid(model.tex_mean.detach()).permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     inst = state.instances
     np.savez_compressed(
@@ -118,15 +140,25 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
         mean=model.mean.detach().cpu().numpy(), basis=model.basis[:model.n_active].detach().cpu().numpy(),
         coef=inst.coef[:, :model.n_active].cpu().numpy(), residual=inst.residual.cpu().numpy(),
         tex_mean=model.tex_mean.detach().cpu().numpy(), tex_basis=model.tex_basis.detach().cpu().numpy(),
-        tex_code=inst.tex_code.cpu().numpy(),
+        tex_code=inst.tex_code.cpu().numpy(), frame_rotation=frame.rotation,
     )
+    tmpl = fitter.template
+    wrap = tmpl.shrinkwrap
+    (out / "template.json").write_text(json.dumps({
+        "source": tmpl.source, "frame": frame.to_json(), "homogenised": bool(tmpl.homogenised),
+        "vertices": tmpl.n_verts, "faces": tmpl.n_faces, "scale": float(tmpl.scale),
+        "centre": [float(c) for c in tmpl.centre],
+        "shrink_wrap": None if wrap is None else {
+            "mean_dist": wrap.mean_dist, "max_dist": wrap.max_dist, "mean_dist_back": wrap.mean_dist_back,
+            "max_dist_back": wrap.max_dist_back, "area_cv": wrap.area_cv},
+        "notes": list(tmpl.notes)}, indent=1))
     if write_instances:
         (out / "instances").mkdir(exist_ok=True)
         for start in range(0, len(ids), 64):
             rows = torch.arange(start, min(start + 64, len(ids)), device=inst.coef.device)
             verts, uv = instance_meshes(fitter, state, rows)
             for j, r in enumerate(rows.tolist()):
-                save_obj(out / "instances" / f"{ids[r]}.obj", verts[j].cpu().numpy(), faces,
+                save_obj(out / "instances" / f"{ids[r]}.obj", to_file(verts[j].cpu().numpy()), faces,
                          texture=uv[j].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     config.save(out / "config.json")
     with open(out / "log.jsonl", "w") as f:
@@ -163,3 +195,33 @@ def load_run_template(run_dir: str | Path):
                    right=z["sym_right"])
     return Template(verts=verts, faces=z["faces"], symmetry=sym, sphere=z["sphere"],
                     source=str(Path(run_dir) / "model" / "model.npz"), homogenised=False, scale=1.0)
+
+
+def load_run_frame(run_dir: str | Path) -> TemplateFrame:
+    """The template file's frame a RUN was fitted in (``config.json``'s ``up`` / ``forward``; cmfit's own frame
+    for a RUN without them)."""
+    path = Path(run_dir) / "config.json"
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return TemplateFrame()
+    try:
+        return TemplateFrame.from_json(cfg if isinstance(cfg, dict) else None)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def read_run_cameras(run_dir: str | Path, frame: str = "model") -> dict[str, PixelCamera]:
+    """``RUN/cameras.json``, in the model's frame (``"model"``: cmfit's, what ``model.npz`` is in) or as written
+    (``"file"``: the template file's frame).
+
+    Raises:
+        fitter.collection.CollectionError naming the file when it is missing or malformed.
+    """
+    if frame not in ("model", "file"):
+        raise ValueError(f"frame must be 'model' or 'file', got {frame!r}")
+    cams = read_cameras_json(Path(run_dir) / "cameras.json")
+    if frame == "file":
+        return cams
+    tf = load_run_frame(run_dir)
+    return {i: camera_from_file(c, tf) for i, c in cams.items()}

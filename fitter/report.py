@@ -36,6 +36,8 @@ import numpy as np
 import torch
 
 from deformable.cameras import PixelCamera, base_quaternion, quat_from_axis_angle, quat_from_azelcr, quat_mul, quat_to_matrix
+from deformable.frame import TemplateFrame
+from fitter.outputs import camera_from_file, load_run_frame
 
 __all__ = [
     "RunFiles",
@@ -825,6 +827,17 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
     except (OSError, KeyError, ValueError) as e:
         notes.append(f"model/model.npz: {e} (no renders, no shape modes)")
     gt = _open_collection(collection_dir, split, notes)
+    # Cameras are written and given in the template file's frame; every view here is in the model's.
+    try:
+        frame = load_run_frame(run)
+    except ValueError as e:
+        notes.append(str(e))
+        frame = TemplateFrame()
+    if not frame.is_default:
+        rf.cameras = rf.cameras and {i: camera_from_file(c, frame) for i, c in rf.cameras.items()}
+        rf.multiplex = rf.multiplex and {i: [dict(h, R=frame.rotation_from_file(h["R"]).tolist()) for h in hyps]
+                                         for i, hyps in rf.multiplex.items()}
+        gt.cameras = {i: camera_from_file(c, frame) for i, c in gt.cameras.items()}
 
     ids = list(shapes.ids) if shapes is not None else sorted(set(rf.cameras or {}) | set(rf.multiplex or {}))
     if split not in (None, "all") and gt.collection is not None and split in gt.collection.splits:

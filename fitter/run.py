@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deformable.cameras import matrix_to_quat
 from deformable.template import load_template
 from fitter.collection import CollectionError, load_collection
 from fitter.config import FitConfig
@@ -18,7 +19,7 @@ from fitter.preprocess import prepare
 
 log = logging.getLogger(__name__)
 
-__all__ = ["fit_collection", "default_split"]
+__all__ = ["fit_collection", "default_split", "ground_truth_quats"]
 
 
 def default_split(collection, split: str | None) -> str:
@@ -26,6 +27,15 @@ def default_split(collection, split: str | None) -> str:
     if split is not None:
         return split
     return "train" if "train" in collection.splits else "all"
+
+
+def ground_truth_quats(col, ids: list[str], frame) -> torch.Tensor | None:
+    """(N, 4) float32 ground-truth rotations of ``ids`` in cmfit's frame (the collection's are in the template
+    file's ``frame``), for the fitter's logs; None unless every instance has one."""
+    if not ids or not all(i in col.cameras for i in ids):
+        return None
+    R = frame.rotation_from_file(np.stack([col.cameras[i].R for i in ids]))
+    return matrix_to_quat(torch.as_tensor(R, dtype=torch.float64)).float()
 
 
 def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitConfig | None = None,
@@ -47,14 +57,18 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     template_path = template or col.template_path
     if template_path is None:
         raise CollectionError(f"{col.root}: no template.* in the collection; pass --template MESH")
-    tmpl = load_template(template_path, subdivisions=config.template_subdivisions)
+    try:
+        frame = config.template_frame
+    except ValueError as e:
+        raise CollectionError(f"template frame: {e}") from None
+    tmpl = load_template(template_path, subdivisions=config.template_subdivisions, frame=frame)
+    for note in tmpl.notes:
+        log.info("template %s: %s", template_path, note)
     data, skipped = prepare(col, ids, size=config.size, padding=config.padding, progress=progress)
     for what, why in skipped:
         log.warning("skipped %s: %s", what, why)
     skipped = list(col.skipped) + skipped
-    gt_q = None
-    if all(i in col.cameras for i in data.ids):
-        gt_q = torch.as_tensor(np.stack([col.cameras[i].quaternion for i in data.ids]), dtype=torch.float32)
+    gt_q = ground_truth_quats(col, data.ids, frame)
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress, gt_q=gt_q)
     ckpt = out / "checkpoint.pt"

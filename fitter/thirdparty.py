@@ -375,40 +375,26 @@ def align_rotations(R_pred: np.ndarray, R_gt: np.ndarray, robust: bool = True,
 # ----------------------------------------------------------------------------------------------------------------
 # Frames and files
 # ----------------------------------------------------------------------------------------------------------------
-_AXES = {"x": 0, "y": 1, "z": 2}
-
-
-def _signed_axis(spec: str) -> np.ndarray:
-    s = spec.strip().lower()
-    sign = -1.0 if s.startswith("-") else 1.0
-    name = s.lstrip("+-")
-    if name not in _AXES:
-        raise ValueError(f"axis must be one of [+-]x, [+-]y, [+-]z, got {spec!r}")
-    v = np.zeros(3)
-    v[_AXES[name]] = sign
-    return v
-
-
 def frame_rotation(left_right: str, back: str, up: str) -> np.ndarray:
-    """The rotation ``P`` taking a mesh file's frame into ours (``X_ours = P X_file``).
+    """The rotation ``P`` taking a mesh file's frame into ours (``X_ours = P X_file``), named by three axes.
 
-    Ours: +X left-right (the mirror axis), +Y towards the back / tail, +Z up (deformable/cameras.py; the
-    multiplex grid turns azimuth about +Z and the flip camera mirrors x, so a template must be in this frame).
+    :func:`deformable.frame.frame_rotation` with ``forward = -back``; for a mirror-symmetric object the sign of
+    the left-right axis is immaterial, so it only has to be a third, distinct axis.
 
     Args:
         left_right, back, up: the file's axes, e.g. ``"x"``, ``"-z"``, ``"+y"``.
     Returns:
-        (3, 3) proper rotation. For a mirror-symmetric object the sign of the left-right axis is immaterial, so
-        it is flipped when that makes ``P`` proper.
+        (3, 3) proper rotation.
     Raises:
-        ValueError when two of the axes coincide.
+        ValueError when two of the axes coincide or a name is unknown.
     """
-    rows = np.stack([_signed_axis(left_right), _signed_axis(back), _signed_axis(up)])
-    if np.linalg.matrix_rank(np.abs(rows)) < 3:
+    from deformable.frame import frame_rotation as _frame_rotation, parse_axis
+
+    axes = [np.abs(parse_axis(a)) for a in (left_right, back, up)]
+    if np.linalg.matrix_rank(np.stack(axes)) < 3:
         raise ValueError(f"axes {left_right!r}, {back!r}, {up!r} are not distinct")
-    if np.linalg.det(rows) < 0:
-        rows[0] = -rows[0]
-    return rows
+    b = back.strip().lstrip("+")
+    return _frame_rotation(up, b[1:] if b.startswith("-") else "-" + b)
 
 
 def write_reoriented_mesh(src: str | os.PathLike, dst: str | os.PathLike, P: np.ndarray) -> Path:

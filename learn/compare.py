@@ -36,8 +36,9 @@ from deformable.io import save_obj
 from fitter.collection import load_collection, write_cameras_json
 from fitter.model import InstanceState, MorphableModel
 from fitter.optimize import CollectionFitter
-from fitter.outputs import write_run
+from fitter.outputs import camera_to_file, write_run
 from fitter.preprocess import prepare
+from fitter.run import ground_truth_quats
 
 from .inference import Predictor
 from .warmstart import refine_instances, test_time_config
@@ -96,6 +97,7 @@ def _amortized(predictor: Predictor, col, ids: list[str], out: Path, progress: b
     cams, preds, seconds = {}, [], 0.0
     (out / "instances").mkdir(parents=True, exist_ok=True)
     faces, sphere = predictor.decoder.template.faces, predictor.decoder.template.sphere
+    frame = predictor.fit_config.template_frame
     for i in tqdm(ids, desc="amortized", disable=not progress, leave=False):
         s = col.load(i)
         crop = predictor.crop_for_mask(s.mask)
@@ -106,9 +108,9 @@ def _amortized(predictor: Predictor, col, ids: list[str], out: Path, progress: b
         seconds += time.perf_counter() - t0
         cams[i] = predictor.pixel_camera(p, crop)
         preds.append(p)
-        save_obj(out / "instances" / f"{i}.obj", verts[0].cpu().numpy(), faces,
+        save_obj(out / "instances" / f"{i}.obj", frame.points_to_file(verts[0].cpu().numpy()), faces,
                  texture=uv[0].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
-    write_cameras_json(out / "cameras.json", cams)
+    write_cameras_json(out / "cameras.json", {i: camera_to_file(c, frame) for i, c in cams.items()})
     from .networks import Prediction
 
     return cams, Prediction.cat(preds), seconds
@@ -162,15 +164,14 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     data, skipped = prepare(col, ids, size=fit_cfg.size, padding=fit_cfg.padding, progress=progress)
     ids = data.ids
     n = len(ids)
-    gt_q = None
-    if all(i in col.cameras for i in ids):
-        gt_q = torch.as_tensor(np.stack([col.cameras[i].quaternion for i in ids]), dtype=torch.float32)
+    gt_q = ground_truth_quats(col, ids, fit_cfg.template_frame)
     seconds: dict[str, float] = {}
 
     cams = preds = None
     t_amortized = 0.0
     if "amortized" in cfg.methods or "refined" in cfg.methods:
         cams, preds, t_amortized = _amortized(predictor, col, ids, out / "amortized", progress)
+        fit_cfg.save(out / "amortized" / "config.json")  # the template frame its outputs are in
         seconds["amortized"] = t_amortized / n
     if "optimized" in cfg.methods:
         tcfg = test_time_config(fit_cfg, **cfg.optimize_overrides)

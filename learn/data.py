@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_from_axis_angle, quat_mul
-from fitter.collection import Collection, CollectionError, read_cameras_json
+from fitter.collection import Collection, CollectionError
 from fitter.model import InstanceState, MorphableModel
 from fitter.preprocess import crop_image, square_crop
 
@@ -90,14 +90,14 @@ def load_targets(run_dir: str | Path, device="cpu") -> tuple[MorphableModel, Run
     Raises:
         ValueError naming the file when the RUN lacks ``model/model.npz`` or ``cameras.json`` or they disagree.
     """
-    from fitter.outputs import load_run_model
+    from fitter.outputs import load_run_model, read_run_cameras
 
     run = Path(run_dir)
     for need in (run / "model" / "model.npz", run / "cameras.json"):
         if not need.is_file():
             raise ValueError(f"{need}: missing; {run} is not a finished fit RUN (run scripts/fit_collection.py)")
     model, ids, inst = load_run_model(run, device=device)
-    cams = read_cameras_json(run / "cameras.json")
+    cams = read_run_cameras(run, frame="model")
     missing = [i for i in ids if i not in cams]
     if missing:
         raise ValueError(f"{run / 'cameras.json'}: no camera for fitted ids {missing[:5]}")

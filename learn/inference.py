@@ -321,6 +321,7 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
 
     from deformable.io import save_obj
     from fitter.collection import read_image, read_mask
+    from fitter.outputs import camera_to_file
 
     from .views import render_prediction_views, save_png
 
@@ -339,15 +340,18 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     predictor = Predictor.load(run_dir, weights=weights, device=device)
     p = predictor.predict(image, mask, box=box, refine_steps=refine_steps)
     tmpl = predictor.decoder.template
-    save_obj(out / "mesh.obj", p.verts, p.faces, texture=p.uv, sphere=tmpl.sphere)
-    (out / "camera.json").write_text(json.dumps(p.camera.to_json(), indent=1))
+    # written in the template file's frame, as a fit RUN's outputs (fitter.outputs)
+    frame = predictor.fit_config.template_frame
+    camera = camera_to_file(p.camera, frame).to_json()
+    save_obj(out / "mesh.obj", frame.points_to_file(p.verts), p.faces, texture=p.uv, sphere=tmpl.sphere)
+    (out / "camera.json").write_text(json.dumps(camera, indent=1))
     crop_img = crop_image(image, CropTransform(p.crop.x0, p.crop.y0, p.crop.side, view_size), fill=1.0)
     views = render_prediction_views(predictor.decoder, p.verts, p.uv, p.camera, p.crop, crop_img, view_size)
     for name, img in views.items():
         save_png(out / f"{name}.png", img)
     save_png(out / "silhouette.png", p.silhouette)
     summary = {"image": str(image_path), "mask": None if mask_path is None else str(mask_path),
-               "mask_given": p.mask_given, "camera": p.camera.to_json(), "seconds": round(p.seconds, 4),
+               "mask_given": p.mask_given, "camera": camera, "frame": frame.to_json(), "seconds": round(p.seconds, 4),
                "refined_steps": p.refined_steps, "files": sorted(x.name for x in out.iterdir())}
     (out / "prediction.json").write_text(json.dumps(summary, indent=1))
     return summary

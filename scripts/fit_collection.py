@@ -10,6 +10,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from deformable.frame import AXES  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.run import fit_collection  # noqa: E402
 
@@ -29,6 +30,10 @@ def main(argv=None) -> int:
     p.add_argument("--template", default=None, help="template mesh (default: COLLECTION/template.*)")
     p.add_argument("--config", default=None, help="JSON file of FitConfig fields (e.g. configs/quality.json); "
                    "command-line options below override it")
+    p.add_argument("--up", choices=AXES, default=None,
+                   help="the template file's up axis (default z, or the --config file's)")
+    p.add_argument("--forward", choices=AXES, default=None,
+                   help="the template file's forward axis: towards the head / front (default -y)")
     p.add_argument("--cameras", type=int, default=None, help="hypotheses per instance; 1 = no multiplex (CMR-nokp). "
                    "Default 40 = the 8x5 grid")
     p.add_argument("--grid", type=parse_grid, default=None, help="multiplex grid AZxEL (8x1 with --elevation 20 for cars)")
@@ -57,13 +62,19 @@ def main(argv=None) -> int:
             cfg.grid, cfg.prune_to, cfg.restarts = (1, 1), 1, False
         elif a.cameras != cfg.n_cameras:
             p.error(f"--cameras {a.cameras} does not match the grid {cfg.grid[0]}x{cfg.grid[1]}; use --grid")
-    for name in ("elevation", "size", "rounds", "seed"):
+    for name in ("elevation", "size", "rounds", "seed", "up", "forward"):
         if getattr(a, name) is not None:
             setattr(cfg, name, getattr(a, name))
     if a.prune is not None:
         cfg.prune_to = a.prune
-    cfg.texture = not a.no_texture
-    cfg.free_texture = a.free_texture
+    try:
+        cfg.template_frame
+    except ValueError as e:
+        p.error(f"--up {cfg.up} --forward {cfg.forward}: {e}")
+    if a.no_texture:
+        cfg.texture = False
+    if a.free_texture:
+        cfg.free_texture = True
     if a.no_restarts:
         cfg.restarts = False
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")

@@ -4,6 +4,7 @@
     python scripts/make_synthetic.py OUT --n 120 --test 20 --seed 0
     python scripts/make_synthetic.py OUT --cameras-from ../shared/data/cub_sfm/anno_train.mat
     python scripts/make_synthetic.py OUT --template my_mesh.obj
+    python scripts/make_synthetic.py OUT --up y --forward z       # written in a y-up frame, as many OBJ files are
 
 See fitter/synthetic.py for what is written.
 """
@@ -15,7 +16,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from deformable.frame import AXES, TemplateFrame  # noqa: E402
+from fitter.category_suite import write_in_frame  # noqa: E402
 from fitter.synthetic import CameraDistribution, SyntheticConfig, make_collection  # noqa: E402
+from fitter.thirdparty import write_reoriented_mesh  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -31,6 +35,9 @@ def main(argv=None) -> int:
                    help="image size: 'W H' (fixed) or 'WMIN WMAX HMIN HMAX' (default 220 320 180 280)")
     p.add_argument("--modes", type=int, default=6, help="number of morphable-model modes")
     p.add_argument("--no-sheet", action="store_true", help="skip contact_sheet.png")
+    p.add_argument("--up", choices=AXES, default="z",
+                   help="the frame the collection is written in (and --template's): its up axis")
+    p.add_argument("--forward", choices=AXES, default="-y", help="... and its forward axis (towards the head)")
     a = p.parse_args(argv)
     cam = CameraDistribution()
     if a.size is not None:
@@ -46,10 +53,18 @@ def main(argv=None) -> int:
         if f is not None and not f.is_file():
             p.error(f"{what}: {f} is not a file")
     try:
+        frame = TemplateFrame(a.up, a.forward)
+    except ValueError as e:
+        p.error(str(e))
+    template = a.template
+    if template is not None and not frame.is_default:  # the generator works in cmfit's frame
+        template = a.out / "_template_in_cmfit_frame.obj"
+        write_reoriented_mesh(a.template, template, frame.rotation)
+    try:
         n_test = min(20, a.n // 6) if a.test is None else a.test
         cfg = SyntheticConfig(n=a.n, n_test=n_test, seed=a.seed, camera=cam, n_modes=a.modes,
                               cameras_from=str(a.cameras_from) if a.cameras_from else None,
-                              template=str(a.template) if a.template else None)
+                              template=str(template) if template else None)
     except ValueError as e:
         p.error(str(e))
     try:
@@ -57,6 +72,9 @@ def main(argv=None) -> int:
     except ValueError as e:  # a bad template or SfM file; the message names it
         print(f"make_synthetic: {e}", file=sys.stderr)
         return 2
+    write_in_frame(a.out, frame)
+    if template is not None and template != a.template:
+        template.unlink(missing_ok=True)
     s = res["seconds"]
     print(f"wrote {len(res['ids'])} instances to {res['out']} in {s['total']:.1f} s "
           f"(category {s['category']:.1f}, sample {s['sample']:.1f}, render {s['render']:.1f}, write {s['write']:.1f})")

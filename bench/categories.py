@@ -1,0 +1,180 @@
+"""The category suite (not a test): one synthetic collection per real template, fitted with the defaults.
+
+Each category differs only in its template file and the file's declared frame (``fitter.category_suite``). Prints
+and writes a table: rotation error mean / median, the fraction beyond 45 degrees, the oracle (the best of the
+kept hypotheses), azimuth / elevation Wasserstein, soft mask IoU, shape error (and the undeformed template's),
+seconds; and for every instance off by more than 45 degrees the reason (``failure classes``):
+
+* ``never found``: no hypothesis of the initial 40 was within 30 degrees of the truth;
+* ``lost``: one was, but none of the kept hypotheses is at the end;
+* ``beaten``: a kept hypothesis is within 30 degrees, yet another one has the higher softmin weight.
+
+    .venv/bin/python bench/categories.py --quick            # 32 images of 112 px per category
+    .venv/bin/python bench/categories.py                    # 100 images of 160 px (the full suite)
+    .venv/bin/python bench/categories.py --only cow,car --jobs 2
+
+Collections and RUNs go under ``--work`` (default ``/tmp/cmfit_categories``); a finished RUN is reused unless
+``--refit``. Results: ``bench/results/categories-<date>-<mode>.json`` and a dated block in
+``bench/results/categories.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import datetime as dt
+import json
+import multiprocessing as mp
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fitter.category_suite import FULL, QUICK, SUITE, find_data_dir, make_category_collection  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results"
+
+
+def _rotation_errors(pred: dict, gt: dict, ids: list[str]) -> np.ndarray:
+    from fitter.metrics import rotation_errors
+
+    return rotation_errors(np.stack([pred[i].R for i in ids]), np.stack([gt[i].R for i in ids]))
+
+
+def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: np.ndarray,
+                    far: float = 45.0, near: float = 30.0) -> dict:
+    """Counts of the instances off by more than ``far`` degrees, by cause (module docstring)."""
+    grid = next((e.get("rot_err_oracle_grid_each") for e in log_rows if e.get("round") == -1), None)
+    out = {"never_found": 0, "lost": 0, "beaten": 0, "unknown": 0}
+    for n in np.nonzero(final_err > far)[0]:
+        if final_oracle[n] <= near:
+            out["beaten"] += 1
+        elif grid is None:
+            out["unknown"] += 1
+        elif grid[n] > near:
+            out["never_found"] += 1
+        else:
+            out["lost"] += 1
+    return out
+
+
+def fit_one(name: str, mode: str, work: str, refit: bool, threads: int) -> dict:
+    """Build (or reuse) the collection of one category, fit it with the defaults and score it."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from deformable.cameras import PixelCamera
+    from fitter.collection import read_cameras_json
+    from fitter.config import FitConfig
+    from fitter.run import fit_collection
+
+    cat = next(c for c in SUITE if c.name == name)
+    settings = QUICK if mode == "quick" else FULL
+    col = Path(work) / mode / name
+    run = Path(work) / mode / f"{name}_run"
+    if not (col / "meta.json").is_file():
+        make_category_collection(cat, col, settings)
+    t0 = time.time()
+    if refit or not (run / "summary.json").is_file():
+        cfg = FitConfig(up=cat.up, forward=cat.forward)
+        fit_collection(col, run, cfg, progress=False, report=False)
+    summary = json.loads((run / "summary.json").read_text())
+    m = summary.get("metrics") or {}
+    pred = read_cameras_json(run / "cameras.json")
+    gt = read_cameras_json(col / "cameras.json")
+    ids = sorted(set(pred) & set(gt))
+    err = _rotation_errors(pred, gt, ids)
+    mp_json = json.loads((run / "multiplex.json").read_text())
+    oracle = np.array([min(float(_rotation_errors({0: PixelCamera.from_json(h)}, {0: gt[i]}, [0])[0])
+                           for h in mp_json[i]) for i in ids])
+    rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
+    cams, masks, shape = m.get("cameras") or {}, m.get("masks") or {}, m.get("shape") or {}
+    return {
+        "category": name, "template": cat.template, "frame": {"up": cat.up, "forward": cat.forward},
+        "n": len(ids), "rotation_mean": float(err.mean()), "rotation_median": float(np.median(err)),
+        "beyond_45": float((err > 45).mean()), "oracle_mean": float(oracle.mean()),
+        "w_az": cams.get("w_az"), "w_el": cams.get("w_el"), "iou": masks.get("soft"),
+        "shape": shape.get("mean"), "shape_template": shape.get("template_mean"),
+        "seconds": summary.get("seconds"), "fit_seconds_this_call": round(time.time() - t0, 1),
+        "failures": failure_classes(rows, err, oracle),
+        "errors": {i: round(float(e), 2) for i, e in zip(ids, err)},
+    }
+
+
+def format_table(results: list[dict]) -> str:
+    def f(x, spec=".1f"):
+        return "n/a" if x is None else format(x, spec)
+
+    head = ("| category | mean | median | > 45 | oracle | W az | W el | IoU | shape (template) | s | "
+            "never found / lost / beaten |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for r in results:
+        fc = r["failures"]
+        lines.append(f"| {r['category']} | {f(r['rotation_mean'])} | {f(r['rotation_median'])} | "
+                     f"{100 * r['beyond_45']:.0f}% | {f(r['oracle_mean'])} | {f(r['w_az'])} | {f(r['w_el'])} | "
+                     f"{f(r['iou'], '.3f')} | {f(r['shape'], '.4f')} ({f(r['shape_template'], '.4f')}) | "
+                     f"{f(r['seconds'], '.0f')} | {fc['never_found']} / {fc['lost']} / {fc['beaten']} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def _commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return out.stdout.strip() + ("+dirty" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="32 images of 112 px per category instead of 100 of 160")
+    p.add_argument("--only", default=None, help="comma-separated categories (default: all)")
+    p.add_argument("--jobs", type=int, default=2, help="categories fitted at once, one thread each")
+    p.add_argument("--work", default="/tmp/cmfit_categories", help="collections and RUNs")
+    p.add_argument("--refit", action="store_true", help="fit again even where a finished RUN exists")
+    p.add_argument("--no-save", action="store_true", help="print only; write nothing to bench/results")
+    a = p.parse_args(argv)
+    if find_data_dir() is None:
+        print("skipped: ../shared/data (the templates) is not here", file=sys.stderr)
+        return 0
+    names = [c.name for c in SUITE] if a.only is None else [n.strip() for n in a.only.split(",") if n.strip()]
+    unknown = sorted(set(names) - {c.name for c in SUITE})
+    if unknown:
+        p.error(f"unknown categories {unknown}; choose from {[c.name for c in SUITE]}")
+    mode = "quick" if a.quick else "full"
+    t0 = time.time()
+    threads = 1 if a.jobs > 1 else 2
+    with cf.ProcessPoolExecutor(max_workers=max(1, a.jobs), mp_context=mp.get_context("spawn")) as ex:
+        futs = {n: ex.submit(fit_one, n, mode, a.work, a.refit, threads) for n in names}
+        results = []
+        for n in names:
+            r = futs[n].result()
+            print(f"{n}: {r['rotation_mean']:.1f} / {r['rotation_median']:.1f} degrees, oracle "
+                  f"{r['oracle_mean']:.1f}, {100 * r['beyond_45']:.0f}% beyond 45, failures {r['failures']}",
+                  flush=True)
+            results.append(r)
+    table = format_table(results)
+    print(table)
+    if not a.no_save:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        day = dt.date.today().isoformat()
+        cmd = "bench/categories.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        meta = {"date": day, "commit": _commit(), "command": cmd, "mode": mode,
+                "machine": f"{platform.machine()}, {mp.cpu_count()} cores, no GPU", "jobs": a.jobs,
+                "wall_seconds": round(time.time() - t0, 1), "results": results}
+        (RESULTS / f"categories-{day}-{mode}.json").write_text(json.dumps(meta, indent=1))
+        with open(RESULTS / "categories.md", "a") as f:
+            f.write(f"\n## {day}, commit {meta['commit']}, `{cmd}`, {meta['machine']}, {a.jobs} jobs, "
+                    f"{meta['wall_seconds']:.0f} s wall\n\n{table}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

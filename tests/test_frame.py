@@ -1,0 +1,150 @@
+"""Template file frames (deformable.frame) and the --up / --forward flags end to end."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from deformable.cameras import PixelCamera, quat_to_matrix, random_rotation_quats  # noqa: E402
+from deformable.frame import AXES, TemplateFrame, frame_rotation  # noqa: E402
+from deformable.io import save_obj  # noqa: E402
+from deformable.template import load_template  # noqa: E402
+from fitter.category_suite import SUITE, SuiteSettings, find_data_dir, make_category_collection, write_in_frame  # noqa: E402
+from fitter.collection import read_cameras_json  # noqa: E402
+from fitter.metrics import rotation_errors  # noqa: E402
+
+DATA = find_data_dir()
+
+
+def test_default_frame_is_identity_and_every_pair_is_a_proper_rotation():
+    assert np.array_equal(frame_rotation(), np.eye(3))
+    for up in AXES:
+        for fwd in AXES:
+            if up.lstrip("-") == fwd.lstrip("-"):
+                with pytest.raises(ValueError, match="different axes"):
+                    frame_rotation(up, fwd)
+                continue
+            P = frame_rotation(up, fwd)
+            assert np.allclose(P @ P.T, np.eye(3)) and np.isclose(np.linalg.det(P), 1.0)
+            f = TemplateFrame(up, fwd)
+            u = np.zeros(3)
+            u["xyz".index(up[-1])] = -1.0 if up.startswith("-") else 1.0
+            v = np.zeros(3)
+            v["xyz".index(fwd[-1])] = -1.0 if fwd.startswith("-") else 1.0
+            assert np.array_equal(f.points_from_file(u), [0, 0, 1])    # the file's up is cmfit's +z
+            assert np.array_equal(f.points_from_file(v), [0, -1, 0])   # its forward is cmfit's -y
+
+
+@pytest.mark.parametrize("bad", ["w", "xy", "--x", "", "1"])
+def test_unknown_axis_names_are_refused(bad):
+    with pytest.raises(ValueError, match="axis must be one of"):
+        frame_rotation(bad, "x")
+
+
+def test_cameras_and_points_convert_exactly_and_project_alike():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(50, 3))
+    R = quat_to_matrix(random_rotation_quats(1, torch.Generator().manual_seed(1), dtype=torch.float64))[0].numpy()
+    cam = PixelCamera(R, 37.0, np.array([60.0, 41.0]))
+    for f in (TemplateFrame("y", "z"), TemplateFrame("-x", "y"), TemplateFrame("y", "x")):
+        Xf = f.points_to_file(X)
+        assert np.array_equal(f.points_from_file(Xf), X)  # a signed permutation: exact
+        cam_f = PixelCamera(f.rotation_to_file(cam.R), cam.s, cam.t)
+        assert np.allclose(cam_f.project(Xf), cam.project(X), rtol=0, atol=1e-12)  # sums in another order
+        assert np.array_equal(f.rotation_from_file(cam_f.R), cam.R)
+        assert TemplateFrame.from_json(json.loads(json.dumps(f.to_json()))) == f
+
+
+def test_a_y_up_template_file_loads_to_the_same_template(tmp_path):
+    from deformable.template import icosphere
+
+    v, faces = icosphere(2)
+    v = v * np.array([0.5, 1.0, 0.7]) + np.array([0.0, 0.1, 0.05]) * v[:, 1:2] ** 2  # a lopsided ellipsoid
+    save_obj(tmp_path / "zup.obj", v, faces)
+    f = TemplateFrame("y", "z")
+    save_obj(tmp_path / "yup.obj", f.points_to_file(v), faces)
+    a = load_template(tmp_path / "zup.obj")
+    b = load_template(tmp_path / "yup.obj", frame=f)
+    assert np.allclose(a.verts, b.verts, atol=1e-12) and np.array_equal(a.faces, b.faces)
+    assert b.frame == f and any("rotated from the file's frame" in n for n in b.notes)
+    c = load_template(tmp_path / "yup.obj")  # read as if z-up: a different (wrong) template
+    assert not np.allclose(np.ptp(a.verts, 0), np.ptp(c.verts, 0), atol=1e-3)
+
+
+def test_write_in_frame_turns_template_ground_truth_and_cameras(tmp_path):
+    if DATA is None:
+        pytest.skip("../shared/data (the suite's templates) is not here")
+    cat = next(c for c in SUITE if c.name == "cow")
+    col = make_category_collection(cat, tmp_path / "c", SuiteSettings(n=3, size=64))
+    before = read_cameras_json(col / "cameras.json")
+    f = TemplateFrame("y", "z")
+    write_in_frame(col, f)
+    after = read_cameras_json(col / "cameras.json")
+    for i in before:
+        assert np.array_equal(after[i].R, f.rotation_to_file(before[i].R))
+    assert json.loads((col / "meta.json").read_text())["frame"]["up"] == "y"
+
+
+_TINY = {"rounds": 3, "prune_round": 1, "size": 48, "coarse_size": 32, "init_sizes": [32], "init_steps": [4],
+         "grid": [4, 3], "prune_init_to": 6, "restarts": False, "n_modes": 2, "initial_modes": 2}
+
+
+def _script_main(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"{name}_script", ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def _fit(col: Path, out: Path, cfg: Path, *flags: str) -> dict:
+    main = _script_main("fit_collection")
+    assert main([str(col), "--out", str(out), "--config", str(cfg), "--quiet", "--no-report", *flags]) == 0
+    return read_cameras_json(out / "cameras.json")
+
+
+def test_fit_of_a_y_up_suite_collection_with_up_y_gives_the_same_cameras(tmp_path):
+    """The issue's test: a suite collection with its template turned to y-up, fitted with --up y, gives the same
+    cameras as in the documented frame (within a degree; here exactly, the rotation being a signed permutation)."""
+    if DATA is None:
+        pytest.skip("../shared/data (the suite's templates) is not here")
+    cat = next(c for c in SUITE if c.name == "horse")
+    base = make_category_collection(cat, tmp_path / "zup", SuiteSettings(n=4, size=64))
+    turned = make_category_collection(cat, tmp_path / "yup", SuiteSettings(n=4, size=64))
+    f = TemplateFrame("y", "z")
+    write_in_frame(turned, f)
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(_TINY))
+    torch.set_num_threads(1)
+    a = _fit(base, tmp_path / "run_zup", cfg)
+    b = _fit(turned, tmp_path / "run_yup", cfg, "--up", "y", "--forward", "z")
+    ids = sorted(a)
+    Rb = np.stack([f.rotation_from_file(b[i].R) for i in ids])
+    assert rotation_errors(np.stack([a[i].R for i in ids]), Rb).max() < 1.0
+    # the RUN records the frame and its meshes are in the file's frame: they project with the written cameras
+    cfg_b = json.loads((tmp_path / "run_yup" / "config.json").read_text())
+    assert (cfg_b["up"], cfg_b["forward"]) == ("y", "z")
+    assert json.loads((tmp_path / "run_yup" / "template.json").read_text())["frame"]["up"] == "y"
+    # both fits score the same against their own ground truth (frame-independent metrics)
+    ma = json.loads((tmp_path / "run_zup" / "metrics.json").read_text())["cameras"]
+    mb = json.loads((tmp_path / "run_yup" / "metrics.json").read_text())["cameras"]
+    for k in ("rotation_mean", "w_az", "w_el"):
+        assert mb[k] == pytest.approx(ma[k], abs=1e-6)
+    # read as z-up, the same y-up collection fits differently (the frame is not ignored)
+    c = _fit(turned, tmp_path / "run_wrong", cfg)
+    assert rotation_errors(np.stack([a[i].R for i in ids]), np.stack([c[i].R for i in ids])).mean() > 5.0
+
+
+def test_fit_collection_refuses_parallel_up_and_forward(tmp_path, capsys):
+    main = _script_main("fit_collection")
+    with pytest.raises(SystemExit):
+        main([str(tmp_path), "--up", "y", "--forward=-y"])  # a value starting with "-" needs the = form
+    assert "different axes" in capsys.readouterr().err
