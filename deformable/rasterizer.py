@@ -35,6 +35,11 @@ Speed (the pair list is the expensive part, so it is never built as index tensor
 Memory grows with the pairs in the boxes (about 1.6 x the pairs kept), not with pixels x faces.
 
 :func:`soft_rasterize_reference` evaluates every pixel-face pair with plain autograd; it is for tests only.
+
+On CPU (float32 / float64), :func:`soft_rasterize` runs the compiled kernel of :mod:`deformable.rasterizer_compiled`
+when it builds here (same results to rounding, about 10-20 times faster); the pure-torch path below is the
+fallback (CUDA, no compiler) and what the tests compare it with. ``CMFIT_RASTERIZER=torch`` forces the pure-torch
+path, ``CMFIT_RASTERIZER=compiled`` the kernel; :func:`backend` says which one runs.
 """
 from __future__ import annotations
 
@@ -51,7 +56,7 @@ import torch
 import torch.nn.functional as F
 
 
-__all__ = ["RenderOutput", "soft_rasterize", "soft_rasterize_reference", "cull_radius"]
+__all__ = ["RenderOutput", "soft_rasterize", "soft_rasterize_reference", "cull_radius", "backend"]
 
 # Faces x box pixels handled per chunk: small enough that a chunk's per-pair tensors stay in cache.
 _CHUNK_PAIRS = 32768
@@ -887,13 +892,20 @@ def soft_rasterize(
         RenderOutput with alpha (B, S, S), rgb (B, S, S, C) or None, and the number of pairs kept.
         Differentiable w.r.t. verts and face_textures.
     """
-    faces, T = _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, "soft_rasterize")
+    # The checks are a few small reductions: on one thread, since an intra-op barrier each costs far more than
+    # the work when the machine is loaded.
+    with _single_threaded(verts.device):
+        faces, T = _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, "soft_rasterize")
     B, S = verts.shape[0], image_size
     textured = face_textures is not None
     if faces.shape[0] == 0:
         alpha = verts.new_zeros(B, S, S) + 0.0 * verts.sum()
         rgb = verts.new_zeros(B, S, S, face_textures.shape[-1]) if textured else None
         return RenderOutput(alpha=alpha, rgb=rgb, pairs=0)
+    if _use_compiled(verts):
+        from deformable import rasterizer_compiled
+        return rasterizer_compiled.soft_rasterize_compiled(verts, faces, S, sigma, gamma, face_textures, eps,
+                                                           cull_backfaces, T)
     workers = 1 if verts.device.type != "cpu" else (_WORKERS or max(1, min(torch.get_num_threads(), _MAX_WORKERS)))
     cfg = _Config(faces=faces, S=S, sigma=sigma, gamma=gamma, theta=math.log(1.0 / eps - 1.0),
                   radius=cull_radius(sigma, eps), T=T, workers=workers,
@@ -901,3 +913,42 @@ def soft_rasterize(
     out = _SoftRasterFunction.apply(verts, face_textures, cfg)
     alpha, rgb = out if textured else (out, None)
     return RenderOutput(alpha=alpha, rgb=rgb, pairs=cfg.pairs)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Which path runs: the compiled CPU kernel (deformable.rasterizer_compiled) or the pure-torch fast path above
+# ----------------------------------------------------------------------------------------------------------------
+def _backend_choice() -> str:
+    """``CMFIT_RASTERIZER``: "torch" (always pure torch), "compiled" (CPU tensors must use the kernel) or auto."""
+    choice = os.environ.get("CMFIT_RASTERIZER", "auto").strip().lower() or "auto"
+    if choice not in ("auto", "torch", "compiled"):
+        raise ValueError(f"CMFIT_RASTERIZER must be 'auto', 'torch' or 'compiled', got {choice!r}")
+    return choice
+
+
+def _use_compiled(verts: torch.Tensor) -> bool:
+    choice = _backend_choice()
+    if choice == "torch":
+        return False
+    from deformable import rasterizer_compiled
+    if not rasterizer_compiled.supports(verts):
+        if choice == "compiled":
+            raise RuntimeError(f"CMFIT_RASTERIZER=compiled, but the compiled rasterizer only takes CPU float32 / "
+                               f"float64 tensors (got {verts.device.type} {verts.dtype})")
+        return False
+    return rasterizer_compiled.load(raise_errors=choice == "compiled") is not None
+
+
+def backend(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str:
+    """Which implementation :func:`soft_rasterize` runs for tensors on ``device`` (builds the kernel if needed).
+
+    Returns:
+        e.g. "compiled C++ (OpenMP, 2 threads)" or "pure torch".
+    """
+    device = torch.device(device)
+    choice = _backend_choice()
+    if choice != "torch" and device.type == "cpu" and dtype in (torch.float32, torch.float64):
+        from deformable import rasterizer_compiled
+        if rasterizer_compiled.load(raise_errors=choice == "compiled") is not None:
+            return f"compiled C++ (OpenMP, {max(1, torch.get_num_threads())} threads)"
+    return "pure torch"

@@ -112,6 +112,7 @@ def test_fast_matches_dense_reference_values_and_gradients():
 
 @pytest.mark.parametrize("shared_texture", [False, True])
 def test_many_chunks_over_several_workers_match_one_chunk(monkeypatch, shared_texture):
+    monkeypatch.setenv("CMFIT_RASTERIZER", "torch")  # chunks and workers are the pure-torch path's
     X, faces, s, t, q = _sphere(B=3, subdivisions=2, seed=12)
     verts = project(X, s, t, q)
     g = torch.Generator().manual_seed(13)
