@@ -14,6 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 setup: $(VENV)/.installed
+	$(PY) -m deformable.rasterizer_compiled
 
 demo: setup
 	$(PY) scripts/make_synthetic.py $(DEMO)/collection --n 120 --test 20 --seed 0
