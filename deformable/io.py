@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import atomic
+
 __all__ = ["MeshFileError", "load_mesh", "load_mesh_with_sphere", "merge_by_position", "save_obj", "obj_corner_uvs"]
 
 
@@ -34,6 +36,29 @@ def _as_trimesh(obj, path):
     if isinstance(obj, trimesh.Trimesh):
         return obj
     raise MeshFileError(f"{path}: not a triangle mesh (trimesh read a {type(obj).__name__})")
+
+
+# Formats trimesh reads as text, and signatures of files users mistake for meshes. trimesh guesses the text
+# encoding of a binary file with an optional package and fails with "No module named 'charset_normalizer'",
+# which says nothing about the file, so such files are recognised first.
+_TEXT_FORMATS = (".obj", ".off")
+_SIGNATURES = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"GIF8", "a GIF image"),
+               (b"BM", "a BMP image"), (b"PK\x03\x04", "a zip archive"), (b"%PDF", "a PDF document"),
+               (b"RIFF", "a RIFF (WebP / WAV) file"), (b"II*\x00", "a TIFF image"), (b"MM\x00*", "a TIFF image"))
+
+
+def _not_a_text_mesh(path: Path) -> str | None:
+    """Why a file with a text-format suffix cannot be that format, or None."""
+    if path.suffix.lower() not in _TEXT_FORMATS:
+        return None
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    for sig, what in _SIGNATURES:
+        if head.startswith(sig):
+            return f"is {what}, not a {path.suffix.lower()[1:].upper()} mesh"
+    if b"\x00" in head:
+        return f"is a binary file, not a {path.suffix.lower()[1:].upper()} mesh (which is text)"
+    return None
 
 
 def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -69,6 +94,9 @@ def load_mesh_with_sphere(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarr
     path = Path(path)
     if not path.is_file():
         raise MeshFileError(f"{path}: no such file")
+    why = _not_a_text_mesh(path)
+    if why is not None:
+        raise MeshFileError(f"{path}: {why}")
     try:
         obj = trimesh.load(str(path), process=False)
     except Exception as exc:  # trimesh raises many types for bad files; all mean "unreadable"
@@ -209,7 +237,8 @@ def save_obj(
     Coordinates are written with 17 significant digits, so float64 geometry round-trips exactly.
 
     Args:
-        path: the .obj file; with a texture, ``<stem>.mtl`` and ``<stem>.png`` are written beside it.
+        path: the .obj file; with a texture, ``<stem>.mtl`` and ``<stem>.png`` are written beside it (each file
+            atomically, the .obj last, so a kill never leaves a torn file).
         verts: (V, 3).
         faces: (F, 3) int.
         texture: (H_uv, W_uv, 3) float in [0, 1], the UV image (row 0 = the +Z pole, see :mod:`deformable.uv`).
@@ -234,11 +263,10 @@ def save_obj(
             sphere = verts / np.linalg.norm(verts, axis=1, keepdims=True).clip(1e-12)
         vt, fvt = obj_corner_uvs(sphere, faces)
         mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
-        Image.fromarray((np.clip(tex, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)).save(png)
-        mtl.write_text(
-            "newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\n"
-            f"map_Kd {png.name}\n"
-        )
+        image = Image.fromarray((np.clip(tex, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8))
+        atomic.atomic_write(png, lambda f: image.save(f, format="PNG"))
+        atomic.write_text(mtl, "newmtl material_0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\n"
+                               f"map_Kd {png.name}\n")
         lines.append(f"mtllib {mtl.name}")
     lines.extend("v %.17g %.17g %.17g" % tuple(p) for p in verts)
     if texture is not None:
@@ -250,4 +278,4 @@ def save_obj(
         )
     else:
         lines.extend("f %d %d %d" % tuple(f) for f in (faces + 1).tolist())
-    path.write_text("\n".join(lines) + "\n")
+    atomic.write_text(path, "\n".join(lines) + "\n")

@@ -35,6 +35,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from deformable import atomic
 from deformable.cameras import PixelCamera, base_quaternion, quat_from_axis_angle, quat_from_azelcr, quat_mul, quat_to_matrix
 from deformable.frame import TemplateFrame
 from fitter.outputs import camera_from_file, load_run_frame
@@ -894,6 +895,12 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
     if rf.skipped:
         sk = [(str(e.get("id", "?")), str(e.get("reason", ""))) for e in rf.skipped if isinstance(e, dict)]
         tables.append(f"<h3>skipped.json ({len(sk)})</h3>" + _table(sk[:50], ("id", "reason")))
+    template = _read_json(run / "template.json", [], dict) if (run / "template.json").is_file() else None
+    if template:
+        # the user's mesh may have been replaced by a shrink-wrap: say so where they look, with the reasons
+        rows = [("source", str(template.get("source"))), ("homogenised", str(template.get("homogenised")))]
+        rows += [("note", str(n)) for n in template.get("notes") or []]
+        tables.append("<h3>template.json</h3>" + _table(rows, None))
     if rf.config:
         tables.append("<details><summary>config.json</summary>" + _table(flatten_table(rf.config)) + "</details>")
     if tables:
@@ -912,8 +919,4 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
             f"{_table(head, None)}{note_html}{''.join(sections)}"
             f"<p class='small'>written {time.strftime('%Y-%m-%d %H:%M:%S')} in {time.time() - t0:.1f} s</p>"
             "</body></html>")
-    path = run / "report.html"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(page)
-    tmp.replace(path)
-    return path
+    return atomic.write_text(run / "report.html", page)

@@ -40,6 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
+from deformable import atomic
 from deformable.cameras import PixelCamera
 
 __all__ = [
@@ -413,9 +414,7 @@ def write_reoriented_mesh(src: str | os.PathLike, dst: str | os.PathLike, P: np.
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    atomic.write_json(path, obj, indent=1)
 
 
 def write_softras_collection(source_npy: str | os.PathLike, camera_npy: str | os.PathLike, out: str | os.PathLike,
