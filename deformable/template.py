@@ -531,8 +531,8 @@ def load_template(
     Returns:
         :class:`Template`
     Raises:
-        TemplateError naming the file: unreadable, empty, NaN coordinates, bad arguments, or not usable with
-        ``homogenise="never"``.
+        TemplateError naming the file: unreadable, empty, NaN coordinates, flat (no volume), bad arguments, or
+        not usable with ``homogenise="never"``.
     """
     src = str(path)
     if homogenise not in _MODES:
@@ -549,6 +549,13 @@ def load_template(
         raise TemplateError(str(exc)) from exc
     if float(np.ptp(verts, axis=0).max()) <= 0:
         raise TemplateError(f"{src}: all vertices coincide")
+    # A flat sheet or a single triangle has no volume: the shrink-wrap would flatten the icosphere onto it and
+    # the fit would carve every silhouette out of a plane, with no error anywhere later.
+    sv = np.linalg.svd(verts - verts.mean(0), compute_uv=False)
+    if sv[-1] <= 1e-6 * sv[0]:
+        raise TemplateError(f"{src}: the mesh is flat (all {len(verts)} vertices lie in one "
+                            f"{'line' if sv[1] <= 1e-6 * sv[0] else 'plane'}), so it has no volume; a template "
+                            "must be a solid shape of the category")
     frame = frame or TemplateFrame()
     notes: list[str] = []
     if not frame.is_default:
@@ -635,7 +642,13 @@ def load_template(
     size = float(np.ptp(X, axis=0).max())
     scale = 1.0 if extent is None else float(extent) / size
     X = sym.symmetrize(torch.from_numpy(X * scale)).numpy()
-    if _signed_volume(X, faces) < 0:
+    vol = _signed_volume(X, faces)
+    box = float(np.prod(np.ptp(X, axis=0)))
+    if abs(vol) <= 1e-4 * box:  # e.g. a wrap collapsed onto crossing sheets: as flat as a sheet for the fit
+        raise TemplateError(f"{src}: the {'homogenised ' if wrap is not None else ''}surface encloses no volume "
+                            f"({abs(vol):.3g} against a bounding box of {box:.3g}); a template must be a solid "
+                            "shape of the category")
+    if vol < 0:
         faces = faces[:, ::-1].copy()
         notes.append("flipped faces to face outward")
     if sphere is None and file_sphere is not None:

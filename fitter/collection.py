@@ -38,6 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from deformable import atomic
 from deformable.cameras import PixelCamera
 from fitter.keypoints import cub_parts_to_keypoints, read_keypoints_json
 
@@ -48,6 +49,7 @@ __all__ = [
     "load_collection",
     "read_image",
     "read_mask",
+    "mask_grey_fraction",
     "to_rgb_float",
     "binarize_mask",
     "read_cameras_json",
@@ -213,6 +215,25 @@ def read_mask(path: str | Path) -> np.ndarray:
         raise CollectionError(f"{path}: {e}") from None
 
 
+def mask_grey_fraction(path: str | Path) -> float:
+    """Fraction of a mask file's pixels that are neither near black nor near white (10 to 90 % of the range).
+
+    A drawn or rendered mask has grey only along its anti-aliased outline; a photo saved as a mask is mostly
+    grey, which :func:`binarize_mask` would hide by thresholding it into a plausible-looking blob.
+
+    Raises:
+        CollectionError naming the file when it cannot be read or decoded.
+    """
+    path = Path(path)
+    a = np.asarray(_decode(path, gray=True))
+    if a.ndim == 3:
+        a = a[:, :, :-1].max(axis=2) if a.shape[2] in (2, 4) else a.max(axis=2)
+    if a.size == 0 or a.dtype == bool or (np.issubdtype(a.dtype, np.integer) and a.max() <= 1):
+        return 0.0
+    x = a.astype(np.float64) / _dtype_max(a)
+    return float(np.mean((x > 0.1) & (x < 0.9)))
+
+
 def _header_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image file from its header only (EXIF orientation applied for JPEGs)."""
     from PIL import Image, UnidentifiedImageError
@@ -285,11 +306,7 @@ def write_cameras_json(path: str | Path, cams: dict[str, PixelCamera]) -> None:
         if not (np.all(np.isfinite(c.R)) and np.isfinite(c.s) and np.all(np.isfinite(c.t))):
             raise ValueError(f"camera '{k}' has non-finite entries; not writing {path}")
         out[str(k)] = c.to_json()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(path)
+    atomic.write_json(path, out, indent=1)
 
 
 def _loadmat(path: Path) -> dict:
@@ -384,6 +401,7 @@ class Collection:
         bboxes: id -> annotated box (x1, y1, x2, y2) in continuous pixel coordinates (CUB only).
         keypoints: id -> (P, 3) annotated keypoints ``(x, y, visible)`` in continuous pixel coordinates of the
             original image, the same P for every id (folder: keypoints.json; CUB: ``parts``); empty if none.
+        warnings: problems that did not stop the load (``ground_truth="warn"``: an unusable cameras.json).
     """
 
     root: Path
@@ -397,6 +415,7 @@ class Collection:
     layout: str
     bboxes: dict[str, np.ndarray] = field(default_factory=dict)
     keypoints: dict[str, np.ndarray] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
     _masks: dict[str, _PackedMask] = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
@@ -519,7 +538,8 @@ def _read_splits(path: Path, usable: set[str]) -> dict[str, list[str]]:
     return splits
 
 
-def _load_folder(root: Path, split_hint: str | None, validate: bool, full_check: bool | None) -> Collection:
+def _load_folder(root: Path, split_hint: str | None, validate: bool, full_check: bool | None,
+                 ground_truth: str = "strict") -> Collection:
     img_dir, mask_dir = root / "images", root / "masks"
     skipped: list[tuple[str, str]] = []
     images = _files_by_stem(img_dir, skipped, "image")
@@ -561,16 +581,24 @@ def _load_folder(root: Path, split_hint: str | None, validate: bool, full_check:
     splits = _read_splits(splits_path, usable) if splits_path.is_file() else {}
     if restrict is not None:
         splits = {split_hint: splits.get(split_hint, [])}
-    cameras = {}
+    cameras, keypoints, warnings = {}, {}, []
     cam_path = root / "cameras.json"
-    if cam_path.is_file():
-        cameras = {k: v for k, v in read_cameras_json(cam_path).items() if k in usable}
     kp_path = root / "keypoints.json"
-    keypoints = read_keypoints_json(kp_path, usable) if kp_path.is_file() else {}
+    try:
+        if cam_path.is_file():
+            cameras = {k: v for k, v in read_cameras_json(cam_path).items() if k in usable}
+        keypoints = read_keypoints_json(kp_path, usable) if kp_path.is_file() else {}
+    except CollectionError as e:
+        # ground truth only serves evaluation: a fit can go on without it
+        if ground_truth != "warn":
+            raise
+        cameras, keypoints = {}, {}
+        warnings.append(f"{e}; no evaluation against ground truth")
+        log.warning("%s", warnings[-1])
     return Collection(
         root=root, ids=ids, image_paths={i: images[i] for i in ids}, mask_paths={i: masks[i] for i in ids},
         template_path=_find_template(root), cameras=cameras, splits=splits, skipped=skipped, layout="folder",
-        keypoints=keypoints,
+        keypoints=keypoints, warnings=warnings,
     )
 
 
@@ -694,6 +722,7 @@ def load_collection(
     split_hint: str | None = None,
     validate: bool = True,
     full_check: bool | None = None,
+    ground_truth: str = "strict",
 ) -> Collection:
     """Open a collection, detecting its layout (CUB if ``cachedir/cub/data/*_cub_cleaned.mat`` exists, else folder).
 
@@ -704,6 +733,9 @@ def load_collection(
         validate: check every instance now and skip the bad ones (recorded in ``skipped``, logged).
         full_check: decode every image and mask while validating (True), read headers only (False), or decide
             by size (None: full up to ``FULL_CHECK_LIMIT`` instances).
+        ground_truth: "strict" (a malformed cameras.json or keypoints.json raises) or "warn" (it is logged, kept
+            in ``warnings`` and the collection loads without ground truth: what a fit wants, which only evaluates
+            with it).
     Returns:
         The :class:`Collection`.
     Raises:
@@ -715,8 +747,10 @@ def load_collection(
         raise CollectionError(f"{root}: not a folder")
     if _is_cub(root):
         return _load_cub(root, split_hint, validate, full_check)
+    if ground_truth not in ("strict", "warn"):
+        raise ValueError(f"ground_truth must be 'strict' or 'warn', got {ground_truth!r}")
     if (root / "images").is_dir():
-        return _load_folder(root, split_hint, validate, full_check)
+        return _load_folder(root, split_hint, validate, full_check, ground_truth)
     raise CollectionError(
         f"{root}: not a collection (expected images/ and masks/, or the CUB layout with "
         f"cachedir/cub/data/*_cub_cleaned.mat)"

@@ -11,8 +11,10 @@ non-train setting; no jitter, which only serves network training).
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Sequence
 
 import cv2
@@ -25,6 +27,8 @@ from deformable.cameras import CropTransform
 
 from .collection import Collection, CollectionError
 
+log = logging.getLogger(__name__)
+
 __all__ = [
     "mask_bbox",
     "square_crop",
@@ -34,7 +38,17 @@ __all__ = [
     "PreparedBatch",
     "prepare",
     "prepare_sample",
+    "implausible",
 ]
+
+# Plausibility of a mask (:func:`implausible`). Each limit flags files that are almost always wrong (an inverted
+# mask, an all-white one, a photo saved as its mask, a stray pixel) and that would otherwise be fitted silently,
+# with cameras tens of degrees off. --keep-implausible fits them anyway.
+MIN_IMAGE_SIDE = 8            # pixels of the shorter image side
+MIN_OBJECT_PIXELS = 16
+MIN_OBJECT_FRACTION = 1 / 8   # of the fitting size: the object's longer box side below this is upsampled > 8x
+MAX_COVERAGE = 0.95           # of the image
+MAX_GREY_FRACTION = 0.2       # of a mask file's pixels (mask_grey_fraction)
 
 # The warp supersamples by up to this factor before an exact box (area) reduction, so strong downscaling
 # (a 2000-px photo to 128 px) averages every source pixel instead of aliasing.
@@ -285,12 +299,51 @@ def prepare_sample(image: np.ndarray, mask: np.ndarray, size: int = 128, padding
     return img, msk, mask_distance_transform(msk), crop
 
 
+def implausible(mask: np.ndarray, size: int, grey_fraction: float = 0.0) -> str | None:
+    """Why a decoded (H, W) mask is implausible for fitting at ``size`` px, or None.
+
+    Args:
+        mask: (H, W), object where > 0.5.
+        grey_fraction: the mask file's :func:`fitter.collection.mask_grey_fraction` (0 when not a file).
+    """
+    m = np.asarray(mask) > 0.5
+    H, W = m.shape
+    n = int(m.sum())
+    cover = n / max(m.size, 1)
+    if grey_fraction > MAX_GREY_FRACTION:
+        return (f"{grey_fraction:.0%} of the mask's pixels are grey: it looks like a photo, not a mask "
+                "(is the photo saved as its own mask?)")
+    if min(H, W) < MIN_IMAGE_SIDE:
+        return f"image is {W}x{H} pixels, too small to fit"
+    if n < MIN_OBJECT_PIXELS:
+        return f"mask has only {n} object pixels"
+    border = (m[0].any(), m[-1].any(), m[:, 0].any(), m[:, -1].any())
+    if all(border):
+        bg = ~m
+        if bg.any() and not (bg[0].any() or bg[-1].any() or bg[:, 0].any() or bg[:, -1].any()):
+            return (f"mask looks inverted: the object ({cover:.0%} of the image) surrounds an enclosed "
+                    "background region")
+        if cover > MAX_COVERAGE:
+            return f"mask covers {cover:.0%} of the image (an all-object or inverted mask?)"
+        return (f"the object touches all four image borders ({cover:.0%} of the image): a truncated object or "
+                "an inverted mask")
+    if cover > MAX_COVERAGE:
+        return f"mask covers {cover:.0%} of the image (an all-object or inverted mask?)"
+    box = mask_bbox(m)
+    side = float(max(box[2] - box[0], box[3] - box[1]))
+    if side < MIN_OBJECT_FRACTION * size:
+        return (f"the object is {side:.0f} px across, too small to fit at {size} px "
+                f"(it would be magnified {size / side:.0f} times)")
+    return None
+
+
 def prepare(
     collection: Collection,
     ids: list[str],
     size: int = 128,
     padding: float = 0.05,
     progress: bool = True,
+    plausibility: str = "off",
 ) -> tuple[PreparedBatch, list[tuple[str, str]]]:
     """Decode, crop and resize instances of a collection.
 
@@ -300,18 +353,38 @@ def prepare(
         size: crop resolution S.
         padding: crop padding (0.05 for fitting, 0 for the benchmark's tight crop).
         progress: show a tqdm bar.
+        plausibility: "off", "skip" (an :func:`implausible` mask is a skip) or "warn" (it is only logged).
     Returns:
         (batch, skipped): the batch of every instance that decoded, and (id, reason) for the ones that did not
-        (bad data only found when decoding, e.g. a corrupt file in a lazily validated collection).
+        (bad data only found when decoding, e.g. a corrupt file in a lazily validated collection, and with
+        ``plausibility="skip"`` implausible masks).
     Raises:
         CollectionError if none of the instances could be prepared.
     """
     from tqdm.auto import tqdm
 
+    from .collection import IMAGE_EXTENSIONS, mask_grey_fraction
+
+    if plausibility not in ("off", "skip", "warn"):
+        raise ValueError(f"plausibility must be 'off', 'skip' or 'warn', got {plausibility!r}")
+    ids = list(ids)
+    if not ids:
+        raise CollectionError(f"{collection.root}: no instances to prepare (the split is empty or none of its ids "
+                              "is usable)")
     imgs, msks, dts, crops, good, skipped = [], [], [], [], [], []
-    for i in tqdm(list(ids), desc="preparing", unit="img", disable=not progress):
+    for i in tqdm(ids, desc="preparing", unit="img", disable=not progress):
         try:
             s = collection.load(i)
+            if plausibility != "off":
+                mpath = collection.mask_paths.get(i)
+                is_file = mpath is not None and Path(mpath).suffix.lower() in IMAGE_EXTENSIONS
+                why = implausible(s.mask, size, mask_grey_fraction(mpath) if is_file else 0.0)
+                if why is not None:
+                    where = mpath if is_file else i
+                    if plausibility == "skip":
+                        raise CollectionError(f"{where}: implausible mask of '{i}': {why} "
+                                              "(--keep-implausible fits it anyway)")
+                    log.warning("%s: implausible mask of '%s' kept (--keep-implausible): %s", where, i, why)
             img, msk, dt, crop = prepare_sample(s.image, s.mask, size=size, padding=padding)
             if not msk.max() >= 0.5:  # a mask of a few pixels that vanishes at this resolution
                 raise CollectionError(f"{collection.mask_paths.get(i, i)}: object of '{i}' vanishes at {size} px")
@@ -325,7 +398,7 @@ def prepare(
         good.append(i)
     if not good:
         first = f": {skipped[0][1]}" if skipped else ""
-        raise CollectionError(f"{collection.root}: none of {len(list(ids))} instances could be prepared{first}")
+        raise CollectionError(f"{collection.root}: none of {len(ids)} instances could be prepared{first}")
     batch = PreparedBatch(
         ids=good,
         images=torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous(),
