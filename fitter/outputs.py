@@ -8,7 +8,11 @@
     RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
     RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, and notes
     RUN/config.json, RUN/log.jsonl (one line per round), RUN/restarts.json, RUN/skipped.json
-    RUN/checkpoint.pt         resumable state (written atomically after every round)
+    RUN/checkpoint.pt         resumable state (after every round; checksummed and fingerprinted, fitter.checkpoint)
+
+Every file is written atomically (:mod:`deformable.atomic`), so a kill during :func:`write_run` leaves each file
+old or new, never torn, and a resume rewrites them all. No file holds a NaN: :func:`roll_back_non_finite` replaces
+non-finite instance state by its last finite value (or the mean) first, and the run's summary counts it.
 
 Projecting ``instances/<id>.obj`` with ``cameras.json[id]`` reproduces the fitted silhouette in the original image.
 
@@ -21,30 +25,44 @@ cameras in either frame.
 from __future__ import annotations
 
 import json
-import os
+import logging
+import math
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from deformable import atomic
 from deformable.cameras import PixelCamera
 from deformable.frame import TemplateFrame
 from deformable.io import save_obj
+from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
 from fitter.collection import read_cameras_json, write_cameras_json
 from fitter.model import instance_shapes, instance_textures
 
-__all__ = ["save_checkpoint", "load_checkpoint", "instance_meshes", "pixel_cameras", "write_run", "load_run_model",
-           "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file"]
+__all__ = ["save_checkpoint", "load_checkpoint", "fit_fingerprint", "instance_meshes", "pixel_cameras", "write_run",
+           "load_run_model", "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file",
+           "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json"]
+
+log = logging.getLogger(__name__)
+
+# Settings a resume may change: how far to go, not what the state is.
+_RESUMABLE = ("rounds",)
 
 
-def _atomic_write_bytes(path: Path, writer) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    writer(tmp)
-    os.replace(tmp, path)
+def fit_fingerprint(config, ids: list[str], template_path: str | Path | None) -> dict:
+    """What a fit's state depends on: the template file's content, the instance ids and every setting but the
+    number of rounds. A template of the same vertex count but other content fits a different model, so the
+    content (not the name or the size) is hashed."""
+    fp = {"template sha256": sha256_file(template_path) if template_path is not None else None,
+          "instances": len(ids), "instance ids sha256": sha256_text("\n".join(ids))}
+    fp.update({f"setting {k}": v for k, v in config.to_json().items() if k not in _RESUMABLE})
+    return fp
 
 
-def save_checkpoint(path: Path, state, config, ids: list[str]) -> None:
-    """Atomically write everything needed to resume (a kill mid-write leaves the previous checkpoint)."""
+def save_checkpoint(path: Path, state, config, ids: list[str], fingerprint: dict | None = None) -> None:
+    """Atomically write everything needed to resume (a kill mid-write leaves the previous checkpoint), with a
+    checksum and ``fingerprint`` (default: :func:`fit_fingerprint` without a template)."""
     payload = {
         "round": state.round, "config": config.to_json(), "ids": list(ids),
         "model": state.model.tensors(), "n_active": state.model.n_active,
@@ -52,23 +70,31 @@ def save_checkpoint(path: Path, state, config, ids: list[str]) -> None:
         "history": state.history, "restarts": state.restarts, "optim": state.optim,
         "rng": torch.get_rng_state(),
     }
-    _atomic_write_bytes(Path(path), lambda p: torch.save(payload, p))
+    if fingerprint is None:
+        fingerprint = fit_fingerprint(config, ids, None)
+    write_checkpoint(path, payload, fingerprint, kind="fit")
 
 
-def load_checkpoint(path: Path, config, ids: list[str], device="cpu"):
-    """The FitState saved by :func:`save_checkpoint`; refuses a checkpoint of another config or collection."""
+def load_checkpoint(path: Path, config, ids: list[str], device="cpu", fingerprint: dict | None = None):
+    """The FitState saved by :func:`save_checkpoint`.
+
+    Raises:
+        fitter.checkpoint.CheckpointError naming the file: unreadable, corrupt (checksum), made for other inputs
+        or settings (``fingerprint``, default: :func:`fit_fingerprint` without a template; the entries that
+        differ are named), or further along than ``config.rounds`` (a resume never goes back).
+    """
     from fitter.model import InstanceState, MorphableModel
     from fitter.multiplex import Multiplex
     from fitter.optimize import FitState
-    d = torch.load(path, map_location=device, weights_only=False)
-    if d["ids"] != list(ids):
-        raise ValueError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
-    saved = dict(d["config"])
-    now = config.to_json()
-    diff = sorted(k for k in now if k != "rounds" and json.dumps(saved.get(k)) != json.dumps(now[k]))
-    if diff:
-        raise ValueError(f"{path}: checkpoint was made with other settings ({', '.join(diff)}); "
-                         "resume with the same options or fit into another --out")
+    if fingerprint is None:
+        fingerprint = fit_fingerprint(config, ids, None)
+    defaults = {f"setting {k}": v for k, v in type(config)().to_json().items()}
+    d, _ = read_checkpoint(path, "fit", fingerprint, map_location=device, defaults=defaults)
+    if d["ids"] != list(ids):  # the fingerprint's hash already differs; this names the instances
+        raise CheckpointError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
+    if d["round"] > config.rounds:
+        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}; "
+                              f"resume with --rounds {d['round']} or more, or fit into another --out")
     m = d["model"]
     model = MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"])
     inst = InstanceState(**d["instances"])
@@ -108,10 +134,156 @@ def camera_from_file(cam: PixelCamera, frame: TemplateFrame) -> PixelCamera:
     return PixelCamera(frame.rotation_from_file(cam.R), cam.s, cam.t)
 
 
-def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_instances: bool = True) -> None:
-    """Write the RUN folder described in the module docstring."""
+def finite_json(obj):
+    """``obj`` with every non-finite float replaced by None, for logs whose losses may have diverged: strict
+    JSON has no NaN, and a NaN written literally breaks readers."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+def _row_finite(*tensors: torch.Tensor | None) -> torch.Tensor:
+    """(N,) whether every entry of row n of every tensor is finite (tensors of shape (N, ...))."""
+    ok = None
+    for x in tensors:
+        if x is None:
+            continue
+        f = torch.isfinite(x.detach()).reshape(x.shape[0], -1).all(1)
+        ok = f if ok is None else ok & f
+    return ok
+
+
+def _cell_finite(mp) -> torch.Tensor:
+    """(N, K) whether hypothesis k of instance n is finite (camera and weight)."""
+    return (torch.isfinite(mp.s) & torch.isfinite(mp.t).all(-1) & torch.isfinite(mp.q).all(-1)
+            & torch.isfinite(mp.weights))
+
+
+class FiniteTracker:
+    """The last finite value of every instance's state, kept round by round (``on_round``), so that a row that
+    turns non-finite late in a fit rolls back to where it last was instead of to the mean."""
+
+    def __init__(self):
+        self.model: dict | None = None
+        self.instances: dict | None = None
+        self.multiplex: dict | None = None
+
+    @torch.no_grad()
+    def __call__(self, state) -> None:
+        mt = state.model.tensors()
+        if all(bool(torch.isfinite(x).all()) for x in mt.values()):
+            self.model = {k: x.detach().clone() for k, x in mt.items()}
+        self.instances = self._update(self.instances, state.instances.tensors(), _row_finite)
+        self.multiplex = self._update(self.multiplex, state.multiplex.tensors(), lambda *xs: _cell_finite(state.multiplex))
+
+    @staticmethod
+    def _update(kept: dict | None, now: dict, finite) -> dict:
+        ok = finite(*now.values())
+        if kept is None or any(kept[k].shape != x.shape for k, x in now.items() if k in kept) or set(kept) != set(now):
+            # first round, or the hypotheses were pruned: the rows start over (non-finite ones stay so)
+            return {k: x.detach().clone() for k, x in now.items()}
+        for k, x in now.items():
+            kept[k][ok] = x.detach()[ok]
+        return kept
+
+
+@torch.no_grad()
+def roll_back_non_finite(state, template_free: torch.Tensor, ids: list[str], last: FiniteTracker | None = None) -> dict:
+    """Make ``state`` finite in place before anything is written, and say what was replaced.
+
+    A non-finite shared tensor goes back to its last finite value (``last``), or to the template (mean shape),
+    zero modes and a grey mean texture. A non-finite instance (codes, residual) goes back to its last finite row or
+    to the mean (zeros); a non-finite hypothesis to its last finite value, or else a copy of the instance's best
+    finite hypothesis with weight 0, or else the instance's nominal camera (identity rotation, the collection's
+    median scale). Non-finite losses become the largest finite one.
+
+    Returns:
+        {"model": [tensor names], "instances": [ids], "hypotheses": count}; empty lists and 0 when all was finite.
+    """
+    report = {"model": [], "instances": [], "hypotheses": 0}
+    model = state.model
+    for name, x in model.tensors().items():
+        if bool(torch.isfinite(x).all()):
+            continue
+        report["model"].append(name)
+        kept = None if last is None or last.model is None else last.model.get(name)
+        if kept is not None and kept.shape == x.shape:
+            x.copy_(kept)
+        elif name == "mean":
+            x.copy_(template_free.to(x))
+        elif name == "tex_mean":
+            x.zero_()  # logit 0: grey
+        else:  # a basis: the broken modes are dropped (zero), the finite ones kept
+            bad = ~_row_finite(x)
+            x[bad] = 0.0
+    inst = state.instances
+    ok = _row_finite(*inst.tensors().values())
+    if not bool(ok.all()):
+        bad = ~ok
+        kept = None if last is None else last.instances
+        for name, x in inst.tensors().items():
+            k = None if kept is None else kept.get(name)
+            if k is not None and k.shape == x.shape:
+                fill = k[bad].clone()
+                fill[~torch.isfinite(fill)] = 0.0
+                x[bad] = fill
+            elif name == "tex_free":
+                x[bad] = model.tex_mean.to(x)
+            else:
+                x[bad] = 0.0
+        report["instances"] = [ids[i] for i in torch.nonzero(bad).flatten().tolist()]
+    mp = state.multiplex
+    cell = _cell_finite(mp)
+    if not bool(cell.all()):
+        report["hypotheses"] = int((~cell).sum())
+        kept = None if last is None else last.multiplex
+        if kept is not None and all(kept[k].shape == getattr(mp, k).shape for k in ("s", "t", "q", "weights")):
+            kcell = (torch.isfinite(kept["s"]) & torch.isfinite(kept["t"]).all(-1) & torch.isfinite(kept["q"]).all(-1)
+                     & torch.isfinite(kept["weights"]))
+            use = ~cell & kcell
+            for k in ("s", "t", "q", "weights"):
+                getattr(mp, k)[use] = kept[k][use]
+            cell = _cell_finite(mp)
+        s_fallback = float(mp.s[cell].median()) if bool(cell.any()) else 1.0
+        for n in torch.nonzero(~cell.all(1)).flatten().tolist():
+            good = torch.nonzero(cell[n]).flatten()
+            for k in torch.nonzero(~cell[n]).flatten().tolist():
+                if len(good):
+                    b = int(good[mp.weights[n, good].argmax()])
+                    mp.s[n, k], mp.t[n, k], mp.q[n, k] = mp.s[n, b], mp.t[n, b], mp.q[n, b]
+                else:
+                    mp.s[n, k], mp.t[n, k] = s_fallback, 0.0
+                    mp.q[n, k] = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=mp.q.dtype)
+                mp.weights[n, k] = 0.0
+            w = mp.weights[n].clamp_min(0)
+            mp.weights[n] = w / w.sum() if float(w.sum()) > 0 else torch.full_like(w, 1.0 / mp.k)
+        mp.q /= mp.q.norm(dim=-1, keepdim=True)
+    for name in ("mask_loss", "pixel_loss"):
+        x = getattr(mp, name)
+        fin = torch.isfinite(x)
+        if not bool(fin.all()):
+            x[~fin] = float(x[fin].max()) if bool(fin.any()) else 1.0
+    if report["model"] or report["instances"] or report["hypotheses"]:
+        log.warning("non-finite state rolled back before writing: shared %s, %d instances %s, %d hypotheses",
+                    report["model"] or "none", len(report["instances"]), report["instances"][:5],
+                    report["hypotheses"])
+    return report
+
+
+def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_instances: bool = True,
+              last_finite: FiniteTracker | None = None) -> dict:
+    """Write the RUN folder described in the module docstring.
+
+    Returns:
+        What :func:`roll_back_non_finite` replaced (``last_finite``: the fit's :class:`FiniteTracker`).
+    """
     out = Path(out)
     (out / "model").mkdir(parents=True, exist_ok=True)
+    rolled_back = roll_back_non_finite(state, fitter.template_free, ids, last_finite)
     mp, model = state.multiplex, state.model
     frame = config.template_frame
     cams = [[camera_to_file(c, frame) for c in row] for row in pixel_cameras(state, fitter.data.crops)]
@@ -123,7 +295,7 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
                  pixel_loss=float(mp.pixel_loss[n, k])) for k in range(mp.k)]
         for n, i in enumerate(ids)
     }
-    (out / "multiplex.json").write_text(json.dumps(multiplex))
+    atomic.write_json(out / "multiplex.json", multiplex)
     faces = fitter.template.faces
     sphere = fitter.template.sphere
     # Everything in RUN is in the normalised template frame (centred, scaled, symmetrised): model/template.obj
@@ -132,8 +304,7 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
     save_obj(out / "model" / "mean.obj", to_file(mean_full), faces,
              texture=torch.sigmoid(model.tex_mean.detach()).permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     inst = state.instances
-    np.savez_compressed(
-        out / "model" / "model.npz",
+    arrays = dict(
         ids=np.array(ids), faces=faces, template_verts=fitter.template.verts, sphere=sphere,
         template_scale=fitter.template.scale, template_centre=getattr(fitter.template, "centre", np.zeros(3)),
         sym_plane=fitter.sym.plane, sym_left=fitter.sym.left, sym_right=fitter.sym.right, sym_axis=fitter.sym.axis,
@@ -142,16 +313,17 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
         tex_mean=model.tex_mean.detach().cpu().numpy(), tex_basis=model.tex_basis.detach().cpu().numpy(),
         tex_code=inst.tex_code.cpu().numpy(), frame_rotation=frame.rotation,
     )
+    atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
     tmpl = fitter.template
     wrap = tmpl.shrinkwrap
-    (out / "template.json").write_text(json.dumps({
+    atomic.write_json(out / "template.json", {
         "source": tmpl.source, "frame": frame.to_json(), "homogenised": bool(tmpl.homogenised),
         "vertices": tmpl.n_verts, "faces": tmpl.n_faces, "scale": float(tmpl.scale),
         "centre": [float(c) for c in tmpl.centre],
         "shrink_wrap": None if wrap is None else {
             "mean_dist": wrap.mean_dist, "max_dist": wrap.max_dist, "mean_dist_back": wrap.mean_dist_back,
             "max_dist_back": wrap.max_dist_back, "area_cv": wrap.area_cv},
-        "notes": list(tmpl.notes)}, indent=1))
+        "notes": list(tmpl.notes)}, indent=1)
     if write_instances:
         (out / "instances").mkdir(exist_ok=True)
         for start in range(0, len(ids), 64):
@@ -160,12 +332,11 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
             for j, r in enumerate(rows.tolist()):
                 save_obj(out / "instances" / f"{ids[r]}.obj", to_file(verts[j].cpu().numpy()), faces,
                          texture=uv[j].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
-    config.save(out / "config.json")
-    with open(out / "log.jsonl", "w") as f:
-        for e in state.history:
-            f.write(json.dumps(e) + "\n")
-    (out / "restarts.json").write_text(json.dumps(state.restarts, indent=1))
-    (out / "skipped.json").write_text(json.dumps([{"id": a, "reason": b} for a, b in skipped], indent=1))
+    atomic.write_json(out / "config.json", config.to_json(), indent=2)
+    atomic.write_text(out / "log.jsonl", "".join(json.dumps(finite_json(e)) + "\n" for e in state.history))
+    atomic.write_json(out / "restarts.json", finite_json(state.restarts), indent=1)
+    atomic.write_json(out / "skipped.json", [{"id": a, "reason": b} for a, b in skipped], indent=1)
+    return rolled_back
 
 
 def load_run_model(run_dir: str | Path, device="cpu"):

@@ -1,7 +1,6 @@
 """``fit_collection``: collection folder in, RUN folder out (what ``scripts/fit_collection.py`` calls)."""
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -9,12 +8,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deformable import atomic
 from deformable.cameras import matrix_to_quat
+from deformable.frame import frame_warning
+from deformable.io import load_mesh
 from deformable.template import load_template
 from fitter.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.optimize import CollectionFitter
-from fitter.outputs import load_checkpoint, save_checkpoint, write_run
+from fitter.outputs import FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint, write_run
 from fitter.preprocess import prepare
 
 log = logging.getLogger(__name__)
@@ -41,19 +43,27 @@ def ground_truth_quats(col, ids: list[str], frame) -> torch.Tensor | None:
 def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitConfig | None = None,
                    template: str | Path | None = None, split: str | None = None, device: str = "cpu",
                    resume: bool = False, write_instances: bool = True, evaluate: bool = True, report: bool = True,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, keep_implausible: bool = False) -> dict:
     """Fit a collection and write the RUN folder (see :mod:`fitter.outputs`).
 
+    Implausible masks (:func:`fitter.preprocess.implausible`) are skips unless ``keep_implausible``. A malformed
+    cameras.json only costs the evaluation. ``resume`` refuses a checkpoint of another template, collection or
+    settings (its fingerprint) and one further along than ``config.rounds``.
+
     Returns:
-        A summary: instances fitted, seconds, and the metrics when ground truth exists.
+        A summary: instances fitted, seconds, the metrics when ground truth exists, and ``rolled_back``: the
+        non-finite state replaced before writing (:func:`fitter.outputs.roll_back_non_finite`).
     """
     config = config or FitConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    col = load_collection(collection_dir)  # logs each skipped file itself
+    col = load_collection(collection_dir, ground_truth="warn")  # logs each skipped file itself
     split = default_split(col, split)
     ids = col.subset(split)
+    if not ids:
+        raise CollectionError(f"{col.root / 'splits.json'}: split '{split}' has no usable instance (its ids are "
+                              "missing from images/ or were skipped)")
     template_path = template or col.template_path
     if template_path is None:
         raise CollectionError(f"{col.root}: no template.* in the collection; pass --template MESH")
@@ -64,7 +74,11 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     tmpl = load_template(template_path, subdivisions=config.template_subdivisions, frame=frame)
     for note in tmpl.notes:
         log.info("template %s: %s", template_path, note)
-    data, skipped = prepare(col, ids, size=config.size, padding=config.padding, progress=progress)
+    hint = frame_warning(load_mesh(template_path)[0], frame)
+    if hint:
+        log.warning("template %s: %s", template_path, hint)
+    data, skipped = prepare(col, ids, size=config.size, padding=config.padding, progress=progress,
+                            plausibility="warn" if keep_implausible else "skip")
     for what, why in skipped:
         log.warning("skipped %s: %s", what, why)
     skipped = list(col.skipped) + skipped
@@ -72,27 +86,38 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress, gt_q=gt_q)
     ckpt = out / "checkpoint.pt"
+    fingerprint = fit_fingerprint(config, data.ids, template_path)
     state = None
-    if resume and ckpt.exists():
-        state = load_checkpoint(ckpt, config, data.ids, device=device)
+    if resume and (ckpt.exists() or ckpt.is_symlink()):
+        state = load_checkpoint(ckpt, config, data.ids, device=device, fingerprint=fingerprint)
         log.info("resuming %s after round %d", ckpt, state.round)
     elif resume:
         log.warning("--resume: no checkpoint at %s, starting afresh", ckpt)
-    config.save(out / "config.json")
-    state = fitter.fit(state, on_round=lambda st: save_checkpoint(ckpt, st, config, data.ids))
-    write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances)
+    atomic.write_json(out / "config.json", config.to_json(), indent=2)
+    last_finite = FiniteTracker()
+
+    def on_round(st):
+        last_finite(st)
+        save_checkpoint(ckpt, st, config, data.ids, fingerprint)
+
+    state = fitter.fit(state, on_round=on_round)
+    rolled_back = write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances,
+                            last_finite=last_finite)
     summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(data.ids), "skipped": len(skipped), "split": split,
                "seconds": round(time.time() - t_start, 1), "rounds": state.round,
                "restarts": len(state.restarts),
                "restarts_improved": int(sum(e["improved"] for e in state.restarts)),
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
-               "restarts_final_best": int(sum(e["final_best"] for e in state.restarts))}
+               "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
+               "rolled_back": rolled_back}
+    if col.warnings:
+        summary["warnings"] = list(col.warnings)
     if evaluate and col.cameras:
         from fitter.metrics import evaluate_run
         metrics = evaluate_run(out, collection_dir, split)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        atomic.write_json(out / "metrics.json", finite_json(metrics), indent=2)
         summary["metrics"] = metrics
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
     if report:
         from fitter.report import write_report
         write_report(out, collection_dir, split)

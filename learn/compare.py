@@ -32,11 +32,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deformable import atomic
 from deformable.io import save_obj
 from fitter.collection import load_collection, write_cameras_json
 from fitter.model import InstanceState, MorphableModel
 from fitter.optimize import CollectionFitter
-from fitter.outputs import camera_to_file, write_run
+from fitter.outputs import camera_to_file, finite_json, write_run
 from fitter.preprocess import prepare
 from fitter.run import ground_truth_quats
 
@@ -171,7 +172,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     t_amortized = 0.0
     if "amortized" in cfg.methods or "refined" in cfg.methods:
         cams, preds, t_amortized = _amortized(predictor, col, ids, out / "amortized", progress)
-        fit_cfg.save(out / "amortized" / "config.json")  # the template frame its outputs are in
+        atomic.write_json(out / "amortized" / "config.json", fit_cfg.to_json(), indent=2)  # the frame of its outputs
         seconds["amortized"] = t_amortized / n
     if "optimized" in cfg.methods:
         tcfg = test_time_config(fit_cfg, **cfg.optimize_overrides)
@@ -201,7 +202,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         if m not in cfg.methods:
             continue
         metrics = evaluate_run(out / m, collection_dir, cfg.split, render_size=cfg.render_size, progress=progress)
-        (out / m / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        atomic.write_json(out / m / "metrics.json", finite_json(metrics), indent=2)
         result["methods"][m] = _row(metrics, seconds[m])
     ref = run / "metrics.json"
     if ref.is_file():
@@ -211,8 +212,8 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
             result["fit_reference"]["seconds_per_image"] = None
         except (OSError, json.JSONDecodeError):
             pass
-    (out / "compare.json").write_text(json.dumps(result, indent=2))
-    (out / "compare.md").write_text(format_table(result))
+    atomic.write_json(out / "compare.json", finite_json(result), indent=2)
+    atomic.write_text(out / "compare.md", format_table(result))
     plot_comparison(result, out / "compare.png")
     return result
 

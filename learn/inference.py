@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from deformable import atomic
 from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_normalize
 from fitter.config import FitConfig
 from fitter.model import InstanceState
@@ -317,8 +318,6 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     Raises:
         ValueError / fitter.collection.CollectionError naming the file for unreadable inputs or a missing model.
     """
-    import json
-
     from deformable.io import save_obj
     from fitter.collection import read_image, read_mask
     from fitter.outputs import camera_to_file
@@ -344,7 +343,7 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     frame = predictor.fit_config.template_frame
     camera = camera_to_file(p.camera, frame).to_json()
     save_obj(out / "mesh.obj", frame.points_to_file(p.verts), p.faces, texture=p.uv, sphere=tmpl.sphere)
-    (out / "camera.json").write_text(json.dumps(camera, indent=1))
+    atomic.write_json(out / "camera.json", camera, indent=1)
     crop_img = crop_image(image, CropTransform(p.crop.x0, p.crop.y0, p.crop.side, view_size), fill=1.0)
     views = render_prediction_views(predictor.decoder, p.verts, p.uv, p.camera, p.crop, crop_img, view_size)
     for name, img in views.items():
@@ -353,5 +352,5 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     summary = {"image": str(image_path), "mask": None if mask_path is None else str(mask_path),
                "mask_given": p.mask_given, "camera": camera, "frame": frame.to_json(), "seconds": round(p.seconds, 4),
                "refined_steps": p.refined_steps, "files": sorted(x.name for x in out.iterdir())}
-    (out / "prediction.json").write_text(json.dumps(summary, indent=1))
+    atomic.write_json(out / "prediction.json", summary, indent=1)
     return summary

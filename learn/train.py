@@ -21,7 +21,12 @@ Output folder (default ``RUN/amortized/``)::
     weights.pt      {"net_config", "train_config", "state_dict", "epoch", "run"}: what inference loads
     config.json     TrainConfig, NetConfig and the RUN / collection they were trained on
     log.jsonl       one line per epoch: losses, rotation error against the targets (and the val split if asked)
-    checkpoint.pt   resumable state, written atomically after every epoch (``resume=True`` continues it)
+    checkpoint.pt   resumable state after every epoch and after the BatchNorm recalibration (``resume=True``
+                    continues it); checksummed and fingerprinted with the RUN's targets and the settings
+                    (:mod:`fitter.checkpoint`)
+
+Every file is written atomically (:mod:`deformable.atomic`). A run killed during the final BatchNorm
+recalibration resumes to the recalibration, not past it: the checkpoint records whether it was done.
 """
 from __future__ import annotations
 
@@ -30,7 +35,6 @@ import functools
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,8 +43,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from deformable import atomic
 from deformable.cameras import rotation_error_deg
-from fitter.collection import load_collection
+from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
+from fitter.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.losses import mask_loss, pixel_l1_loss
 from fitter.outputs import load_run_template
@@ -166,9 +172,27 @@ def find_collection(run_dir: str | Path) -> Path | None:
 
 
 def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    atomic.atomic_write(path, lambda f: torch.save(obj, f))
+
+
+def _run_fingerprint(run: Path, ids: list[str], cfg: TrainConfig) -> dict:
+    """What a training's state depends on: the RUN's fitted model and cameras (their content: a refitted RUN
+    gives other targets), the instance ids and every setting but the number of epochs."""
+    npz = np.load(run / "model" / "model.npz")
+    h = __import__("hashlib").sha256()
+    for k in sorted(npz.files):  # the arrays, not the file: a rewritten npz differs in its zip time stamps
+        a = np.ascontiguousarray(npz[k])
+        h.update(f"{k}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes() if a.dtype != object else repr(a.tolist()).encode())
+    fp = {"run model sha256": h.hexdigest(), "run cameras sha256": sha256_file(run / "cameras.json"),
+          "instances": len(ids), "instance ids sha256": sha256_text("\n".join(ids))}
+    fp.update({f"setting {k}": v for k, v in cfg.to_json().items() if k != "epochs"})
+    return fp
+
+
+def _write_log(path: Path, history: list[dict]) -> None:
+    from fitter.outputs import finite_json
+    atomic.write_text(path, "".join(json.dumps(finite_json(e)) + "\n" for e in history))
 
 
 def resize_batch(images: torch.Tensor, masks: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -380,13 +404,13 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
     if collection_dir is None:
         collection_dir = find_collection(run)
         if collection_dir is None:
-            raise ValueError(f"{run}: the RUN does not record its collection; pass it (--collection)")
+            raise CollectionError(f"{run}: the RUN does not record its collection; pass it (--collection)")
     col = load_collection(collection_dir)
     dev = torch.device(device)
     model, targets = load_targets(run)
     absent = [i for i in targets.ids if i not in col.image_paths]
     if absent:
-        raise ValueError(f"{collection_dir}: fitted instances of {run} are not in the collection, e.g. {absent[:5]}")
+        raise CollectionError(f"{collection_dir}: fitted instances of {run} are not in the collection, e.g. {absent[:5]}")
     fit_cfg = FitConfig.load(run / "config.json") if (run / "config.json").is_file() else FitConfig()
     template = load_run_template(run)
     dec = MeshDecoder(model, template, fit_cfg.texels, fit_cfg.sigma, fit_cfg.gamma, device=dev)
@@ -433,25 +457,38 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
     objective = _Objective(cfg, dec, targets, dev, samples)
     history: list[dict] = []
     start_epoch = 0
+    recalibrated = False
     ckpt = out / "checkpoint.pt"
-    if resume and ckpt.is_file():
-        d = torch.load(ckpt, map_location=dev, weights_only=False)
-        saved, now = d["train_config"], cfg.to_json()
-        defaults = TrainConfig().to_json()  # a key the checkpoint predates had its default
-        diff = sorted(k for k in now if k != "epochs" and json.dumps(saved.get(k, defaults[k])) != json.dumps(now[k]))
-        if diff or d["ids"] != targets.ids:
-            what = f"other settings ({', '.join(diff)})" if diff else "other instances"
-            raise ValueError(f"{ckpt}: checkpoint was made with {what}; resume with the same options or use another out")
+    fingerprint = _run_fingerprint(run, targets.ids, cfg)
+    if resume and (ckpt.exists() or ckpt.is_symlink()):
+        defaults = {f"setting {k}": v for k, v in TrainConfig().to_json().items()}
+        d, _ = read_checkpoint(ckpt, "amortize", fingerprint, map_location=dev, defaults=defaults)
+        if d["ids"] != targets.ids:
+            raise CheckpointError(f"{ckpt}: checkpoint was made for other instances; use another out")
+        if d["epoch"] > cfg.epochs:
+            raise CheckpointError(f"{ckpt}: checkpoint has trained {d['epoch']} epochs, more than --epochs "
+                                  f"{cfg.epochs}; resume with --epochs {d['epoch']} or more, or use another out")
         net.load_state_dict(d["state_dict"])
         opt.load_state_dict(d["optim"])
         history, start_epoch = d["history"], d["epoch"]
+        # a recalibration at fewer epochs than now asked is undone by the training that follows
+        recalibrated = bool(d.get("bn_recalibrated")) and start_epoch == cfg.epochs
+        if d.get("bn_recalibrated") and not recalibrated:
+            history = [e for e in history if not e.get("bn_recalibrated")]
         torch.set_rng_state(d["rng"])
-        log.info("resuming %s after epoch %d", ckpt, start_epoch)
+        log.info("resuming %s after epoch %d%s", ckpt, start_epoch, " (recalibrated)" if recalibrated else "")
     elif resume:
         log.warning("--resume: no checkpoint at %s, starting afresh", ckpt)
-    (out / "config.json").write_text(json.dumps({"train": cfg.to_json(), "net": net_cfg.to_json(), "run": str(run),
-                                                 "collection": str(collection_dir), "fit_padding": fit_cfg.padding},
-                                                indent=2))
+
+    def checkpoint(epoch: int, bn_recalibrated: bool) -> None:
+        write_checkpoint(ckpt, {"train_config": cfg.to_json(), "ids": targets.ids, "state_dict": net.state_dict(),
+                                "optim": opt.state_dict(), "history": history, "epoch": epoch,
+                                "bn_recalibrated": bn_recalibrated, "rng": torch.get_rng_state()},
+                         fingerprint, kind="amortize")
+
+    atomic.write_json(out / "config.json", {"train": cfg.to_json(), "net": net_cfg.to_json(), "run": str(run),
+                                            "collection": str(collection_dir), "fit_padding": fit_cfg.padding},
+                      indent=2)
     from tqdm.auto import tqdm
 
     t_start = time.time()
@@ -492,16 +529,11 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             entry["val"] = _evaluate_split(net, val_bank, col.cameras, dev, cfg.mask_input > 0)
         history.append(entry)
         log.info("epoch %d: %s", epoch, json.dumps(entry))
-        state = net.state_dict()
-        _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": state,
+        _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
                       "epoch": epoch + 1, "run": str(run)}, out / "weights.pt")
-        _atomic_save({"train_config": cfg.to_json(), "ids": targets.ids, "state_dict": state,
-                      "optim": opt.state_dict(), "history": history, "epoch": epoch + 1,
-                      "rng": torch.get_rng_state()}, ckpt)
-        with open(out / "log.jsonl", "w") as f:
-            for e in history:
-                f.write(json.dumps(e) + "\n")
-    if cfg.bn_recalibrate > 0 and cfg.epochs > 0 and start_epoch < cfg.epochs:
+        checkpoint(epoch + 1, False)
+        _write_log(out / "log.jsonl", history)
+    if cfg.bn_recalibrate > 0 and cfg.epochs > 0 and not recalibrated:
         recalibrate_batchnorm(net, bank, aug, cfg.mask_input, dev, passes=cfg.bn_recalibrate, seed=cfg.seed,
                               novel=novel, views_per_photo=cfg.novel_batch / cfg.batch_size)
         final = {"epoch": cfg.epochs, "bn_recalibrated": True}
@@ -511,14 +543,15 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         log.info("after BatchNorm recalibration: %s", json.dumps(final))
         _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
                       "epoch": cfg.epochs, "run": str(run)}, out / "weights.pt")
-        with open(out / "log.jsonl", "a") as f:
-            f.write(json.dumps(final) + "\n")
+        checkpoint(cfg.epochs, True)
+    _write_log(out / "log.jsonl", history)
     if not (out / "weights.pt").is_file():  # zero epochs asked: still leave loadable (untrained) weights
         _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
                       "epoch": 0, "run": str(run)}, out / "weights.pt")
     summary = {"out": str(out), "epochs": cfg.epochs, "instances": len(bank), "seconds": round(time.time() - t_start, 1),
                "last": history[-1] if history else None}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    from fitter.outputs import finite_json
+    atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
     return summary
 
 
@@ -535,6 +568,6 @@ def load_amortized_weights(path: str | Path, device="cpu") -> tuple[AmortizedNet
         d = torch.load(path, map_location=device, weights_only=False)
         net = AmortizedNet(dataclasses.replace(NetConfig.from_json(d["net_config"]), weights=None))
         net.load_state_dict(d["state_dict"])
-    except (KeyError, TypeError, RuntimeError, EOFError) as e:
+    except Exception as e:  # torch and pickle raise a zoo of types for a corrupt, truncated or foreign file
         raise ValueError(f"{path}: not an amortised-network weights file ({type(e).__name__}: {e})") from None
     return net.to(device).eval(), d

@@ -7,15 +7,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fitter import cli  # noqa: E402
 from learn.train import TrainConfig, train_amortized  # noqa: E402
 
 
+@cli.entry
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d = TrainConfig()
@@ -40,9 +41,10 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    cli.add_common(p)
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = TrainConfig.from_json(json.loads(Path(a.config).read_text())) if a.config else TrainConfig()
+    cli.setup_logging(a.debug)
+    cfg = cli.config_from_file(a.config, TrainConfig.from_json) if a.config else TrainConfig()
     for name in ("epochs", "batch_size", "lr", "size", "width", "render_size", "render_samples", "weights", "seed", "rotation",
                  "novel_views"):
         v = getattr(a, name)
@@ -50,12 +52,8 @@ def main(argv=None) -> int:
             setattr(cfg, name, v)
     if a.uv_residual:
         cfg.uv_residual = True
-    try:
-        summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device, resume=a.resume,
-                                  progress=not a.quiet, val_split=a.val_split)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device, resume=a.resume,
+                              progress=not a.quiet, val_split=a.val_split)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -6,15 +6,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fitter import cli  # noqa: E402
 from learn.compare import METHODS, CompareConfig, compare  # noqa: E402
 
 
+@cli.entry
 def main(argv=None) -> int:
     d = CompareConfig()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -36,17 +37,14 @@ def main(argv=None) -> int:
     p.add_argument("--weights", default=None, help="amortised weights (default RUN/amortized/weights.pt)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--quiet", action="store_true")
+    cli.add_common(p)
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cli.setup_logging(a.debug)
     cfg = CompareConfig(split=a.split, methods=tuple(a.methods), refine_rounds=a.refine_rounds,
                         refine_passes=a.refine_passes, hypotheses=a.hypotheses, predicted=a.predicted,
                         refine_codes=a.refine_codes, render_size=a.render_size,
                         optimize_overrides={} if a.optimize_rounds is None else {"rounds": a.optimize_rounds})
-    try:
-        result = compare(a.collection, a.run, a.out, cfg, device=a.device, progress=not a.quiet, weights=a.weights)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    result = compare(a.collection, a.run, a.out, cfg, device=a.device, progress=not a.quiet, weights=a.weights)
     from learn.compare import format_table
 
     print(format_table(result))

@@ -10,14 +10,18 @@ optionally writes every number as JSON. See fitter/evaluate.py.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from fitter.collection import CollectionError
-from fitter.evaluate import EvaluationError, evaluate_run, format_report
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deformable import atomic  # noqa: E402
+from fitter import cli  # noqa: E402
+from fitter.evaluate import evaluate_run, format_report  # noqa: E402
+from fitter.outputs import finite_json  # noqa: E402
 
 
+@cli.entry
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="run folder written by fit_collection.py (cameras.json, instances/)")
@@ -31,17 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pck-alpha", type=float, default=0.1,
                     help="keypoint-transfer threshold as a fraction of the target's box size (default 0.1: PCK@0.1)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    cli.add_common(ap)
     args = ap.parse_args(argv)
-    try:
-        result = evaluate_run(args.run, args.collection, args.split, render_size=args.render_size,
-                              n_samples=args.samples, progress=not args.quiet, pck_alpha=args.pck_alpha)
-    except (EvaluationError, CollectionError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    result = evaluate_run(args.run, args.collection, args.split, render_size=args.render_size,
+                          n_samples=args.samples, progress=not args.quiet, pck_alpha=args.pck_alpha)
     print(format_report(result))
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1))
+        atomic.write_json(args.out, finite_json(result), indent=1)
         print(f"wrote {args.out}")
     return 0
 

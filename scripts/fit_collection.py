@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.frame import AXES  # noqa: E402
+from fitter import cli  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.run import fit_collection  # noqa: E402
 
@@ -23,6 +23,7 @@ def parse_grid(text: str) -> tuple[int, int]:
     return a, e
 
 
+@cli.entry
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("collection", help="folder layout (images/, masks/, template.obj, ...) or a CUB root with cachedir/")
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
                    "Default 40 = the 8x5 grid")
     p.add_argument("--grid", type=parse_grid, default=None, help="multiplex grid AZxEL (8x1 with --elevation 20 for cars)")
     p.add_argument("--elevation", type=float, default=None, help="fixed grid elevation in degrees")
-    p.add_argument("--prune", type=int, default=None, help="hypotheses kept after pruning (default 4)")
+    p.add_argument("--prune", type=int, default=None, help="hypotheses kept after pruning (default 4; at least 1)")
     p.add_argument("--size", type=int, default=None, help="final fitting resolution in pixels (default 128)")
     p.add_argument("--rounds", type=int, default=None, help="alternation rounds")
     p.add_argument("--split", default=None, help="train|test|all (default: train if splits.json exists, else all)")
@@ -50,11 +51,19 @@ def main(argv=None) -> int:
     p.add_argument("--no-restarts", action="store_true", help="disable nlopt restarts")
     p.add_argument("--no-instances", action="store_true", help="skip writing instances/<id>.obj")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
+    p.add_argument("--keep-implausible", action="store_true",
+                   help="fit instances whose mask looks wrong (inverted, all-object, a photo, a few pixels) instead "
+                        "of skipping them; they are still warned about")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    cli.add_common(p)
     a = p.parse_args(argv)
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = FitConfig.load(a.config) if a.config else FitConfig()
+    cli.setup_logging(a.debug)
+    for name in ("rounds", "size", "prune"):
+        v = getattr(a, name)
+        if v is not None and v < 1:  # 0 would silently mean "no pruning" / "no rounds"
+            p.error(f"--{name} must be at least 1, got {v}")
+    cfg = cli.config_from_file(a.config, FitConfig.from_json) if a.config else FitConfig()
     if a.grid is not None:
         cfg.grid = a.grid
     if a.cameras is not None:
@@ -80,7 +89,7 @@ def main(argv=None) -> int:
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")
     summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split, device=a.device,
                              resume=a.resume, write_instances=not a.no_instances, report=not a.no_report,
-                             progress=not a.quiet)
+                             progress=not a.quiet, keep_implausible=a.keep_implausible)
     print(json.dumps(summary, indent=2))
     print(f"wrote {out}")
     return 0

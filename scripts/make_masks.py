@@ -16,8 +16,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fitter.collection import IMAGE_EXTENSIONS, CollectionError, read_image
-from fitter.masks import grabcut_mask, white_background_mask
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deformable import atomic  # noqa: E402
+from fitter import cli  # noqa: E402
+from fitter.collection import IMAGE_EXTENSIONS, CollectionError, read_image  # noqa: E402
+from fitter.masks import grabcut_mask, white_background_mask  # noqa: E402
 
 
 def _box(text: str) -> tuple[int, int, int, int]:
@@ -30,6 +34,7 @@ def _box(text: str) -> tuple[int, int, int, int]:
     return x1, y1, x2, y2
 
 
+@cli.entry
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("source", type=Path, help="a collection folder (with images/) or a folder of images")
@@ -40,12 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threshold", type=float, default=0.08, help="white mode: distance from white")
     ap.add_argument("--out", type=Path, default=None, help="output folder for <id>.png")
     ap.add_argument("--overwrite", action="store_true", help="replace existing masks")
+    cli.add_common(ap)
     args = ap.parse_args(argv)
 
     src = args.source
     if not src.is_dir():
-        print(f"error: {src} is not a folder", file=sys.stderr)
-        return 2
+        raise cli.UsageError(f"{src}: not a folder")
     img_dir = src / "images" if (src / "images").is_dir() else src
     if args.out is not None:
         out = args.out
@@ -56,8 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     files = sorted(p for p in img_dir.iterdir()
                    if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS)
     if not files:
-        print(f"error: no images ({', '.join(IMAGE_EXTENSIONS)}) in {img_dir}", file=sys.stderr)
-        return 2
+        raise cli.UsageError(f"{img_dir}: no images ({', '.join(IMAGE_EXTENSIONS)})")
     out.mkdir(parents=True, exist_ok=True)
 
     written, kept, failed = 0, 0, []
@@ -81,8 +85,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"skipping {p}: no object found (try another --mode, --threshold or --box)", file=sys.stderr)
             failed.append(p)
             continue
-        if not cv2.imwrite(str(dst), mask.astype(np.uint8) * 255):
-            print(f"skipping {p}: cannot write {dst}", file=sys.stderr)
+        ok, png = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+        try:
+            if not ok:
+                raise OSError("PNG encoding failed")
+            atomic.write_bytes(dst, png.tobytes())  # a kill mid-write must not leave a torn mask in the collection
+        except OSError as e:
+            print(f"skipping {p}: cannot write {dst} ({e})", file=sys.stderr)
             failed.append(p)
             continue
         written += 1

@@ -17,11 +17,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.frame import AXES, TemplateFrame  # noqa: E402
+from fitter import cli  # noqa: E402
 from fitter.category_suite import write_in_frame  # noqa: E402
 from fitter.synthetic import CameraDistribution, SyntheticConfig, make_collection  # noqa: E402
 from fitter.thirdparty import write_reoriented_mesh  # noqa: E402
 
 
+@cli.entry
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path, help="output folder")
@@ -38,6 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--up", choices=AXES, default="z",
                    help="the frame the collection is written in (and --template's): its up axis")
     p.add_argument("--forward", choices=AXES, default="-y", help="... and its forward axis (towards the head)")
+    cli.add_common(p)
     a = p.parse_args(argv)
     cam = CameraDistribution()
     if a.size is not None:
@@ -67,11 +70,7 @@ def main(argv=None) -> int:
                               template=str(template) if template else None)
     except ValueError as e:
         p.error(str(e))
-    try:
-        res = make_collection(a.out, cfg, sheet=not a.no_sheet)
-    except ValueError as e:  # a bad template or SfM file; the message names it
-        print(f"make_synthetic: {e}", file=sys.stderr)
-        return 2
+    res = make_collection(a.out, cfg, sheet=not a.no_sheet)  # a bad template or SfM file: a cli error naming it
     write_in_frame(a.out, frame)
     if template is not None and template != a.template:
         template.unlink(missing_ok=True)

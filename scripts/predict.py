@@ -14,10 +14,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fitter.collection import CollectionError  # noqa: E402
+from fitter import cli  # noqa: E402
 from learn.inference import predict_file  # noqa: E402
 
 
+@cli.entry
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("image")
@@ -30,12 +31,9 @@ def main(argv=None) -> int:
                    "prediction (learned model frozen)")
     p.add_argument("--weights", default=None, help="amortised weights (default RUN/amortized/weights.pt)")
     p.add_argument("--device", default="cpu")
+    cli.add_common(p)
     a = p.parse_args(argv)
-    try:
-        summary = predict_file(a.image, a.run, a.mask, a.out, a.refine, a.weights, a.device, box=a.box)
-    except (ValueError, CollectionError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    summary = predict_file(a.image, a.run, a.mask, a.out, a.refine, a.weights, a.device, box=a.box)
     print(json.dumps(summary, indent=1))
     return 0
 

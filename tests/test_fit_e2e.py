@@ -91,7 +91,8 @@ def test_shared_model_steps_once_per_mini_batch(collection, tmp_path):
     run = tmp_path / "run"
     cfg = small_config(rounds=1, passes_per_round=2, batch_renders=60, restarts=False, init_steps=(2,))
     fit_collection(collection, run, cfg, progress=False, report=False, evaluate=False, write_instances=False)
-    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    from fitter.checkpoint import read_checkpoint
+    ckpt, _ = read_checkpoint(run / "checkpoint.pt", "fit")
     steps = {int(s["step"]) for s in ckpt["optim"]["shared"]["state"].values()}
     assert steps == {2 * 4}, steps
 
