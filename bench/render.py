@@ -3,22 +3,39 @@
 Renders the 1280-face icosphere (trimesh.creation.icosphere(3)), smoothly deformed and scaled to fill about
 80 % of the image, under B random rotations, and prints the median ms per render for the forward pass and for
 forward + backward (loss = MSE to a target; gradients to the vertices and, when textured, the textures),
-plus the pixel-face pairs kept per render.
+plus the pixel-face pairs kept per render, for the compiled C++ kernel and / or the pure-torch path
+(``--backend``). The forward + backward time is also given as a multiple of the arithmetic limit: the pairs
+kept times ~300 flops per pair, at the FMA peak of the threads used (``--peak-gflops`` per thread; 67.5 is
+2 FMA x 8 lanes x 2 flops x ~2.1 GHz, what an AVX2 loop of independent FMAs reaches here).
 
-    .venv/bin/python bench/render.py --threads 2
+Each run appends dated lines (date, git commit, command, machine, load, figures) to bench/results/render.md
+(``--no-save`` to skip).
+
+    .venv/bin/python bench/render.py --threads 2 --sizes 128 --batches 16 40 --backend both
 """
 from __future__ import annotations
 
 import argparse
+import datetime
+import os
+import platform
 import resource
+import shlex
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import torch
 import trimesh
 
+from deformable import rasterizer
 from deformable.cameras import project, random_rotation_quats
 from deformable.rasterizer import soft_rasterize
+
+RESULTS = Path(__file__).resolve().parent / "results" / "render.md"
+FLOPS_PER_PAIR = 300  # forward + backward, per kept pixel-face pair (silhouette)
 
 
 def bench_mesh(batch: int, dtype: torch.dtype = torch.float32, seed: int = 0):
@@ -63,6 +80,28 @@ def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, 
     return statistics.median(walls), statistics.median(cpus), pairs
 
 
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).resolve().parent)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "deformable", "bench/render.py"],
+                               capture_output=True, text=True, timeout=10, cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _load() -> str:
+    try:
+        return "load " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "load unknown"
+
+
+def _set_backend(name: str) -> None:
+    os.environ["CMFIT_RASTERIZER"] = name
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
@@ -74,13 +113,23 @@ def main() -> None:
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--cull-backfaces", action="store_true", help="skip faces turned away (what the fitter uses)")
     ap.add_argument("--modes", nargs="+", default=["silhouette", "textured"], choices=["silhouette", "textured"])
+    ap.add_argument("--backend", default="both", choices=["compiled", "torch", "both"],
+                    help="compiled C++ kernel, pure-torch path, or both (same inputs, one after the other)")
+    ap.add_argument("--peak-gflops", type=float, default=67.5, help="FMA peak per thread, for the limit ratio")
+    ap.add_argument("--no-save", action="store_true", help="do not append to bench/results/render.md")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     dtype = torch.float64 if args.float64 else torch.float32
+    backends = ["compiled", "torch"] if args.backend == "both" else [args.backend]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {dtype}, sigma {args.sigma}, "
           f"median of {args.reps} (3x that for B=1); ms per render (call / B): wall clock, and in brackets "
-          f"the process CPU time (all threads), which a loaded machine inflates less")
-    print(f"{'mode':10s} {'S':>4s} {'B':>3s} {'fwd ms':>15s} {'fwd+bwd ms':>15s} {'pairs/render':>13s}")
+          f"the process CPU time (all threads), which a loaded machine inflates less; {_load()}")
+    for b in backends:
+        _set_backend(b)
+        print(f"  {b}: {rasterizer.backend(torch.device('cpu'), dtype)}")
+    print(f"{'mode':10s} {'S':>4s} {'B':>3s} {'backend':>8s} {'fwd ms':>15s} {'fwd+bwd ms':>15s} "
+          f"{'pairs/render':>13s} {'x limit':>8s}")
+    lines = []
     for mode in args.modes:
         for size in args.sizes:
             for batch in args.batches:
@@ -89,11 +138,32 @@ def main() -> None:
                 if mode == "textured":
                     tex = torch.rand(batch, faces.shape[0], args.texels ** 2, 3, dtype=dtype)
                 reps = args.reps if batch > 1 else 3 * args.reps
-                tf, cf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps, cull=args.cull_backfaces)
-                tb, cb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps, cull=args.cull_backfaces)
-                fwd = f"{1e3 * tf / batch:.2f} ({1e3 * cf / batch:.2f})"
-                both = f"{1e3 * tb / batch:.2f} ({1e3 * cb / batch:.2f})"
-                print(f"{mode:10s} {size:4d} {batch:3d} {fwd:>15s} {both:>15s} {pairs / batch:13.0f}", flush=True)
+                for b in backends:
+                    _set_backend(b)
+                    tf, cf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps,
+                                                cull=args.cull_backfaces)
+                    tb, cb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps, cull=args.cull_backfaces)
+                    limit = pairs / batch * FLOPS_PER_PAIR / (args.peak_gflops * 1e9 * args.threads)  # s / render
+                    ratio = (tb / batch) / limit if limit > 0 else float("nan")
+                    fwd = f"{1e3 * tf / batch:.2f} ({1e3 * cf / batch:.2f})"
+                    both = f"{1e3 * tb / batch:.2f} ({1e3 * cb / batch:.2f})"
+                    print(f"{mode:10s} {size:4d} {batch:3d} {b:>8s} {fwd:>15s} {both:>15s} {pairs / batch:13.0f} "
+                          f"{ratio:7.1f}x", flush=True)
+                    lines.append(f"{mode} S={size} B={batch} {b}: fwd {fwd} ms, fwd+bwd {both} ms, "
+                                 f"{pairs / batch:.0f} pairs/render, fwd+bwd {ratio:.1f}x the arithmetic limit "
+                                 f"({1e3 * limit:.3f} ms)")
+    if not args.no_save:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
+        cmd = " ".join(shlex.quote(a) for a in [".venv/bin/python", "bench/render.py", *sys.argv[1:]])
+        head = (f"- {stamp}, commit {_git_commit()}, `{cmd}`, 2 cores, no GPU ({platform.processor() or platform.machine()}), "
+                f"{_load()} at the end, torch {torch.__version__}, {args.threads} threads, {str(dtype)[6:]}; "
+                f"ms per render, wall (process CPU)")
+        with open(RESULTS, "a") as f:
+            if f.tell() == 0:
+                f.write("# bench/render.py results\n\nAppended by bench/render.py; one block per run.\n\n")
+            f.write(head + "\n" + "".join(f"  - {line}\n" for line in lines))
+        print(f"appended to {RESULTS}")
 
 
 if __name__ == "__main__":
