@@ -578,16 +578,27 @@ inline int stage1(const SRParams& P, const FaceData<T>& d, const FaceTile<T>& ft
 
 // Stage 1 over all faces of a (b, tile); tb.start gets each face's first pair. The pair count is padded to a
 // multiple of 2 N with harmless pairs on the spare pixel (the tile-wide loops take two vectors at a time). Returns the (unpadded) pair count.
+// When textured, each face's texel block (and its gradient, when given) is prefetched here: the colour loops
+// run after the tile's pairs are collected, and by then the (otherwise cache-missing) rows are in cache.
 template <class T, bool TEX>
 int64_t tile_pairs(const SRParams& P, const FaceData<T>* fd, const int32_t* entries, int64_t e0, int64_t e1, int b,
-                   int ty0, int tx0, TileBuffers<T>& tb) {
+                   int ty0, int tx0, TileBuffers<T>& tb, const T* tex = nullptr, const T* gtex = nullptr) {
     constexpr int N = VT<T>::N;
     const T h = (T)(P.k * 2.0 / P.S);
+    const int64_t block = (int64_t)P.T * P.T * P.C;
     tb.start.resize(e1 - e0 + 1);
     int64_t total = 0;
     for (int64_t e = e0; e < e1; ++e) {
         const FaceData<T>& d = fd[entries[e]];
         if (e + 1 < e1) __builtin_prefetch(&fd[entries[e + 1]]);
+        if (TEX && tex) {
+            const T* tf = tex + tex_base<T>(P, b, entries[e]);
+            for (int64_t o = 0; o < block; o += 64 / sizeof(T)) __builtin_prefetch(tf + o);
+            if (gtex) {
+                const T* gf = gtex + tex_base<T>(P, b, entries[e]);
+                for (int64_t o = 0; o < block; o += 64 / sizeof(T)) __builtin_prefetch(gf + o, 1);
+            }
+        }
         FaceTile<T> ft;
         face_tile(P, d, ty0, tx0, ft);
         tb.reserve(total + ft.nbox + 4 * N, TEX);
@@ -629,7 +640,7 @@ int64_t forward_unit(const SRParams& P, const FaceData<T>* fd, const int64_t* of
     T* logt = sc<T>(tb.logt);
     T* zmin = sc<T>(tb.zmin);
     const int64_t e0 = offsets[tile], e1 = offsets[tile + 1];
-    const int64_t total = e1 > e0 ? tile_pairs<T, TEX>(P, fd, entries, e0, e1, b, ty0, tx0, tb) : 0;
+    const int64_t total = e1 > e0 ? tile_pairs<T, TEX>(P, fd, entries, e0, e1, b, ty0, tx0, tb, tex) : 0;
     // Pass 1: log(1 - A) and, when textured, the nearest kept depth (each face's pixels are distinct, so the
     // scatter within a vector never collides... and across vectors it runs in order).
     for (int64_t k = 0; k < total; k += 2 * N) {
@@ -827,7 +838,8 @@ void backward_unit(const SRParams& P, const int64_t* faces, const FaceData<T>* f
             }
         }
     }
-    const int64_t total = tile_pairs<T, TEX>(P, fd, entries, e0, e1, b, ty0, tx0, tb);
+    const int64_t total = tile_pairs<T, TEX>(P, fd, entries, e0, e1, b, ty0, tx0, tb, colour ? tex : nullptr,
+                                             colour ? gt : nullptr);
     if (!total) return;
     const V zero = splat<V>((T)0);
     // Tile-wide: dL/dx into tb.a and, with colour, dL/dz into tb.b.
