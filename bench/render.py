@@ -58,16 +58,28 @@ def _cpu_seconds() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, warmup: int = 1, cull: bool = False):
-    """Median wall and process-CPU seconds of one call (forward, or forward + backward), and the pairs kept."""
-    target_a = torch.rand(verts.shape[0], size, size, dtype=verts.dtype)
+def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, warmup: int = 1, cull: bool = False,
+                given_grads: bool = False):
+    """Median wall and process-CPU seconds of one call (forward, or forward + backward), and the pairs kept.
+
+    given_grads: backward from fixed upstream gradients of the images (the renderer alone) instead of from an
+    MSE loss (whose own torch ops are then part of the time).
+    """
+    g = torch.Generator().manual_seed(0)
+    target_a = torch.rand(verts.shape[0], size, size, generator=g, dtype=verts.dtype)
+    up_a = torch.randn(verts.shape[0], size, size, generator=g, dtype=verts.dtype)
+    up_c = None if textures is None else torch.randn(verts.shape[0], size, size, textures.shape[-1], generator=g,
+                                                     dtype=verts.dtype)
     walls, cpus, pairs = [], [], 0
     for k in range(warmup + reps):
         v = verts.detach().requires_grad_(backward)
         tex = None if textures is None else textures.detach().requires_grad_(backward)
         c0, t0 = _cpu_seconds(), time.perf_counter()
         out = soft_rasterize(v, faces, size, sigma=sigma, face_textures=tex, cull_backfaces=cull)
-        if backward:
+        if backward and given_grads:
+            torch.autograd.backward([out.alpha] + ([] if out.rgb is None else [out.rgb]),
+                                    [up_a] + ([] if out.rgb is None else [up_c]))
+        elif backward:
             loss = ((out.alpha - target_a) ** 2).mean()
             if out.rgb is not None:
                 loss = loss + (out.rgb ** 2).mean()
@@ -127,8 +139,10 @@ def main() -> None:
     for b in backends:
         _set_backend(b)
         print(f"  {b}: {rasterizer.backend(torch.device('cpu'), dtype)}")
+    print("fwd+bwd: with an MSE loss; render only: backward from given image gradients (no loss ops); "
+          "x limit: render-only fwd+bwd over the arithmetic limit")
     print(f"{'mode':10s} {'S':>4s} {'B':>3s} {'backend':>8s} {'fwd ms':>15s} {'fwd+bwd ms':>15s} "
-          f"{'pairs/render':>13s} {'x limit':>8s}")
+          f"{'render only':>15s} {'pairs/render':>13s} {'x limit':>8s}")
     lines = []
     for mode in args.modes:
         for size in args.sizes:
@@ -143,15 +157,18 @@ def main() -> None:
                     tf, cf, pairs = time_render(verts, faces, size, args.sigma, tex, False, reps,
                                                 cull=args.cull_backfaces)
                     tb, cb, _ = time_render(verts, faces, size, args.sigma, tex, True, reps, cull=args.cull_backfaces)
+                    tr, cr, _ = time_render(verts, faces, size, args.sigma, tex, True, reps, cull=args.cull_backfaces,
+                                            given_grads=True)
                     limit = pairs / batch * FLOPS_PER_PAIR / (args.peak_gflops * 1e9 * args.threads)  # s / render
-                    ratio = (tb / batch) / limit if limit > 0 else float("nan")
+                    ratio = (tr / batch) / limit if limit > 0 else float("nan")
                     fwd = f"{1e3 * tf / batch:.2f} ({1e3 * cf / batch:.2f})"
                     both = f"{1e3 * tb / batch:.2f} ({1e3 * cb / batch:.2f})"
-                    print(f"{mode:10s} {size:4d} {batch:3d} {b:>8s} {fwd:>15s} {both:>15s} {pairs / batch:13.0f} "
-                          f"{ratio:7.1f}x", flush=True)
-                    lines.append(f"{mode} S={size} B={batch} {b}: fwd {fwd} ms, fwd+bwd {both} ms, "
-                                 f"{pairs / batch:.0f} pairs/render, fwd+bwd {ratio:.1f}x the arithmetic limit "
-                                 f"({1e3 * limit:.3f} ms)")
+                    rend = f"{1e3 * tr / batch:.2f} ({1e3 * cr / batch:.2f})"
+                    print(f"{mode:10s} {size:4d} {batch:3d} {b:>8s} {fwd:>15s} {both:>15s} {rend:>15s} "
+                          f"{pairs / batch:13.0f} {ratio:7.1f}x", flush=True)
+                    lines.append(f"{mode} S={size} B={batch} {b}: fwd {fwd} ms, fwd+bwd {both} ms (MSE loss), "
+                                 f"render-only fwd+bwd {rend} ms, {pairs / batch:.0f} pairs/render, render-only "
+                                 f"{ratio:.1f}x the arithmetic limit ({1e3 * limit:.3f} ms)")
     if not args.no_save:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")

@@ -7,10 +7,17 @@ and the host CPU (``-march=native``), and written under a temporary name then re
 building at the same time never load a half-written library.
 
 Work is split into screen tiles: faces are binned by their pixel boxes grown by the cull radius, and each
-(batch element, tile) loops over its faces and their box rows inside the tile, 8 (float) or 4 (double) pixels
-at a time, with the tile's per-pixel accumulators in L1. Backward recomputes the per-pair terms and reduces
-them onto per-face vertex gradients (the exact gradient of the squared distance to the closest point of the
-closest edge, and of the clipped barycentrics) and texel gradients.
+(batch element, tile) walks its faces' boxes inside the tile 8 (float) or 4 (double) pixels at a time, in raster
+order over the box so that narrow boxes do not waste lanes, and compress-stores the kept pairs; the
+transcendental parts then run over all of the tile's pairs in one long loop of full vectors, accumulating into
+the tile's per-pixel buffers (in L1). Backward recomputes the pairs and reduces them onto per-face vertex
+gradients (the exact gradient of the squared distance to the closest point of the closest edge, and of the
+clipped barycentrics) and texel gradients. The whole forward is one OpenMP parallel region over
+torch.get_num_threads() threads: on a loaded machine each fork or barrier is expensive.
+
+Measured here (2 cores, float32, 1280-face icosphere at 128 px, B = 40; kernel CPU time on one thread): about
+0.6 ms forward and 0.65 ms backward per silhouette render, 1.5 and 2 ms textured (T = 6), against 4-5 and
+6-8 ms (silhouette) for the pure-torch path; see bench/results/render.md for wall-clock runs.
 
 ``python -m deformable.rasterizer_compiled`` builds the library and prints which path soft_rasterize uses.
 """

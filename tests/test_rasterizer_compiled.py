@@ -3,7 +3,6 @@ dense reference: images, pair counts and gradients (vertices and textures), silh
 and float64, plus finite differences on a tiny case."""
 from __future__ import annotations
 
-import math
 import os
 import warnings
 
