@@ -216,7 +216,7 @@ def test_mesh_outside_and_partial_losses():
     v = verts.clone().requires_grad_()
     tex = torch.rand(2, 12, 4, 3, dtype=F64).requires_grad_()
     out = compiled(v, faces, 16, face_textures=tex)
-    assert out.pairs == 0 and float(out.alpha.abs().max()) == 0 and float(out.rgb.abs().max()) == 0
+    assert out.pairs == 0 and float(out.alpha.detach().abs().max()) == 0 and float(out.rgb.detach().abs().max()) == 0
     gv, gt = torch.autograd.grad(out.alpha.sum() + out.rgb.sum(), (v, tex))
     assert torch.equal(gv, torch.zeros_like(gv)) and torch.equal(gt, torch.zeros_like(gt))
     # A loss of the colour alone, and of the silhouette alone, through the textured render.
