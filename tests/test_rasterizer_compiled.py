@@ -177,9 +177,10 @@ def test_tile_size_does_not_change_results(tile):
 
 
 @pytest.mark.parametrize("threads", [1, 3])
-def test_threads_do_not_change_results(threads):
+@pytest.mark.parametrize("n_tex", [1, 2])
+def test_threads_do_not_change_results(threads, n_tex):
     verts, faces = sphere_views(2, 2, F64, seed=6)
-    tex = torch.rand(2, faces.shape[0], 4, 3, generator=torch.Generator().manual_seed(4), dtype=F64)
+    tex = torch.rand(n_tex, faces.shape[0], 4, 3, generator=torch.Generator().manual_seed(4), dtype=F64)
     n = torch.get_num_threads()
     try:
         torch.set_num_threads(2)

@@ -748,6 +748,27 @@ int64_t forward(const SRParams& P, const T* verts, const int64_t* faces, const T
     cx.offsets.resize(P.B);
     cx.entries.resize(P.B);
     int64_t pairs = 0;
+    auto unit = [&](TileBuffers<T>& tb, int b, int tile) {
+        const FaceData<T>* fd = cx.fd[b].data();
+        const int64_t* off = cx.offsets[b].data();
+        const int32_t* ent = cx.entries[b].data();
+        return textured ? forward_unit<T, true>(P, fd, off, ent, tex, b, tile, tb, alpha, logt, rgb, zmin, den)
+                        : forward_unit<T, false>(P, fd, off, ent, tex, b, tile, tb, alpha, logt, rgb, zmin, den);
+    };
+    if (P.B >= P.nthreads) {
+        // A batch element per work item, prepared and rendered by one thread: no barrier but the last.
+#pragma omp parallel num_threads(P.nthreads) reduction(+ : pairs)
+        {
+            TileBuffers<T> tb;
+            init_buffers<T>(P, tb, textured);
+#pragma omp for schedule(dynamic, 1)
+            for (int b = 0; b < P.B; ++b) {
+                prepare_b<T>(P, verts, faces, b, cx);
+                for (int tile = 0; tile < nt; ++tile) pairs += unit(tb, b, tile);
+            }
+        }
+        return pairs;
+    }
 #pragma omp parallel num_threads(P.nthreads) reduction(+ : pairs)
     {
 #pragma omp for schedule(dynamic, 1)
@@ -755,14 +776,7 @@ int64_t forward(const SRParams& P, const T* verts, const int64_t* faces, const T
         TileBuffers<T> tb;
         init_buffers<T>(P, tb, textured);
 #pragma omp for schedule(dynamic, 4)
-        for (int64_t u = 0; u < units; ++u) {
-            int b = (int)(u / nt), tile = (int)(u % nt);
-            const FaceData<T>* fd = cx.fd[b].data();
-            const int64_t* off = cx.offsets[b].data();
-            const int32_t* ent = cx.entries[b].data();
-            pairs += textured ? forward_unit<T, true>(P, fd, off, ent, tex, b, tile, tb, alpha, logt, rgb, zmin, den)
-                              : forward_unit<T, false>(P, fd, off, ent, tex, b, tile, tb, alpha, logt, rgb, zmin, den);
-        }
+        for (int64_t u = 0; u < units; ++u) pairs += unit(tb, (int)(u / nt), (int)(u % nt));
     }
     return pairs;
 }
@@ -998,15 +1012,23 @@ void backward(const SRParams& P, const int64_t* faces, const Context<T>& cx, con
     const int64_t ntex = colour ? (int64_t)P.n_tex * P.F * P.T * P.T * P.C : 0;
     const bool vbuf = nth > 1 && !by_b;
     const bool tbuf = colour && nth > 1 && (!by_b || (P.n_tex == 1 && P.B > 1));
+    // Per-thread buffers are private until the final sum, which assigns (so nothing needs zeroing before).
     std::vector<T> vbufs(vbuf ? nv * nth : 0), tbufs(tbuf ? ntex * nth : 0);
+    const int64_t nvb = (int64_t)P.V * 3, ntb = (int64_t)P.F * P.T * P.T * P.C;
+    auto unit = [&](TileBuffers<T>& tb, int b, int tile, T* gvt, T* gtt) {
+        T* gvb = gvt + (int64_t)b * P.V * 3;
+        const FaceData<T>* fd = cx.fd[b].data();
+        const int64_t* off = cx.offsets[b].data();
+        const int32_t* ent = cx.entries[b].data();
+        if (textured)
+            backward_unit<T, true>(P, faces, fd, off, ent, tex, g_alpha, g_rgb, logt, zmin, den, rgb, b, tile, tb,
+                                   gvb, gtt);
+        else
+            backward_unit<T, false>(P, faces, fd, off, ent, tex, g_alpha, g_rgb, logt, zmin, den, rgb, b, tile, tb,
+                                    gvb, gtt);
+    };
 #pragma omp parallel num_threads(nth)
     {
-#pragma omp for schedule(static)
-        for (int64_t i = 0; i < nv; ++i) g_verts[i] = 0;
-        if (colour) {
-#pragma omp for schedule(static)
-            for (int64_t i = 0; i < ntex; ++i) g_tex[i] = 0;
-        }
         int tid = 0;
 #ifdef _OPENMP
         tid = omp_get_thread_num();
@@ -1016,52 +1038,48 @@ void backward(const SRParams& P, const int64_t* faces, const Context<T>& cx, con
         T* gvt = vbuf ? vbufs.data() + nv * tid : g_verts;
         T* gtt = tbuf ? tbufs.data() + ntex * tid : g_tex;
         if (by_b) {
-#pragma omp for schedule(static, 1)
-            for (int b = 0; b < P.B; ++b)
-                for (int tile = 0; tile < nt; ++tile) {
-                    T* gvb = gvt + (int64_t)b * P.V * 3;
-                    const FaceData<T>* fd = cx.fd[b].data();
-                    const int64_t* off = cx.offsets[b].data();
-                    const int32_t* ent = cx.entries[b].data();
-                    if (textured)
-                        backward_unit<T, true>(P, faces, fd, off, ent, tex, g_alpha, g_rgb, logt, zmin, den, rgb, b,
-                                               tile, tb, gvb, gtt);
-                    else
-                        backward_unit<T, false>(P, faces, fd, off, ent, tex, g_alpha, g_rgb, logt, zmin, den, rgb, b,
-                                                tile, tb, gvb, gtt);
+            // The owner of b zeroes and fills its vertex gradients (and its texels' unless they are shared), so
+            // no barrier is needed; the order within b is fixed, so results do not depend on scheduling.
+            if (tbuf) {
+#pragma omp for schedule(static, 1) nowait
+                for (int b = 0; b < P.B; ++b) {
+                    std::fill(g_verts + b * nvb, g_verts + (b + 1) * nvb, (T)0);
+                    for (int tile = 0; tile < nt; ++tile) unit(tb, b, tile, gvt, gtt);
                 }
+            } else {
+                // Without per-thread buffers a shared texture means a single thread.
+                if (colour && P.n_tex != P.B) std::fill(g_tex, g_tex + ntex, (T)0);
+#pragma omp for schedule(dynamic, 1) nowait
+                for (int b = 0; b < P.B; ++b) {
+                    std::fill(g_verts + b * nvb, g_verts + (b + 1) * nvb, (T)0);
+                    if (colour && P.n_tex == P.B) std::fill(g_tex + b * ntb, g_tex + (b + 1) * ntb, (T)0);
+                    for (int tile = 0; tile < nt; ++tile) unit(tb, b, tile, gvt, gtt);
+                }
+            }
         } else {
-#pragma omp for schedule(static, 1)
-            for (int64_t u = 0; u < (int64_t)P.B * nt; ++u) {
-                int b = (int)(u / nt), tile = (int)(u % nt);
-                T* gvb = gvt + (int64_t)b * P.V * 3;
-                const FaceData<T>* fd = cx.fd[b].data();
-                const int64_t* off = cx.offsets[b].data();
-                const int32_t* ent = cx.entries[b].data();
-                if (textured)
-                    backward_unit<T, true>(P, faces, fd, off, ent, tex, g_alpha, g_rgb, logt, zmin, den, rgb, b, tile,
-                                           tb, gvb, gtt);
-                else
-                    backward_unit<T, false>(P, faces, fd, off, ent, tex, g_alpha, g_rgb, logt, zmin, den, rgb, b, tile,
-                                            tb, gvb, gtt);
-            }
+            if (!vbuf) std::fill(g_verts, g_verts + nv, (T)0);  // one thread
+            if (colour && !tbuf) std::fill(g_tex, g_tex + ntex, (T)0);
+#pragma omp for schedule(static, 1) nowait
+            for (int64_t u = 0; u < (int64_t)P.B * nt; ++u) unit(tb, (int)(u / nt), (int)(u % nt), gvt, gtt);
         }
+        if (vbuf || tbuf) {
 #pragma omp barrier
-        // Sum the per-thread buffers (in thread order, so the result does not depend on scheduling).
-        if (vbuf) {
+            // Sum the per-thread buffers in thread order, so that the result does not depend on scheduling.
+            if (vbuf) {
 #pragma omp for schedule(static)
-            for (int64_t i = 0; i < nv; ++i) {
-                T s = g_verts[i];
-                for (int t = 0; t < nth; ++t) s += vbufs[nv * t + i];
-                g_verts[i] = s;
+                for (int64_t i = 0; i < nv; ++i) {
+                    T sum = 0;
+                    for (int t = 0; t < nth; ++t) sum += vbufs[nv * t + i];
+                    g_verts[i] = sum;
+                }
             }
-        }
-        if (tbuf) {
+            if (tbuf) {
 #pragma omp for schedule(static)
-            for (int64_t i = 0; i < ntex; ++i) {
-                T s = g_tex[i];
-                for (int t = 0; t < nth; ++t) s += tbufs[ntex * t + i];
-                g_tex[i] = s;
+                for (int64_t i = 0; i < ntex; ++i) {
+                    T sum = 0;
+                    for (int t = 0; t < nth; ++t) sum += tbufs[ntex * t + i];
+                    g_tex[i] = sum;
+                }
             }
         }
     }
