@@ -63,7 +63,7 @@ def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: n
     return out
 
 
-def fit_one(name: str, mode: str, work: str, refit: bool, threads: int) -> dict:
+def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, overrides: dict | None = None) -> dict:
     """Build (or reuse) the collection of one category, fit it with the defaults and score it."""
     import torch
 
@@ -81,7 +81,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int) -> dict:
         make_category_collection(cat, col, settings)
     t0 = time.time()
     if refit or not (run / "summary.json").is_file():
-        cfg = FitConfig(up=cat.up, forward=cat.forward)
+        cfg = FitConfig.from_json({**(overrides or {}), "up": cat.up, "forward": cat.forward})
         fit_collection(col, run, cfg, progress=False, report=False)
     summary = json.loads((run / "summary.json").read_text())
     m = summary.get("metrics") or {}
@@ -137,8 +137,11 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="32 images of 112 px per category instead of 100 of 160")
     p.add_argument("--only", default=None, help="comma-separated categories (default: all)")
     p.add_argument("--jobs", type=int, default=2, help="categories fitted at once, one thread each")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per fit (default: cores / jobs)")
     p.add_argument("--work", default="/tmp/cmfit_categories", help="collections and RUNs")
     p.add_argument("--refit", action="store_true", help="fit again even where a finished RUN exists")
+    p.add_argument("--config", default=None, help="JSON of FitConfig fields for an experiment (the suite's "
+                   "measurements use the defaults: leave this out)")
     p.add_argument("--no-save", action="store_true", help="print only; write nothing to bench/results")
     a = p.parse_args(argv)
     if find_data_dir() is None:
@@ -150,9 +153,10 @@ def main(argv=None) -> int:
         p.error(f"unknown categories {unknown}; choose from {[c.name for c in SUITE]}")
     mode = "quick" if a.quick else "full"
     t0 = time.time()
-    threads = 1 if a.jobs > 1 else 2
+    threads = a.threads or max(1, mp.cpu_count() // max(1, a.jobs))
     with cf.ProcessPoolExecutor(max_workers=max(1, a.jobs), mp_context=mp.get_context("spawn")) as ex:
-        futs = {n: ex.submit(fit_one, n, mode, a.work, a.refit, threads) for n in names}
+        overrides = json.loads(Path(a.config).read_text()) if a.config else None
+        futs = {n: ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides) for n in names}
         results = []
         for n in names:
             r = futs[n].result()

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["AXES", "DEFAULT_UP", "DEFAULT_FORWARD", "parse_axis", "frame_rotation", "TemplateFrame", "suggest_frame"]
+__all__ = ["AXES", "DEFAULT_UP", "DEFAULT_FORWARD", "parse_axis", "frame_rotation", "TemplateFrame", "suggest_frame",
+           "frame_warning"]
 
 AXES = ("x", "y", "z", "-x", "-y", "-z")
 DEFAULT_UP = "z"
@@ -111,20 +112,18 @@ class TemplateFrame:
         return TemplateFrame(str(d.get("up", DEFAULT_UP)), str(d.get("forward", DEFAULT_FORWARD)))
 
 
-def suggest_frame(verts: np.ndarray, faces: np.ndarray | None = None) -> dict:
+def suggest_frame(verts: np.ndarray) -> dict:
     """A guess at a mesh's frame from its shape, for a reported suggestion (an explicit frame always wins).
 
-    The left-right axis is the one about which the vertex set is most nearly mirror-symmetric; of the other two the
-    longer is taken as the front-back axis and the shorter as up (true of birds, quadrupeds, cars, planes and
-    shoes; not of penguins or bottles). The signs of up and forward cannot be told from symmetry alone: up is taken
-    towards the side with less of the mesh's volume far from the centre (heads and backs are narrower than feet
-    and bellies less often than not, so treat the sign as a guess).
+    The left-right axis is the one about which the vertex set is most nearly mirror-symmetric. Of the other two,
+    the longer is taken as front-back and the shorter as up: true of birds, quadrupeds, cars, planes and shoes,
+    not of penguins or bottles, so this is a hint, never applied. Signs cannot be told from symmetry alone.
 
     Args:
-        verts: (V, 3) vertices in the file's frame; faces: unused, accepted for symmetry with other mesh helpers.
+        verts: (V, 3) vertices in the file's frame.
     Returns:
-        dict with ``up``, ``forward`` (signed axis names), ``mirror_axis`` and the per-axis ``asymmetry`` scores
-        (mean nearest-neighbour distance of the mirrored vertices, over the extent).
+        dict with ``mirror_axis``, ``long_axis``, ``up_axis`` (unsigned axis names) and ``asymmetry`` (3,) per
+        axis: mean distance of the mirrored vertices to the nearest vertex, over the extent.
     """
     from scipy.spatial import cKDTree
 
@@ -135,16 +134,25 @@ def suggest_frame(verts: np.ndarray, faces: np.ndarray | None = None) -> dict:
     scores = []
     for a in range(3):
         M = X.copy()
-        M[:, a] = -M[:, a] + 2 * np.median(X[:, a])  # mirror about the median plane of that axis
+        M[:, a] = 2 * np.median(X[:, a]) - M[:, a]  # mirrored about the median plane of that axis
         scores.append(float(tree.query(M)[0].mean()) / extent)
     mirror = int(np.argmin(scores))
-    others = [a for a in range(3) if a != mirror]
+    a, b = [k for k in range(3) if k != mirror]
     ext = np.ptp(X, axis=0)
-    long_axis, up_axis = (others[0], others[1]) if ext[others[0]] >= ext[others[1]] else (others[1], others[0])
-    # Sign of up: the half along it with the smaller spread across the other axes is taken as the top.
-    hi, lo = X[X[:, up_axis] > 0], X[X[:, up_axis] <= 0]
-    spread = lambda P: float(np.ptp(P[:, long_axis])) if len(P) else 0.0  # noqa: E731
-    up_sign = "" if spread(hi) <= spread(lo) else "-"
-    names = "xyz"
-    return {"up": up_sign + names[up_axis], "forward": names[long_axis] + " or -" + names[long_axis],
-            "mirror_axis": names[mirror], "asymmetry": scores}
+    long_axis, up_axis = (a, b) if ext[a] >= ext[b] else (b, a)
+    return {"mirror_axis": "xyz"[mirror], "long_axis": "xyz"[long_axis], "up_axis": "xyz"[up_axis],
+            "asymmetry": scores}
+
+
+def frame_warning(verts: np.ndarray, frame: TemplateFrame) -> str | None:
+    """A warning when a mesh's shape suggests another frame than the one declared (:func:`suggest_frame`), or None."""
+    sug = suggest_frame(verts)
+    left = "xyz"[int(np.argmax(np.abs(np.cross(parse_axis(frame.up), parse_axis(frame.forward)))))]
+    fwd = frame.forward.lstrip("+-")
+    if sug["mirror_axis"] == left and sug["long_axis"] == fwd:
+        return None
+    return (f"the template's shape suggests left-right {sug['mirror_axis']} (its mirror plane) and front-back "
+            f"{sug['long_axis']} (its longest other axis), up {sug['up_axis']}; the declared frame (up {frame.up}, "
+            f"forward {frame.forward}) has left-right {left} and front-back {fwd}. If the file is "
+            f"{sug['up_axis']}-up, fit with --up {sug['up_axis']} --forward {sug['long_axis']} (or the negated axes); "
+            f"tall categories such as penguins are longest along up, where this hint is wrong")

@@ -7,8 +7,10 @@ that shares nothing with the fitter's shape space, texture basis or soft rasteri
 * **Shapes**: the file's own mesh (dense or not, any genus: the fitter only ever sees its shrink-wrap), scaled per
   axis, tapered, with the front part (neck, head, bonnet) bent up or down, and for animals each leg swung by its
   own angle and each wing lifted by its own angle (asymmetric poses), plus a few smooth bumps.
-* **Appearance**: procedural albedo (stripes, patches, two-tone with a noisy boundary, or colours taken from a real
-  photo), Lambertian shading under a random light with ambient light, on cluttered backgrounds.
+* **Appearance**: what real categories share, colours of regions of the body (top, belly, front, extremities) drawn
+  once per category and varied per instance, under each instance's own procedural pattern (stripes, patches,
+  two-tone with a noisy boundary, or colours taken from a real photo) at a random strength; Lambertian shading
+  under a random light with ambient light, on cluttered backgrounds.
 * **Rendering**: a hard z-buffered painter's-algorithm rasteriser (OpenCV polygon fill, 2x supersampling),
   per-pixel interpolated normals. Non-square images, off-centre objects, cameras with a few degrees of roll.
 * **Viewpoints**: azimuth over the full circle; elevations as real data sets show them (birds: CUB's own SfM
@@ -35,7 +37,7 @@ from fitter.synthetic import (CameraDistribution, fit_camera_to_image, random_ba
                               sample_rotations)
 
 __all__ = ["Category", "SUITE", "SuiteSettings", "QUICK", "FULL", "find_data_dir", "make_category_collection",
-           "deform", "paint", "render_hard"]
+           "deform", "AppearancePlan", "appearance_plan", "region_albedo", "paint", "render_hard", "write_in_frame"]
 
 
 @dataclass(frozen=True)
@@ -194,6 +196,41 @@ def _value_noise(P: np.ndarray, rng: np.random.Generator, freq: float) -> np.nda
     k = rng.normal(0.0, freq, (8, 3))
     ph = rng.uniform(0, 2 * np.pi, 8)
     return np.sin(P @ k.T + ph).mean(1) * math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class AppearancePlan:
+    """What a category's instances share in appearance, as real categories do (a horse's darker legs and lighter
+    muzzle, a car's dark windows, a bird's pale belly): colours of four regions of the rest shape, each instance
+    varying them and laying its own pattern over them.
+
+    Attributes:
+        colours: (4, 3) top, bottom, front, low-extremity colours; levels: (3,) z of the top / bottom boundary,
+        -y of the front boundary and z of the extremities, in the normalised rest frame.
+    """
+
+    colours: np.ndarray
+    levels: np.ndarray
+
+
+def appearance_plan(rng: np.random.Generator) -> AppearancePlan:
+    cols = np.stack([_hsv_colour(rng), _hsv_colour(rng, sat=(0.0, 0.5), val=(0.55, 1.0)), _hsv_colour(rng),
+                     _hsv_colour(rng, val=(0.1, 0.6))])
+    return AppearancePlan(cols, np.array([rng.uniform(-0.2, 0.3), rng.uniform(0.45, 0.75), rng.uniform(-0.75, -0.4)]))
+
+
+def region_albedo(P: np.ndarray, plan: AppearancePlan, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) an instance's variation of the category's region colours at rest-frame points (N, 3)."""
+    cols = plan.colours * rng.uniform(0.75, 1.25, (4, 1)) + rng.normal(0, 0.05, (4, 3))
+    if rng.uniform() < 0.3:  # a differently coloured individual
+        cols[0] = _hsv_colour(rng)
+    z0, y0, zl = plan.levels + rng.normal(0, 0.04, 3)
+    top = 0.5 + 0.5 * np.tanh((P[:, 2] - z0) / 0.08)
+    front = 0.5 + 0.5 * np.tanh((-P[:, 1] - y0) / 0.06)
+    low = 0.5 + 0.5 * np.tanh((zl - P[:, 2]) / 0.05)
+    col = cols[1] + (cols[0] - cols[1]) * top[:, None]
+    col = col + (cols[2] - col) * front[:, None]
+    return col + (cols[3] - col) * low[:, None]
 
 
 def paint(P: np.ndarray, style: str, rng: np.random.Generator, photo: np.ndarray | None = None) -> np.ndarray:
@@ -356,6 +393,7 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
     dist = CameraDistribution(fill=(0.5, 0.85))
     cams, meta = {}, []
     styles = ["stripes", "patches", "two_tone"] + (["photo"] if photos else [])
+    plan = appearance_plan(np.random.default_rng([settings.seed, key]))
     for n in range(settings.n):
         iid = f"{category.name}_{n:04d}"
         r = np.random.default_rng([settings.seed, key, n])
@@ -376,7 +414,11 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
         style = styles[int(r.integers(0, len(styles)))]
         photo = photos[int(r.integers(0, len(photos)))] if style == "photo" else None
         paint_rng_seed = int(r.integers(0, 2 ** 31))
-        albedo = lambda P, s=style, ph=photo, sd=paint_rng_seed: paint(P, s, np.random.default_rng(sd), ph)  # noqa: E731
+        overlay = float(r.uniform(0.2, 0.6))  # how much of the instance's own pattern covers the category's regions
+
+        def albedo(P, s=style, ph=photo, sd=paint_rng_seed, a=overlay):
+            g = np.random.default_rng(sd)
+            return (1 - a) * region_albedo(P, plan, g) + a * paint(P, s, g, ph)
         light = np.array([r.uniform(-0.6, 0.6), r.uniform(-0.9, -0.2), -1.0])
         light /= np.linalg.norm(light)
         ambient = float(r.uniform(0.25, 0.55))
@@ -388,7 +430,7 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
         cam_file = PixelCamera(frame.rotation_to_file(cam.R), cam.s, cam.t)
         cams[iid] = cam_file
         save_obj(out / "gt" / f"{iid}.obj", frame.points_to_file(Vd), F)
-        meta.append({"id": iid, "style": style, "pose": pose, "image_hw": [H, W], "ambient": ambient,
+        meta.append({"id": iid, "style": style, "overlay": overlay, "pose": pose, "image_hw": [H, W], "ambient": ambient,
                      "azelcr_deg": None if np.isnan(ang[0, 0]) else ang[0].tolist()})
     write_cameras_json(out / "cameras.json", cams)
     (out / "meta.json").write_text(json.dumps({

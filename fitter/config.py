@@ -35,6 +35,10 @@ class FitConfig:
     # --- camera-multiplex -----------------------------------------------------------------------------------
     grid: tuple[int, int] = (8, 5)   # (n_az, n_el); 8x5 = 40 hypotheses
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
+    # Each grid view starts at the roll (within +-init_max_roll degrees, 15-degree steps) whose template silhouette
+    # best matches the mask (fitter.multiplex.silhouette_matched_cameras): the grid has no roll, but tilted
+    # objects (perched birds, askew cameras) need one. 0: none, the reference's grid.
+    init_max_roll: float = 60.0
     prune_to: int = 4
     prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)

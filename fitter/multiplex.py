@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from deformable.cameras import flip_camera, multiplex_grid, project, quat_mul, rotation_error_deg
+from deformable.cameras import flip_camera, multiplex_grid, project, quat_from_azelcr, quat_mul, rotation_error_deg
 from deformable.rasterizer import soft_rasterize
 
 __all__ = [
@@ -22,6 +22,9 @@ __all__ = [
     "offset_cameras",
     "render_hypotheses",
     "moment_matched_scale_translation",
+    "silhouette_matched_cameras",
+    "moment_frame_samples",
+    "image_moments",
 ]
 
 
@@ -62,6 +65,15 @@ class Multiplex:
         return cls(s=s.clone(), t=t.clone(), q=q.expand(n, -1, -1).clone(), mask_loss=z.clone(), pixel_loss=z.clone(),
                    weights=torch.full((n, k), 1.0 / k, dtype=dtype, device=device),
                    poor_rounds=torch.zeros(n, k, dtype=torch.long, device=device))
+
+    @classmethod
+    def from_cameras(cls, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor) -> "Multiplex":
+        """Hypotheses with the given (N, K) scales, (N, K, 2) translations and (N, K, 4) rotations, uniform weights."""
+        n, k = s.shape
+        z = torch.zeros(n, k, dtype=s.dtype, device=s.device)
+        return cls(s=s.clone(), t=t.clone(), q=q.clone(), mask_loss=z.clone(), pixel_loss=z.clone(),
+                   weights=torch.full((n, k), 1.0 / k, dtype=s.dtype, device=s.device),
+                   poor_rounds=torch.zeros(n, k, dtype=torch.long, device=s.device))
 
     def tensors(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -244,19 +256,92 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
     s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
     proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=verts.dtype), q)
     alpha = soft_rasterize(proj, faces, image_size, sigma=sigma, cull_backfaces=True).alpha   # (K, S0, S0)
-    area_k, cen_k = _moments(alpha)
-    area_m, cen_m = _moments(masks.to(verts.dtype))
+    area_k, cen_k = image_moments(alpha)
+    area_m, cen_m = image_moments(masks.to(verts.dtype))
     ratio = (area_m[:, None] / area_k[None].clamp_min(1e-8)).sqrt()            # (N, K)
     s = s0 * ratio
     t = cen_m[:, None, :] - ratio[..., None] * cen_k[None]
     return s, t
 
 
-def _moments(img: torch.Tensor):
-    """Area (NDC^2) and centroid (NDC) of (N, S, S) soft images."""
+def image_moments(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area (N,) in NDC^2 and centroid (N, 2) in NDC of (N, S, S) soft images."""
     S = img.shape[-1]
     c = (2 * torch.arange(S, dtype=img.dtype, device=img.device) + 1 - S) / S
     m0 = img.sum(dim=(-2, -1))
     cx = (img.sum(dim=-2) * c).sum(-1) / m0.clamp_min(1e-8)
     cy = (img.sum(dim=-1) * c).sum(-1) / m0.clamp_min(1e-8)
     return m0 * (2.0 / S) ** 2, torch.stack((cx, cy), dim=-1)
+
+
+def moment_frame_samples(img: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor, rot: torch.Tensor | None,
+                        grid: int, reach: float) -> torch.Tensor:
+    """Soft images resampled in their own moment frame: centred on the centroid, in units of sqrt(area).
+
+    Args:
+        img: (B, S, S); centre: (B, 2) NDC centroids; radius: (B,) sqrt of the areas (NDC);
+        rot: (B, 2, 2) in-plane rotations applied to the sampling offsets, or None; grid: G; reach: half-width
+        of the sampled window in units of sqrt(area).
+    Returns:
+        (B, G, G)
+    """
+    u = torch.linspace(-reach, reach, grid, dtype=img.dtype, device=img.device)
+    uy, ux = torch.meshgrid(u, u, indexing="ij")
+    off = torch.stack((ux, uy), -1).reshape(1, -1, 2)                       # (1, G*G, 2)
+    if rot is not None:
+        off = off @ rot.transpose(1, 2)
+    pts = centre[:, None, :] + radius[:, None, None] * off                  # (B, G*G, 2) NDC = grid_sample coords
+    # align_corners=False puts pixel centres at (2j + 1 - S) / S, the rasteriser's NDC
+    out = torch.nn.functional.grid_sample(img[:, None], pts[:, None], mode="bilinear", padding_mode="zeros",
+                                          align_corners=False)
+    return out.reshape(img.shape[0], grid, grid)
+
+
+@torch.no_grad()
+def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torch.Tensor, masks: torch.Tensor,
+                               max_roll: float = 60.0, roll_step: float = 15.0, image_size: int = 64,
+                               grid: int = 32, reach: float = 1.6, sigma: float = 1e-4):
+    """Each grid rotation turned about the viewing axis to the roll whose silhouette best matches each mask.
+
+    The grid (SPEC 1.4) has no in-plane rotation, but objects in photos are tilted (a perched bird's body, a
+    camera held askew); a grid view without the right roll explains a tilted outline with a wrong azimuth or
+    elevation instead. Rolling a camera rolls its silhouette in the image, so each grid view's template
+    silhouette is rendered once and compared with every mask at in-plane angles up to ``max_roll``, both resampled in
+    their moment frames (centroid, sqrt of the area): a dice score per (instance, view, roll) from one matrix
+    product. Scale and translation then match the mask's area and centroid in closed form.
+
+    Args:
+        verts: (V, 3) one shape; faces: (F, 3); q: (K, 4) grid rotations; masks: (N, S, S) target masks;
+        max_roll, roll_step: in-plane angles tried, degrees: every ``roll_step`` within +-``max_roll`` (a full
+            circle lets views of other sides match upside down); grid, reach: the moment-frame comparison's samples;
+        sigma: the template silhouettes' blur, a third of a pixel at 64 px so that their areas are a mask's.
+    Returns:
+        s (N, K), t (N, K, 2), q (N, K, 4) with ``q[n, k] = q_z(roll) q[k]``, and the dice score (N, K).
+    """
+    K = q.shape[0]
+    dt = verts.dtype
+    s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
+    proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=dt, device=verts.device), q)
+    alpha = soft_rasterize(proj, faces, image_size, sigma=sigma, cull_backfaces=True).alpha   # (K, S0, S0)
+    area_k, cen_k = image_moments(alpha)
+    area_m, cen_m = image_moments(masks.to(dt))
+    n_side = int(max_roll // roll_step)
+    phi = torch.deg2rad(torch.arange(-n_side, n_side + 1, dtype=dt, device=verts.device) * roll_step)
+    rolls = phi.numel()
+    c, s_ = torch.cos(phi), torch.sin(phi)
+    rot = torch.stack((torch.stack((c, -s_), -1), torch.stack((s_, c), -1)), -2)            # (R, 2, 2) image roll
+    # the rolled silhouette at offset u from its centroid is the unrolled one at rot^T u
+    T = moment_frame_samples(alpha.repeat_interleave(rolls, 0), cen_k.repeat_interleave(rolls, 0),
+                            area_k.sqrt().repeat_interleave(rolls, 0), rot.transpose(1, 2).repeat(K, 1, 1),
+                            grid, reach).reshape(K * rolls, -1)
+    M = moment_frame_samples(masks.to(dt), cen_m, area_m.sqrt(), None, grid, reach).reshape(masks.shape[0], -1)
+    dice = 2 * (M @ T.T) / ((M * M).sum(1, keepdim=True) + (T * T).sum(1)[None]).clamp_min(1e-8)
+    dice = dice.reshape(-1, K, rolls)
+    score, best = dice.max(-1)                                                               # (N, K)
+    ang = phi[best]
+    zero = torch.zeros_like(ang)
+    q_roll = quat_mul(quat_from_azelcr(zero, zero, ang), q[None].expand(masks.shape[0], -1, -1))
+    ratio = (area_m[:, None] / area_k[None].clamp_min(1e-8)).sqrt()
+    cen_rolled = (rot[best] @ cen_k[None, :, :, None].expand(masks.shape[0], -1, -1, -1))[..., 0]  # (N, K, 2)
+    t = cen_m[:, None, :] - ratio[..., None] * cen_rolled
+    return s0 * ratio, t, q_roll, score

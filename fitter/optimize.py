@@ -43,7 +43,7 @@ from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
-                              softmin_weights)
+                              silhouette_matched_cameras, softmin_weights)
 from fitter.preprocess import PreparedBatch
 from fitter.row_adam import RowAdam
 
@@ -136,9 +136,13 @@ class CollectionFitter:
         inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
         n_az, n_el = cfg.grid
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
-        s, t = moment_matched_scale_translation(self.full_verts(self.template_free), self.faces, q,
-                                                self.at_size(64).masks)
-        mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
+        verts, masks = self.full_verts(self.template_free), self.at_size(64).masks
+        if cfg.init_max_roll > 0:
+            s, t, q_n, _ = silhouette_matched_cameras(verts, self.faces, q, masks, max_roll=cfg.init_max_roll)
+            mp = Multiplex.from_cameras(s, t, q_n)
+        else:
+            s, t = moment_matched_scale_translation(verts, self.faces, q, masks)
+            mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
         return FitState(round=0, model=model, instances=inst, multiplex=mp)
 
     def _camera_optimisers(self, K: int, lr_rot: float) -> dict[str, RowAdam]:

@@ -39,6 +39,7 @@ __all__ = [
     "prepare",
     "prepare_sample",
     "implausible",
+    "outline_outliers",
 ]
 
 # Plausibility of a mask (:func:`implausible`). Each limit flags files that are almost always wrong (an inverted
@@ -335,6 +336,45 @@ def implausible(mask: np.ndarray, size: int, grey_fraction: float = 0.0) -> str 
         return (f"the object is {side:.0f} px across, too small to fit at {size} px "
                 f"(it would be magnified {size / side:.0f} times)")
     return None
+
+
+def outline_outliers(masks: torch.Tensor, min_instances: int = 8, spread: float = 5.0,
+                     max_dice: float = 0.7) -> list[tuple[int, float]]:
+    """Masks whose outline is unlike every other outline of the collection (a mask of the wrong object, a blob).
+
+    Each mask is resampled in its moment frame (centroid, sqrt of the area: :func:`fitter.multiplex.
+    moment_frame_samples`) and compared by dice with every other, the other turned by up to +-60 degrees.
+    Other views of the same category leave some neighbour alike; a mask whose best match lies more than
+    ``spread`` robust deviations (MAD) below the collection's median best match, and below ``max_dice`` (unusual
+    views of a small collection stay above it), is an outlier.
+
+    Args:
+        masks: (N, S, S) prepared masks in [0, 1].
+    Returns:
+        (row, best dice) of each outlier, worst first; none for fewer than ``min_instances`` masks.
+    """
+    from fitter.multiplex import image_moments, moment_frame_samples
+
+    n = masks.shape[0]
+    if n < min_instances:
+        return []
+    m = masks.double()
+    area, cen = image_moments(m)
+    phi = torch.deg2rad(torch.arange(-60.0, 61.0, 15.0, dtype=torch.float64))
+    c, s_ = torch.cos(phi), torch.sin(phi)
+    rot = torch.stack((torch.stack((c, -s_), -1), torch.stack((s_, c), -1)), -2)       # (R, 2, 2)
+    R = rot.shape[0]
+    base = moment_frame_samples(m, cen, area.sqrt(), None, 24, 1.6).reshape(n, -1)
+    turned = moment_frame_samples(m.repeat_interleave(R, 0), cen.repeat_interleave(R, 0),
+                                  area.sqrt().repeat_interleave(R, 0), rot.repeat(n, 1, 1), 24, 1.6).reshape(n * R, -1)
+    dice = 2 * (base @ turned.T) / ((base * base).sum(1, keepdim=True) + (turned * turned).sum(1)[None])
+    dice = dice.reshape(n, n, R).amax(-1)
+    dice.fill_diagonal_(-1.0)
+    best = dice.amax(1)
+    med = best.median()
+    mad = (best - med).abs().median().clamp_min(0.01)
+    out = [(int(i), float(best[i])) for i in torch.nonzero((best < med - spread * mad) & (best < max_dice)).flatten()]
+    return sorted(out, key=lambda x: x[1])
 
 
 def prepare(

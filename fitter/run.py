@@ -17,7 +17,7 @@ from fitter.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.optimize import CollectionFitter
 from fitter.outputs import FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint, write_run
-from fitter.preprocess import prepare
+from fitter.preprocess import outline_outliers, prepare
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,11 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     for what, why in skipped:
         log.warning("skipped %s: %s", what, why)
     skipped = list(col.skipped) + skipped
+    warnings_ = list(col.warnings)
+    for row, dice in outline_outliers(data.masks):
+        warnings_.append(f"mask of '{data.ids[row]}' is unlike every other outline of the collection (best dice "
+                         f"{dice:.2f}): a mask of another object? fitted anyway")
+        log.warning(warnings_[-1])
     gt_q = ground_truth_quats(col, data.ids, frame)
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress, gt_q=gt_q)
@@ -110,8 +115,8 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
                "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
                "rolled_back": rolled_back}
-    if col.warnings:
-        summary["warnings"] = list(col.warnings)
+    if warnings_:
+        summary["warnings"] = warnings_
     if evaluate and col.cameras:
         from fitter.metrics import evaluate_run
         metrics = evaluate_run(out, collection_dir, split)

@@ -183,3 +183,31 @@ def test_offset_cameras_identity_at_zero_and_rotate_by_the_offset_angle():
     torch.testing.assert_close(s1, s * torch.exp(d_scale))
     torch.testing.assert_close(t1, t + d_trans)
     torch.testing.assert_close(rotation_error_deg(q1, q), torch.rad2deg(d_rot.norm(dim=-1)))
+
+
+def test_silhouette_matched_cameras_recover_the_roll_scale_and_translation_of_a_tilted_view():
+    from deformable.cameras import multiplex_grid, project, quat_from_azelcr, quat_mul
+    from deformable.rasterizer import soft_rasterize
+    from deformable.template import icosphere
+    from fitter.multiplex import silhouette_matched_cameras
+
+    v, f = icosphere(3)
+    v = v * np.array([0.5, 1.0, 0.4])
+    v[:, 2] += 0.5 * np.clip(-v[:, 1] - 0.4, 0, None)  # a raised front: no view is its own 180-degree roll
+    verts, faces = torch.tensor(v, dtype=torch.float32), torch.tensor(f)
+    q = multiplex_grid(8, 5, None)
+    k = torch.tensor([13, 22, 6])
+    roll = torch.deg2rad(torch.tensor([45.0, -30.0, 60.0]))
+    zero = torch.zeros(3)
+    q_true = quat_mul(quat_from_azelcr(zero, zero, roll), q[k])
+    s_true, t_true = torch.tensor([0.6, 0.4, 0.5]), torch.tensor([[0.1, -0.2], [-0.3, 0.1], [0.0, 0.2]])
+    masks = (soft_rasterize(project(verts[None].expand(3, -1, -1), s_true, t_true, q_true), faces, 64,
+                            sigma=1e-5).alpha > 0.5).float()                  # binary, as a user's masks
+    s, t, q_n, score = silhouette_matched_cameras(verts, faces, q, masks)
+    rows = torch.arange(3)
+    assert float(score[rows, k].min()) > 0.97                                 # the true view, rolled, matches
+    assert float(rotation_error_deg(q_n[rows, k], q_true).max()) < 1.0       # rolls are multiples of 15 degrees
+    assert torch.allclose(s[rows, k], s_true, rtol=0.06)
+    assert torch.allclose(t[rows, k], t_true, atol=0.03)
+    # without the roll search the same views are 30 to 60 degrees off
+    assert float(rotation_error_deg(q[k], q_true).min()) > 29.0

@@ -148,3 +148,16 @@ def test_fit_collection_refuses_parallel_up_and_forward(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([str(tmp_path), "--up", "y", "--forward=-y"])  # a value starting with "-" needs the = form
     assert "different axes" in capsys.readouterr().err
+
+
+def test_frame_warning_flags_a_y_up_car_read_as_z_up_and_not_when_declared():
+    from deformable.frame import frame_warning
+    from deformable.template import icosphere
+
+    v, _ = icosphere(3)
+    v = v * np.array([0.4, 0.3, 1.0])                  # width x, height y, length z: a y-up, z-forward car
+    v[:, 1] = np.maximum(v[:, 1], -0.2)                 # flat underside: not mirror-symmetric in y
+    v[:, 2] += 0.3 * np.clip(v[:, 1], 0, None) ** 2     # cabin set back: not mirror-symmetric in z
+    assert frame_warning(v, TemplateFrame("y", "z")) is None
+    msg = frame_warning(v, TemplateFrame())
+    assert msg is not None and "--up y --forward z" in msg

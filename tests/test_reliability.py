@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import math
 import os
 from pathlib import Path
 
@@ -516,3 +517,30 @@ def test_fuzz_template_loader(tmp_path_factory, content, suffix):
         assert _named(e, path), e
     else:
         assert np.isfinite(t.verts).all() and t.n_faces > 0
+
+
+def test_an_outline_unlike_every_other_is_flagged_and_views_of_one_shape_are_not():
+    """The issue's 'outline far from the collection's typical shape': 12 views of one elongated shape at
+    different rolls, sizes and positions, and one cross-shaped mask (of another object)."""
+    from fitter.preprocess import outline_outliers
+
+    S = 64
+    yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64),
+                            indexing="ij")
+    masks = []
+    g = torch.Generator().manual_seed(0)
+    for k in range(12):
+        a = float(torch.rand((), generator=g)) * 1.0 - 0.5         # +-30 degrees
+        r = 10 + 8 * float(torch.rand((), generator=g))
+        cx, cy = 32 + 6 * float(torch.randn((), generator=g)), 32 + 6 * float(torch.randn((), generator=g))
+        u = (xx - cx) * math.cos(a) + (yy - cy) * math.sin(a)
+        v = -(xx - cx) * math.sin(a) + (yy - cy) * math.cos(a)
+        body = (u / r) ** 2 + (v / (0.45 * r)) ** 2 < 1
+        head = ((u + r) / (0.35 * r)) ** 2 + ((v + 0.4 * r) / (0.35 * r)) ** 2 < 1
+        masks.append((body | head).double())
+    cross = (((xx - 32).abs() < 4) & ((yy - 32).abs() < 22)) | (((yy - 32).abs() < 4) & ((xx - 32).abs() < 22))
+    masks.append(cross.double())
+    out = outline_outliers(torch.stack(masks))
+    assert [row for row, _ in out] == [12]
+    assert outline_outliers(torch.stack(masks[:12])) == []
+    assert outline_outliers(torch.stack(masks[:5])) == []                # too few to tell
