@@ -37,8 +37,9 @@ class FitConfig:
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
     # Each grid view starts at the roll (within +-init_max_roll degrees, 15-degree steps) whose template silhouette
     # best matches the mask (fitter.multiplex.silhouette_matched_cameras): the grid has no roll, but tilted
-    # objects (perched birds, askew cameras) need one. 0: none, the reference's grid.
-    init_max_roll: float = 60.0
+    # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: it finds the
+    # right view more often, but the suite's final errors did not improve across categories (bench/results).
+    init_max_roll: float = 0.0
     prune_to: int = 4
     prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
@@ -48,6 +49,11 @@ class FitConfig:
     # degrees mean error over seeds 0 / 1 against 6.4 / 10.4 for top-k; 40 keeps poor poses (14.4; fitter note).
     prune_min_angle: float = 20.0
     softmin_peakiness: float = 20.0  # SPEC 3
+    # Rounds before this one weigh the hypotheses by their mask loss alone, while the texture is learned from all
+    # of them: an early, still arbitrary texture otherwise picks one of the two exact silhouette twins (SPEC 1.6)
+    # and the instance's codes then adapt to the pick. 0: the pixel loss weighs from the start (the reference);
+    # 8 halved the bird's suite error but raised the horse's (bench/results/categories.md).
+    pixel_weights_round: int = 0
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)
     restart_collapse_deg: float = 10.0   # a hypothesis this close to a better one is re-seeded

@@ -221,7 +221,8 @@ class CollectionFitter:
     # ------------------------------------------------------------------------------------------------------------
     # one pass of the alternation
     # ------------------------------------------------------------------------------------------------------------
-    def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt) -> dict:
+    def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
+              weigh_pixels: bool = True) -> dict:
         cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
         d = self.at_size(size)
         K = mp.k
@@ -269,7 +270,7 @@ class CollectionFitter:
                     inst.tex_free[rows] += inst_opt["tex_free"].update(rows, tex_free.grad)
                 mp.mask_loss[rows] = lm.detach()
                 mp.pixel_loss[rows] = lp.detach()
-                mp.weights[rows] = softmin_weights(lm.detach(), lp.detach() if use_tex else None,
+                mp.weights[rows] = softmin_weights(lm.detach(), lp.detach() if use_tex and weigh_pixels else None,
                                                    cfg.softmin_peakiness)
                 best = mp.weights[rows].argmax(1)
                 i = torch.arange(B, device=self.device)
@@ -397,7 +398,7 @@ class CollectionFitter:
             for p in _progress(range(cfg.passes_per_round), self.progress, desc=f"round {r + 1}/{cfg.rounds} {size}px",
                                leave=False):
                 stats = self._pass(state, size, flip, cfg.seed * 1_000_003 + r * 101 + p, cam_opt, inst_opt,
-                                   shared_opt)
+                                   shared_opt, weigh_pixels=r >= cfg.pixel_weights_round)
             info = dict(stats)
             if r >= 1 and r % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = grow_basis(state.model, state.instances)

@@ -11,6 +11,7 @@ import torch
 from deformable import atomic
 from deformable.cameras import matrix_to_quat
 from deformable.frame import frame_warning
+from deformable.rasterizer import backend as rasterizer_backend
 from deformable.io import load_mesh
 from deformable.template import load_template
 from fitter.collection import CollectionError, load_collection
@@ -88,6 +89,8 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                          f"{dice:.2f}): a mask of another object? fitted anyway")
         log.warning(warnings_[-1])
     gt_q = ground_truth_quats(col, data.ids, frame)
+    rasteriser = rasterizer_backend(device)
+    log.info("rasteriser: %s", rasteriser)
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress, gt_q=gt_q)
     ckpt = out / "checkpoint.pt"
@@ -114,7 +117,7 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                "restarts_improved": int(sum(e["improved"] for e in state.restarts)),
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
                "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
-               "rolled_back": rolled_back}
+               "rolled_back": rolled_back, "rasteriser": rasteriser}
     if warnings_:
         summary["warnings"] = warnings_
     if evaluate and col.cameras:

@@ -124,3 +124,19 @@ def test_restarts_move_collapsed_hypotheses_and_the_local_stage_lowers_their_los
             assert k == 1 and float(rotation_error_deg(mp.q[n, k], before[n, k])) > 1.0
         losses[steps] = np.mean([e["loss_after"] for e in events])
     assert losses[10] < losses[0], losses
+
+
+@pytest.mark.parametrize("pixel_round", [0, 5])
+def test_softmin_weights_take_the_pixel_loss_from_pixel_weights_round_on(collection, tmp_path, pixel_round):
+    """Before ``pixel_weights_round`` the weights are the mask loss's softmin alone; from it on both losses'."""
+    from fitter.checkpoint import read_checkpoint
+    from fitter.multiplex import softmin_weights
+
+    run = tmp_path / "run"
+    cfg = small_config(rounds=1, passes_per_round=1, restarts=False, init_steps=(2,), pixel_weights_round=pixel_round)
+    fit_collection(collection, run, cfg, progress=False, report=False, evaluate=False, write_instances=False)
+    mp = read_checkpoint(run / "checkpoint.pt", "fit")[0]["multiplex"]
+    mask_only = softmin_weights(mp["mask_loss"], None, cfg.softmin_peakiness)
+    both = softmin_weights(mp["mask_loss"], mp["pixel_loss"], cfg.softmin_peakiness)
+    assert not torch.allclose(mask_only, both, atol=1e-3)  # the pixel loss does change the weights here
+    assert torch.allclose(mp["weights"], mask_only if pixel_round > 0 else both, atol=1e-6)
