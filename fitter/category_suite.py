@@ -344,12 +344,17 @@ def _shade(V_rest, V, F, cam, H, W, albedo_fn, light, ambient, background):
 # Collections
 # ----------------------------------------------------------------------------------------------------------------
 def _normalised_template(path: Path, frame: TemplateFrame) -> tuple[np.ndarray, np.ndarray]:
-    """The file's mesh in cmfit's frame, centred on its bounding box and scaled to largest extent 2."""
+    """The file's own mesh in cmfit's frame, centred and scaled as the fitter will centre and scale it.
+
+    The fitter writes its meshes in its template's frame (:func:`deformable.template.load_template`: the vertex
+    mean off the mirror axis, the mirror plane on it, largest extent 2); the ground truth is put in the same
+    place so that shape errors measure shape, not a shift of the origin.
+    """
+    from deformable.template import load_template
+
     verts, faces = load_mesh(path)
-    X = frame.points_from_file(verts)
-    X = X - 0.5 * (X.min(0) + X.max(0))
-    X[:, 0] -= np.median(X[:, 0])  # the mirror plane through the middle of the vertex set
-    return X * (2.0 / float(np.ptp(X, axis=0).max())), faces
+    tmpl = load_template(path, frame=frame)
+    return tmpl.scale * (frame.points_from_file(verts) - tmpl.centre), faces
 
 
 def _photos(data_dir: Path) -> list[np.ndarray]:
