@@ -60,11 +60,7 @@ class Multiplex:
                   dtype=torch.float32, device=None) -> "Multiplex":
         """Grid rotations for every instance with the given (N, K) scales and (N, K, 2) translations."""
         q = multiplex_grid(n_az, n_el, elevation, dtype=dtype, device=device)
-        k = q.shape[0]
-        z = torch.zeros(n, k, dtype=dtype, device=device)
-        return cls(s=s.clone(), t=t.clone(), q=q.expand(n, -1, -1).clone(), mask_loss=z.clone(), pixel_loss=z.clone(),
-                   weights=torch.full((n, k), 1.0 / k, dtype=dtype, device=device),
-                   poor_rounds=torch.zeros(n, k, dtype=torch.long, device=device))
+        return cls.from_cameras(s.to(dtype), t.to(dtype), q.expand(n, -1, -1))
 
     @classmethod
     def from_cameras(cls, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor) -> "Multiplex":
