@@ -117,6 +117,9 @@ class FitConfig:
     seed: int = 0
     padding: float = 0.05
     template_subdivisions: int = 3
+    # The working resolution: a file with more vertices is fitted on its shrink-wrap (642 at level 3), so a fit's
+    # cost does not follow the file's density (``--file-meshes`` carries the fit back onto the file's mesh).
+    template_max_verts: int = 800
     extra: dict = field(default_factory=dict)
 
     @property

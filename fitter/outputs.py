@@ -7,6 +7,9 @@
     RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry
     RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
     RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, and notes
+    RUN/model/mean_file.obj, RUN/instances_file/<id>.obj
+                              optional (``fit_collection(file_meshes=True)``, ``--file-meshes``): the template
+                              file's own mesh carried by each fitted deformation (:func:`write_file_meshes`)
     RUN/config.json, RUN/log.jsonl (one line per round), RUN/restarts.json, RUN/skipped.json
     RUN/checkpoint.pt         resumable state (after every round; checksummed and fingerprinted, fitter.checkpoint)
 
@@ -35,14 +38,15 @@ import torch
 from deformable import atomic
 from deformable.cameras import PixelCamera
 from deformable.frame import TemplateFrame
-from deformable.io import save_obj
+from deformable.io import load_mesh, save_obj
+from deformable.transfer import bind_to_surface, interpolate, transfer
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
 from fitter.collection import read_cameras_json, write_cameras_json
 from fitter.model import instance_shapes, instance_textures
 
 __all__ = ["save_checkpoint", "load_checkpoint", "fit_fingerprint", "instance_meshes", "pixel_cameras", "write_run",
            "load_run_model", "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file",
-           "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json"]
+           "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes"]
 
 log = logging.getLogger(__name__)
 
@@ -323,7 +327,9 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
         "shrink_wrap": None if wrap is None else {
             "mean_dist": wrap.mean_dist, "max_dist": wrap.max_dist, "mean_dist_back": wrap.mean_dist_back,
             "max_dist_back": wrap.max_dist_back, "area_cv": wrap.area_cv},
-        "notes": list(tmpl.notes)}, indent=1)
+        "notes": list(tmpl.notes),
+        "outputs_at": "working mesh" + (" (the file's mesh is not kept: see notes)" if tmpl.homogenised else "")},
+        indent=1)
     if write_instances:
         (out / "instances").mkdir(exist_ok=True)
         for start in range(0, len(ids), 64):
@@ -396,3 +402,50 @@ def read_run_cameras(run_dir: str | Path, frame: str = "model") -> dict[str, Pix
         return cams
     tf = load_run_frame(run_dir)
     return {i: camera_from_file(c, tf) for i, c in cams.items()}
+
+
+def write_file_meshes(out: Path, fitter, state, ids: list[str], config, write_instances: bool = True) -> dict | None:
+    """The template file's own mesh, deformed as each fit: ``model/mean_file.obj`` and ``instances_file/<id>.obj``.
+
+    The fit works on a mesh of bounded size (a dense or open file is replaced by its shrink-wrap,
+    :func:`deformable.template.load_template`). Here every vertex of the file's mesh is bound to the working mesh
+    (:mod:`deformable.transfer`) and carried by the mean shape and each instance's shape, in the same frame and
+    scale as the RUN's other meshes, textured through the interpolated UV sphere points. ``template.json`` records
+    it under ``file_meshes``.
+
+    Returns:
+        What was written (vertex and face counts, the largest offset of a file vertex from the working surface in
+        template units), or None when the template is the file's mesh itself (nothing to carry).
+    """
+    out = Path(out)
+    tmpl = fitter.template
+    if not tmpl.homogenised:
+        log.info("file meshes: the template is the file's mesh itself; model/mean.obj and instances/ are it")
+        return None
+    frame = config.template_frame
+    v_file, f_file = load_mesh(tmpl.source)
+    points = (frame.points_from_file(v_file) - tmpl.centre) * tmpl.scale
+    faces = tmpl.faces
+    binding = bind_to_surface(points, tmpl.verts, faces)
+    sphere = interpolate(binding, tmpl.sphere, faces)
+    sphere /= np.maximum(np.linalg.norm(sphere, axis=1, keepdims=True), 1e-12)
+    to_file = frame.points_to_file
+    model = state.model
+    mean_full = fitter.full_verts(model.mean.detach()[None])[0].cpu().double().numpy()
+    save_obj(out / "model" / "mean_file.obj", to_file(transfer(binding, mean_full, faces)), f_file,
+             texture=torch.sigmoid(model.tex_mean.detach()).permute(1, 2, 0).cpu().numpy(), sphere=sphere)
+    if write_instances:
+        for start in range(0, len(ids), 64):
+            rows = torch.arange(start, min(start + 64, len(ids)), device=state.instances.coef.device)
+            verts, uv = instance_meshes(fitter, state, rows)
+            carried = transfer(binding, verts.detach().cpu().double().numpy(), faces)
+            for j, r in enumerate(rows.tolist()):
+                save_obj(out / "instances_file" / f"{ids[r]}.obj", to_file(carried[j]), f_file,
+                         texture=uv[j].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
+    info = {"vertices": int(len(v_file)), "faces": int(len(f_file)), "instances": bool(write_instances),
+            "max_offset": float(np.linalg.norm(binding.offset, axis=1).max())}
+    meta = json.loads((out / "template.json").read_text())
+    meta["file_meshes"] = info
+    meta["outputs_at"] = "working mesh, and the file's mesh carried by each fit (model/mean_file.obj, instances_file/)"
+    atomic.write_json(out / "template.json", meta, indent=1)
+    return info

@@ -17,7 +17,8 @@ from deformable.template import load_template
 from fitter.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.optimize import CollectionFitter
-from fitter.outputs import FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint, write_run
+from fitter.outputs import (FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint,
+                            write_file_meshes, write_run)
 from fitter.preprocess import outline_outliers, prepare
 
 log = logging.getLogger(__name__)
@@ -44,11 +45,12 @@ def ground_truth_quats(col, ids: list[str], frame) -> torch.Tensor | None:
 def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitConfig | None = None,
                    template: str | Path | None = None, split: str | None = None, device: str = "cpu",
                    resume: bool = False, write_instances: bool = True, evaluate: bool = True, report: bool = True,
-                   progress: bool = True, keep_implausible: bool = False) -> dict:
+                   progress: bool = True, keep_implausible: bool = False, file_meshes: bool = False) -> dict:
     """Fit a collection and write the RUN folder (see :mod:`fitter.outputs`).
 
     Implausible masks (:func:`fitter.preprocess.implausible`) are skips unless ``keep_implausible``. A malformed
-    cameras.json only costs the evaluation. ``resume`` refuses a checkpoint of another template, collection or
+    cameras.json only costs the evaluation. ``file_meshes`` also writes the template file's own mesh carried by
+    each fit when the fit worked on its shrink-wrap (:func:`fitter.outputs.write_file_meshes`). ``resume`` refuses a checkpoint of another template, collection or
     settings (its fingerprint) and one further along than ``config.rounds``.
 
     Returns:
@@ -72,7 +74,8 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         frame = config.template_frame
     except ValueError as e:
         raise CollectionError(f"template frame: {e}") from None
-    tmpl = load_template(template_path, subdivisions=config.template_subdivisions, frame=frame)
+    tmpl = load_template(template_path, subdivisions=config.template_subdivisions, max_verts=config.template_max_verts,
+                         frame=frame)
     for note in tmpl.notes:
         log.info("template %s: %s", template_path, note)
     hint = frame_warning(load_mesh(template_path)[0], frame)
@@ -111,6 +114,8 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     state = fitter.fit(state, on_round=on_round)
     rolled_back = write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances,
                             last_finite=last_finite)
+    if file_meshes:
+        write_file_meshes(out, fitter, state, data.ids, config, write_instances=write_instances)
     summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(data.ids), "skipped": len(skipped), "split": split,
                "seconds": round(time.time() - t_start, 1), "rounds": state.round,
                "restarts": len(state.restarts),

@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-restarts", action="store_true", help="disable nlopt restarts")
     p.add_argument("--no-instances", action="store_true", help="skip writing instances/<id>.obj")
     p.add_argument("--no-report", action="store_true", help="skip report.html")
+    p.add_argument("--file-meshes", action="store_true",
+                   help="also write the template file's own mesh deformed as each fit (model/mean_file.obj, "
+                        "instances_file/) when the fit worked on its shrink-wrap")
     p.add_argument("--keep-implausible", action="store_true",
                    help="fit instances whose mask looks wrong (inverted, all-object, a photo, a few pixels) instead "
                         "of skipping them; they are still warned about")
@@ -89,7 +92,8 @@ def main(argv=None) -> int:
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")
     summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split, device=a.device,
                              resume=a.resume, write_instances=not a.no_instances, report=not a.no_report,
-                             progress=not a.quiet, keep_implausible=a.keep_implausible)
+                             progress=not a.quiet, keep_implausible=a.keep_implausible,
+                             file_meshes=a.file_meshes)
     print(json.dumps(summary, indent=2))
     print(f"wrote {out}")
     return 0

@@ -539,3 +539,39 @@ def test_an_outline_unlike_every_other_is_flagged_and_views_of_one_shape_are_not
     assert [row for row, _ in out] == [12]
     assert outline_outliers(torch.stack(masks[:12])) == []
     assert outline_outliers(torch.stack(masks[:5])) == []                # too few to tell
+
+
+def test_a_replaced_template_is_said_in_run_template_json_and_the_report(col, tmp_path):
+    # an open box (one face removed) is not a closed surface: the fitter replaces it by its shrink-wrap
+    import trimesh
+    box = trimesh.creation.box(extents=(1.0, 1.6, 0.8)).subdivide().subdivide()
+    box.update_faces(np.arange(len(box.faces)) != 0)
+    box.export(tmp_path / "open_box.obj")
+    run = tmp_path / "run"
+    _fit(col, run, template=tmp_path / "open_box.obj", report=True)
+    info = json.loads((run / "template.json").read_text())
+    assert info["homogenised"] and info["shrink_wrap"]["mean_dist"] >= 0
+    assert any("not a closed genus-0 surface" in n for n in info["notes"]), info["notes"]
+    page = (run / "report.html").read_text()
+    assert "<h3>template.json</h3>" in page and "not a closed genus-0 surface" in page
+
+
+def test_a_dense_template_is_fitted_at_the_working_resolution_and_carried_back_to_the_file(col, tmp_path):
+    # a closed, symmetric ellipsoid denser than template_max_verts: fitted on its wrap, then its own mesh written
+    v, f = icosphere(3)                                       # 642 vertices
+    save_obj(tmp_path / "dense.obj", v * np.asarray((1.0, 1.6, 0.8)), f)
+    run = tmp_path / "run"
+    _fit(col, run, tiny_config(template_max_verts=200), template=tmp_path / "dense.obj", write_instances=True,
+         file_meshes=True)
+    info = json.loads((run / "template.json").read_text())
+    assert info["homogenised"] and info["vertices"] == 42          # level-1 wrap of tiny_config
+    assert any("642 vertices > max_verts=200" in n for n in info["notes"])
+    assert info["file_meshes"]["vertices"] == 642 and info["file_meshes"]["max_offset"] < 0.2
+    from deformable.io import load_mesh
+    from fitter.metrics import point_mesh_distance
+    for name, working in (("model/mean_file.obj", "model/mean.obj"), ("instances_file/i0.obj", "instances/i0.obj")):
+        fv, ff = load_mesh(run / name)
+        assert fv.shape == (642, 3) and np.array_equal(ff, f) and np.isfinite(fv).all()
+        # the carried file mesh lies around the fitted working surface as the file lies around its wrap
+        wv, wf = load_mesh(run / working)
+        assert np.abs(point_mesh_distance(fv, wv, wf)).max() <= info["file_meshes"]["max_offset"] + 1e-3
