@@ -305,6 +305,37 @@ def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def icosphere_level(faces: np.ndarray) -> int | None:
+    """The icosphere level whose faces ``faces`` are (as :func:`icosphere` makes them, either orientation), else None.
+
+    A homogenised template keeps the icosphere's vertex order and faces, so it has every coarser level inside it:
+    level ``l``'s vertices are the first ``10 * 4^l + 2`` (subdivision appends the midpoints).
+    """
+    n = faces.shape[0]
+    level = int(round(np.log(max(n, 1) / 20) / np.log(4))) if n >= 20 else -1
+    if level < 0 or 20 * 4 ** level != n or level > 7:
+        return None
+    ref = icosphere(level)[1]
+    return level if (np.array_equal(faces, ref) or np.array_equal(faces, ref[:, ::-1])) else None
+
+
+def coarse_faces(faces: np.ndarray, level: int) -> np.ndarray | None:
+    """Faces of icosphere level ``level`` over the first vertices of an icosphere-ordered mesh (same orientation).
+
+    Args:
+        faces: (F, 3) faces of an icosphere level ``L >= level`` (:func:`icosphere_level`).
+    Returns:
+        (20 * 4^level, 3) faces indexing the first ``10 * 4^level + 2`` vertices, or None when ``faces`` are not
+        icosphere faces or ``level`` is not coarser.
+    """
+    full = icosphere_level(faces)
+    if full is None or not 0 <= level < full:
+        return None
+    ref = icosphere(full)[1]
+    coarse = icosphere(level)[1]
+    return coarse.copy() if np.array_equal(faces, ref) else coarse[:, ::-1].copy()
+
+
 def shrink_wrap(
     verts: np.ndarray,
     faces: np.ndarray,

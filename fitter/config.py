@@ -40,6 +40,9 @@ class FitConfig:
     # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: it finds the
     # right view more often, but the suite's final errors did not improve across categories (bench/results).
     init_max_roll: float = 0.0
+    # The initialisation renders a homogenised template's coarser icosphere level where its faces would be
+    # sub-pixel (CollectionFitter.init_faces): the same silhouettes within the blur, at a fraction of the cost.
+    init_level_of_detail: bool = False
     prune_to: int = 4
     prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
@@ -54,6 +57,10 @@ class FitConfig:
     # and the instance's codes then adapt to the pick. 0: the pixel loss weighs from the start (the reference);
     # 8 halved the bird's suite error but raised the horse's (bench/results/categories.md).
     pixel_weights_round: int = 0
+    # The pixel loss that weighs the hypotheses renders the category's mean texture (codes zero), not the
+    # instance's own: the instance's codes are fitted under its current best camera and so favour it, whereas the
+    # mean texture is learned from the whole collection and can tell two silhouette twins apart.
+    category_texture_weights: bool = False
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)
     restart_collapse_deg: float = 10.0   # a hypothesis this close to a better one is re-seeded

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -36,7 +37,7 @@ import torch
 
 from deformable.cameras import multiplex_grid, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
-from deformable.template import Template
+from deformable.template import Template, coarse_faces, icosphere_level
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
@@ -100,6 +101,7 @@ class CollectionFitter:
         self._sizes: dict[int, PreparedBatch] = {data.size: self.data}
         self.gt_q = None if gt_q is None else gt_q.to(self.device, self.dtype)
         self.n = len(data.ids)
+        self._init_faces: dict[int, torch.Tensor] = {}
 
     # ------------------------------------------------------------------------------------------------------------
     # data and shapes
@@ -193,6 +195,25 @@ class CollectionFitter:
         perm = torch.randperm(self.n, generator=g).to(self.device)
         return list(perm.split(max(1, n_per_batch)))
 
+    def init_faces(self, size: int) -> torch.Tensor:
+        """The faces the mask-only initialisation renders at ``size`` pixels.
+
+        With ``init_level_of_detail`` and an icosphere-ordered (homogenised) template: the coarsest icosphere level
+        inside it with at least about 2 pixels per visible face. The blur is fixed in pixels, so a sub-pixel face
+        costs the rasteriser as much as a large one while changing the silhouette by less than the blur.
+        """
+        level = icosphere_level(self.template.faces) if self.cfg.init_level_of_detail else None
+        if level is None:
+            return self.faces
+        # about half the surface is seen, covering about half the crop: 0.5 S^2 / (10 * 4^l) >= 2
+        want = max(0, int(math.floor(math.log(max(size, 1) ** 2 / 40.0, 4))))
+        if want >= level:
+            return self.faces
+        if want not in self._init_faces:
+            self._init_faces[want] = torch.as_tensor(coarse_faces(self.template.faces, want), dtype=torch.long,
+                                                     device=self.device)
+        return self._init_faces[want]
+
     def initialise_multiplex(self, state: FitState) -> None:
         """Stage A: all hypotheses descend the mean shape's (initially the template's) silhouette loss, coarse to fine."""
         cfg, mp = self.cfg, state.multiplex
@@ -202,11 +223,12 @@ class CollectionFitter:
         per_batch = max(1, cfg.init_batch_renders // K)
         for size, steps in zip(cfg.init_sizes, cfg.init_steps):
             d = self.at_size(size)
+            faces = self.init_faces(size)
             for step in _progress(range(steps), self.progress, desc=f"multiplex init {size}px", leave=False):
                 for rows in self._batches(per_batch, cfg.seed * 7919 + step + 1000 * size):
                     d_rot, d_trans, d_scale = self.camera_offsets(len(rows), K)
                     s, t, q = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
-                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), self.faces, s, t, q, size,
+                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), faces, s, t, q, size,
                                                  self.sigma(size), cfg.gamma, cull_backfaces=cfg.cull_backfaces)
                     lm = mask_loss(alpha, d.masks[rows, None], d.dts[rows, None])
                     lm.sum().backward()
@@ -255,6 +277,13 @@ class CollectionFitter:
                 face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
             lm, lp, alpha = self._hypothesis_losses(v_mix, s_cam, t_cam, q_cam, face_tex, d, rows, size, flip)
             lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
+            lp_weigh = lp.detach()
+            if use_tex and weigh_pixels and cfg.category_texture_weights:
+                with torch.no_grad():
+                    uv0 = instance_textures(model.tex_mean, model.tex_basis, torch.zeros_like(code), None)
+                    ft0 = sample_face_textures(uv0, self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
+                    _, lp_weigh, _ = self._hypothesis_losses(v_cam, s_cam.detach(), t_cam.detach(), q_cam.detach(),
+                                                             ft0, d, rows, size, flip)
             reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
             total = (lk.sum() + reg * B) / self.n
             total.backward()
@@ -269,8 +298,8 @@ class CollectionFitter:
                 if tex_free is not None:
                     inst.tex_free[rows] += inst_opt["tex_free"].update(rows, tex_free.grad)
                 mp.mask_loss[rows] = lm.detach()
-                mp.pixel_loss[rows] = lp.detach()
-                mp.weights[rows] = softmin_weights(lm.detach(), lp.detach() if use_tex and weigh_pixels else None,
+                mp.pixel_loss[rows] = lp_weigh
+                mp.weights[rows] = softmin_weights(lm.detach(), lp_weigh if use_tex and weigh_pixels else None,
                                                    cfg.softmin_peakiness)
                 best = mp.weights[rows].argmax(1)
                 i = torch.arange(B, device=self.device)

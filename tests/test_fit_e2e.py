@@ -140,3 +140,76 @@ def test_softmin_weights_take_the_pixel_loss_from_pixel_weights_round_on(collect
     both = softmin_weights(mp["mask_loss"], mp["pixel_loss"], cfg.softmin_peakiness)
     assert not torch.allclose(mask_only, both, atol=1e-3)  # the pixel loss does change the weights here
     assert torch.allclose(mp["weights"], mask_only if pixel_round > 0 else both, atol=1e-6)
+
+
+@pytest.mark.parametrize("category", [False, True])
+def test_hypotheses_are_weighed_by_the_category_texture_when_asked(collection, category):
+    """``category_texture_weights``: the pixel loss in the softmin renders the mean texture (codes zero)."""
+    from deformable.template import load_template
+    from deformable.uv import sample_face_textures
+    from fitter.collection import load_collection
+    from fitter.model import instance_textures
+    from fitter.multiplex import softmin_weights
+    from fitter.optimize import CollectionFitter
+    from fitter.preprocess import prepare
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(4, 2), category_texture_weights=category, freeze_shared=True, flip_texture=False)
+    data, _ = prepare(col, col.subset("all")[:6], size=32, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    inst = state.instances
+    inst.tex_code.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(0))  # codes far from the mean texture
+    cam, io, shared = (fitter._camera_optimisers(state.multiplex.k, 0.0), fitter._instance_optimisers(state),
+                       fitter._shared_optimiser(state.model))
+    for o in (*cam.values(), *io.values()):
+        o.lr = 0.0                                        # the pass then leaves the state as it found it
+    fitter._pass(state, 32, False, 0, cam, io, shared)
+    mp, model, n = state.multiplex, state.model, fitter.n
+    rows = torch.arange(n)
+    verts = fitter.full_verts(model.mean.detach())[None, None].expand(n, mp.k, -1, -1)
+    code = torch.zeros_like(inst.tex_code) if category else inst.tex_code
+    with torch.no_grad():
+        ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, code, None), fitter.texel_uv)
+        _, lp, _ = fitter._hypothesis_losses(verts, mp.s, mp.t, mp.q, ft[:, None].expand(n, mp.k, -1, -1, -1),
+                                             fitter.at_size(32), rows, 32, False)
+    torch.testing.assert_close(mp.pixel_loss, lp, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(mp.weights, softmin_weights(mp.mask_loss, lp, cfg.softmin_peakiness), atol=1e-5,
+                               rtol=1e-4)
+
+
+def test_the_initialisation_renders_a_coarser_level_where_faces_are_sub_pixel():
+    """init_level_of_detail: level 2 (320 faces) at 32 px for a level-3 template, the full mesh at 64 px; its
+    outlines match the full mesh's."""
+    import dataclasses
+
+    from deformable.template import icosphere, load_template
+    from deformable.io import save_obj
+    from fitter.losses import soft_iou
+    from fitter.multiplex import render_hypotheses
+    from fitter.optimize import CollectionFitter
+
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        v, f = icosphere(2)
+        save_obj(Path(tmp) / "t.obj", v * np.array([0.6, 1.5, 0.8]), f)
+        tmpl = load_template(Path(tmp) / "t.obj", homogenise="always", subdivisions=3)
+    cfg = dataclasses.replace(small_config(), init_level_of_detail=True)
+    fitter = CollectionFitter.__new__(CollectionFitter)      # only the mesh helpers are used
+    fitter.cfg, fitter.template, fitter.device = cfg, tmpl, torch.device("cpu")
+    fitter.faces = torch.as_tensor(tmpl.faces)
+    fitter._init_faces = {}
+    assert fitter.init_faces(32).shape[0] == 320 and fitter.init_faces(64) is fitter.faces
+    fitter.cfg = dataclasses.replace(cfg, init_level_of_detail=False)
+    assert fitter.init_faces(32) is fitter.faces
+    verts = torch.as_tensor(tmpl.verts, dtype=torch.float32)[None].expand(8, -1, -1)
+    q = torch.nn.functional.normalize(torch.randn(8, 1, 4, generator=torch.Generator().manual_seed(0)), dim=-1)
+    s, t = torch.full((8, 1), 0.7), torch.zeros(8, 1, 2)
+    sig = cfg.sigma * 16
+    full, _ = render_hypotheses(verts, fitter.faces, s, t, q, 32, sig, cfg.gamma)
+    coarse, _ = render_hypotheses(verts, torch.as_tensor(fitter._init_faces[2]), s, t, q, 32, sig, cfg.gamma)
+    # the same outline; the soft edge is a little thinner (fewer faces add up in SoftRas's aggregate)
+    assert float(soft_iou((coarse[:, 0] > 0.5).float(), (full[:, 0] > 0.5).float()).min()) > 0.93
+    assert float((coarse - full).abs().mean()) < 0.05

@@ -14,6 +14,7 @@ from deformable.template import (
     homogenise,
     icosphere,
     load_template,
+    _signed_volume,
     mesh_stats,
     shrink_wrap,
 )
@@ -288,3 +289,23 @@ def test_real_boot_homogenises_about_its_own_axis():
     _check_wrap_quality(t, msg)
     assert t.shrinkwrap.area_cv < 0.6, msg
     assert "genus" in " ".join(t.notes)
+
+
+def test_a_homogenised_template_holds_its_coarser_icosphere_levels(tmp_path):
+    from deformable.template import coarse_faces, icosphere_level
+
+    v, f = icosphere(3)
+    assert icosphere_level(f) == 3 and icosphere_level(f[:, ::-1]) == 3
+    assert icosphere_level(f[1:]) is None and icosphere_level(np.roll(f, 1, axis=0)) is None
+    trimesh.creation.torus(major_radius=1.0, minor_radius=0.4).export(tmp_path / "torus.ply")
+    t = load_template(tmp_path / "torus.ply", subdivisions=3)           # homogenised: icosphere-ordered
+    assert icosphere_level(t.faces) == 3
+    for level in (1, 2):
+        c = coarse_faces(t.faces, level)
+        n_v = 10 * 4 ** level + 2
+        assert c.shape == (20 * 4 ** level, 3) and c.max() == n_v - 1
+        # the coarse mesh over the wrap's first vertices is closed and faces outward like the template
+        st = mesh_stats(t.verts[:n_v], c)
+        assert st["watertight"] and st["consistent"] and st["euler"] == 2
+        assert _signed_volume(t.verts[:n_v], c) > 0
+    assert coarse_faces(t.faces, 3) is None and coarse_faces(icosphere(2)[1][1:], 1) is None
