@@ -17,9 +17,9 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable, Mapping
 
-__all__ = ["UsageError", "add_common", "entry", "run", "read_json", "config_from_file", "setup_logging"]
+__all__ = ["UsageError", "add_common", "entry", "run", "read_json", "config_from_file", "given", "setup_logging"]
 
 
 class UsageError(ValueError):
@@ -116,3 +116,23 @@ def config_from_file(path: str | Path, from_json: Callable[[dict], object]):
         return from_json(d)
     except (TypeError, ValueError) as e:
         raise UsageError(f"{path}: {e}") from None
+
+
+def given(args: argparse.Namespace, names: Iterable[str] | Mapping[str, str]) -> dict:
+    """The settings among ``names`` that the command line gave, as ``{config field: value}``.
+
+    Every script follows one rule: a ``--config`` file's values replace the dataclass defaults, and options given
+    on the command line replace both. An option that maps to a config field is therefore declared with
+    ``default=argparse.SUPPRESS``: argparse then leaves it out of ``args`` unless it was typed, so a value equal to
+    the default (``--epochs 960``) still overrides a config file's (240).
+
+    Args:
+        args: the parsed command line.
+        names: argparse destinations that are config fields of the same name, or ``{destination: field}``.
+
+    Returns:
+        ``{field: value}`` for the destinations present in ``args``.
+    """
+    fields = names if isinstance(names, Mapping) else {n: n for n in names}
+    present = vars(args)
+    return {field: present[dest] for dest, field in fields.items() if dest in present}

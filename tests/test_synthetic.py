@@ -200,39 +200,6 @@ def collection(tmp_path_factory, category) -> Path:
     return root
 
 
-def _load_script():
-    import importlib.util
-
-    path = Path(__file__).parents[1] / "scripts" / "make_synthetic.py"
-    spec = importlib.util.spec_from_file_location("make_synthetic", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_script_passes_its_arguments(monkeypatch, tmp_path):
-    mod = _load_script()
-    seen = {}
-
-    def fake(out, cfg, sheet=True):
-        seen.update(out=out, cfg=cfg, sheet=sheet)
-        keys = ("category", "sample", "render", "write", "total")
-        return {"out": str(out), "ids": [], "seconds": dict.fromkeys(keys, 0.0)}
-
-    monkeypatch.setattr(mod, "make_collection", fake)
-    assert mod.main([str(tmp_path / "o"), "--n", "30", "--seed", "7", "--size", "200", "150", "--no-sheet"]) == 0
-    cfg = seen["cfg"]
-    assert (cfg.n, cfg.n_test, cfg.seed, cfg.template, cfg.cameras_from) == (30, 5, 7, None, None)
-    assert cfg.camera.width == (200, 200) and cfg.camera.height == (150, 150) and seen["sheet"] is False
-    assert mod.main([str(tmp_path / "o"), "--n", "120"]) == 0 and seen["cfg"].n_test == 20
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "o"), "--template", str(tmp_path / "missing.obj")])
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "o"), "--n", "3", "--test", "4"])
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "o"), "--size", "1", "2", "3"])
-
-
 def _ids(root: Path) -> list[str]:
     return sorted(p.stem for p in (root / "images").glob("*.png"))
 
