@@ -1,11 +1,12 @@
 """Every script's command line -> settings, without running a fit: a ``--config`` file replaces the defaults and
-options typed on the command line replace it."""
+options typed on the command line replace it; the console scripts of pyproject.toml resolve to the scripts' mains."""
 from __future__ import annotations
 
 import importlib
 import importlib.util
 import json
 import sys
+import tomllib
 from pathlib import Path
 
 import cv2
@@ -20,7 +21,9 @@ from learn.train import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SCRIPTS = ("fit_collection", "evaluate", "make_masks", "make_synthetic", "amortize", "predict", "compare")
+SCRIPTS = {"fit_collection": "cmfit-fit", "evaluate": "cmfit-evaluate", "make_masks": "cmfit-masks",
+           "make_synthetic": "cmfit-synthetic", "amortize": "cmfit-amortize", "predict": "cmfit-predict",
+           "compare": "cmfit-compare"}
 
 
 def _write(path: Path, d: dict) -> Path:
@@ -262,6 +265,20 @@ def test_synthetic_main_passes_its_arguments(monkeypatch, tmp_path):
 # ----------------------------------------------------------------------------------------------------------------
 # console scripts and scripts/*.py
 # ----------------------------------------------------------------------------------------------------------------
+def test_every_script_has_a_console_script_that_resolves_to_its_main():
+    entry_points = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert set(entry_points) == set(SCRIPTS.values())
+    assert sorted(p.stem for p in (ROOT / "scripts").glob("*.py")) == sorted(SCRIPTS)
+    for script, name in SCRIPTS.items():
+        module, _, attr = entry_points[name].partition(":")
+        main = getattr(importlib.import_module(module), attr)
+        assert callable(main)
+        spec = importlib.util.spec_from_file_location(f"cli_script_{script}", ROOT / "scripts" / f"{script}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        assert mod.main is main, script
+
+
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_help_of_every_script(name, monkeypatch, capsys):
     spec = importlib.util.spec_from_file_location(f"cli_help_{name}", ROOT / "scripts" / f"{name}.py")
