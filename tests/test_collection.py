@@ -22,13 +22,6 @@ from fitter.collection import (
     write_cameras_json,
 )
 
-DATA = Path(__file__).parents[1] / ".." / "shared" / "data"
-
-
-def _need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"third-party data not available: {path} (only on the project's machines)")
-    return path
 
 
 def _rot(ax: float, ay: float, az: float) -> np.ndarray:
@@ -297,8 +290,8 @@ def test_cub_bad_mat_file(tmp_path):
         load_collection(tmp_path)
 
 
-def test_read_real_cub_sfm():
-    path = _need(DATA / "cub_sfm" / "anno_train.mat")
+def test_read_real_cub_sfm(need_data):
+    path = need_data("cub_sfm", "anno_train.mat")
     cams = read_cub_sfm(path)
     assert len(cams) == 5964
     raw = scipy.io.loadmat(str(path), struct_as_record=False, squeeze_me=True)["sfm_anno"]
@@ -313,8 +306,8 @@ def test_read_real_cub_sfm():
     assert all(c.s > 0 for c in cams)
 
 
-def test_real_shoes_collection_loads():
-    root = _need(DATA / "collections" / "shoes10")
+def test_real_shoes_collection_loads(need_data):
+    root = need_data("collections", "shoes10")
     col = load_collection(root)
     assert len(col.ids) == 10 and not col.skipped and col.cameras == {} and col.splits == {}
     s = col.load(col.ids[0])

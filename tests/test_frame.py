@@ -16,11 +16,9 @@ from deformable.cameras import PixelCamera, quat_to_matrix, random_rotation_quat
 from deformable.frame import AXES, TemplateFrame, frame_rotation  # noqa: E402
 from deformable.io import save_obj  # noqa: E402
 from deformable.template import load_template  # noqa: E402
-from fitter.category_suite import SUITE, SuiteSettings, find_data_dir, make_category_collection, write_in_frame  # noqa: E402
+from fitter.category_suite import SUITE, SuiteSettings, make_category_collection, write_in_frame  # noqa: E402
 from fitter.collection import read_cameras_json  # noqa: E402
 from fitter.metrics import rotation_errors  # noqa: E402
-
-DATA = find_data_dir()
 
 
 def test_default_frame_is_identity_and_every_pair_is_a_proper_rotation():
@@ -78,9 +76,7 @@ def test_a_y_up_template_file_loads_to_the_same_template(tmp_path):
     assert not np.allclose(np.ptp(a.verts, 0), np.ptp(c.verts, 0), atol=1e-3)
 
 
-def test_write_in_frame_turns_template_ground_truth_and_cameras(tmp_path):
-    if DATA is None:
-        pytest.skip("../shared/data (the suite's templates) is not here")
+def test_write_in_frame_turns_template_ground_truth_and_cameras(tmp_path, shared_data):
     cat = next(c for c in SUITE if c.name == "cow")
     col = make_category_collection(cat, tmp_path / "c", SuiteSettings(n=3, size=64))
     before = read_cameras_json(col / "cameras.json")
@@ -111,11 +107,9 @@ def _fit(col: Path, out: Path, cfg: Path, *flags: str) -> dict:
     return read_cameras_json(out / "cameras.json")
 
 
-def test_fit_of_a_y_up_suite_collection_with_up_y_gives_the_same_cameras(tmp_path):
+def test_fit_of_a_y_up_suite_collection_with_up_y_gives_the_same_cameras(tmp_path, shared_data):
     """The issue's test: a suite collection with its template turned to y-up, fitted with --up y, gives the same
     cameras as in the documented frame (within a degree; here exactly, the rotation being a signed permutation)."""
-    if DATA is None:
-        pytest.skip("../shared/data (the suite's templates) is not here")
     cat = next(c for c in SUITE if c.name == "horse")
     base = make_category_collection(cat, tmp_path / "zup", SuiteSettings(n=4, size=64))
     turned = make_category_collection(cat, tmp_path / "yup", SuiteSettings(n=4, size=64))

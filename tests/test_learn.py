@@ -11,6 +11,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -596,9 +597,14 @@ def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
         assert (tmp_path / "p" / name).is_file(), name
     cam = PixelCamera.from_json(json.loads((tmp_path / "p" / "camera.json").read_text()))
     assert np.allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-5) and res["mask_given"]
-    # without a mask the predicted silhouette is the object; refinement runs from the prediction
+    # without a mask the predicted silhouette is the object; refinement runs from the prediction (it is skipped
+    # only where that silhouette is empty, which a trained network's is not)
+    plain = predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "q0")
+    assert not plain["mask_given"] and plain["refined_steps"] == 0
+    assert (cv2.imread(str(tmp_path / "q0" / "silhouette.png"), cv2.IMREAD_GRAYSCALE) > 127).any()
     res2 = predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "q", refine_steps=2)
-    assert not res2["mask_given"] and res2["refined_steps"] in (0, 2)
+    assert not res2["mask_given"] and res2["refined_steps"] == 2
+    assert res2["camera"] != plain["camera"]  # the two steps moved the camera
     load_mesh(tmp_path / "q" / "mesh.obj")
     with pytest.raises(ValueError, match="not a fit RUN"):
         predict_file(toy["coll"] / "images" / f"{i}.png", toy["coll"], None, tmp_path / "r")
@@ -606,7 +612,7 @@ def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
         predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "r", weights=tmp_path / "x.pt")
 
 
-def test_inference_is_fast_and_matches_batch(toy, trained):
+def test_inference_matches_batch_and_its_timing_keeps_the_thread_count(toy, trained):
     from learn.inference import Predictor
 
     p = Predictor.load(toy["run"])
@@ -614,8 +620,12 @@ def test_inference_is_fast_and_matches_batch(toy, trained):
     a = p.predict_crops(x)
     b = p.predict_crops(x[1:2])
     torch.testing.assert_close(a.q[1:2], b.q, atol=1e-5, rtol=1e-5)  # eval mode: no batch statistics
-    t = p.time_inference(n=5, threads=2)
-    assert t["ms_median"] > 0
+    # how fast is bench's business; here what time_inference reports and that it restores the thread count
+    threads = torch.get_num_threads()
+    t = p.time_inference(n=5, threads=threads + 1, decode=False)
+    assert torch.get_num_threads() == threads
+    assert (t["n"], t["threads"], t["size"], t["decode"]) == (5, threads + 1, p.size, False)
+    assert np.isfinite(t["ms_median"]) and t["ms_mean"] >= 0
 
 
 @pytest.mark.parametrize("codes", ["mean", "predicted"])

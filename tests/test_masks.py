@@ -15,7 +15,6 @@ from fitter.collection import load_collection, read_image, read_mask
 from fitter.masks import default_box, grabcut_mask, mask_iou, white_background_mask
 
 ROOT = Path(__file__).parents[1]
-DATA = ROOT / ".." / "shared" / "data"
 
 
 def _on_white(H=120, W=160):
@@ -48,10 +47,8 @@ def test_white_background_fills_holes_and_drops_specks():
     assert not raw[60, 80]
 
 
-def test_white_background_on_real_shoes():
-    root = DATA / "collections" / "shoes10"
-    if not root.exists():
-        pytest.skip(f"third-party data not available: {root}")
+def test_white_background_on_real_shoes(need_data):
+    root = need_data("collections", "shoes10")
     ious, extra = [], []
     for p in sorted((root / "images").iterdir()):
         ours = white_background_mask(read_image(p))

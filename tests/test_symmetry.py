@@ -1,5 +1,3 @@
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -7,7 +5,6 @@ import torch
 from deformable.symmetry import Symmetry, find_symmetry, mirror_points
 from deformable.template import icosphere
 
-DATA = Path(__file__).parents[1] / ".." / "shared" / "data"
 
 
 def _sym(axis=0, k=2):
@@ -139,10 +136,8 @@ def test_topology_check_catches_an_asymmetric_triangulation():
     assert find_symmetry(v, faces=g, require_topology=True) is None
 
 
-def test_real_bird_template_pairs():
-    path = DATA / "templates" / "bird_ucmr555.obj"
-    if not path.exists():
-        pytest.skip(f"third-party data absent: {path}")
+def test_real_bird_template_pairs(need_data):
+    path = need_data("templates", "bird_ucmr555.obj")
     from deformable.io import load_mesh
 
     v, f = load_mesh(path)

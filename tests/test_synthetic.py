@@ -10,7 +10,6 @@ import torch
 from deformable.cameras import matrix_to_quat, viewpoint_azel
 from fitter import synthetic as syn
 
-SFM = __import__("pathlib").Path(__file__).parents[1] / ".." / "shared" / "data" / "cub_sfm" / "anno_train.mat"
 
 
 # ------------------------------------------------------------------------------------------------ procedural bird
@@ -95,10 +94,8 @@ def test_fit_camera_keeps_object_inside_image(raw_bird):
     assert 0.4 - 1e-6 <= min(fills) and max(fills) <= 0.8 + 1e-6
 
 
-def test_sfm_rotations_are_read():
-    if not SFM.is_file():
-        pytest.skip(f"real CUB SfM cameras not present at {SFM} (../shared/data is not part of a clone)")
-    R = syn.read_sfm_rotations(SFM)
+def test_sfm_rotations_are_read(need_data):
+    R = syn.read_sfm_rotations(need_data("cub_sfm", "anno_train.mat"))
     assert R.shape[1:] == (3, 3) and len(R) > 5000
     assert np.allclose(np.linalg.det(R), 1.0, atol=1e-6)
 
@@ -316,12 +313,10 @@ def test_instances_do_not_depend_on_n_and_seed_changes_them(category):
     assert not np.allclose(a.verts, c.verts)
 
 
-def test_sfm_rotations_drive_the_cameras(category):
-    if not SFM.is_file():
-        pytest.skip(f"real CUB SfM cameras not present at {SFM} (../shared/data is not part of a clone)")
+def test_sfm_rotations_drive_the_cameras(category, need_data):
     import dataclasses
 
-    R = syn.read_sfm_rotations(SFM)
+    R = syn.read_sfm_rotations(need_data("cub_sfm", "anno_train.mat"))
     cat = dataclasses.replace(category, sfm_rotations=R)
     cfg = syn.SyntheticConfig(n=4, n_test=1, seed=SEED)
     for k in range(4):

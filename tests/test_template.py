@@ -1,11 +1,9 @@
-import time
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 import trimesh
 
+import deformable.template as template_module
 from deformable.io import save_obj
 from deformable.symmetry import find_symmetry
 from deformable.template import (
@@ -17,9 +15,7 @@ from deformable.template import (
     mesh_stats,
     shrink_wrap,
 )
-
-DATA = Path(__file__).parents[1] / ".." / "shared" / "data"
-TEMPLATES = DATA / "templates"
+from fitter.category_suite import find_data_dir
 
 
 def _symmetric_blob(k=2):
@@ -190,20 +186,24 @@ def test_never_refuses_what_it_cannot_keep(tmp_path):
     "name, content, message",
     [
         ("missing.obj", None, "no such file"),
-        ("garbage.off", b"OFF\nthis is not an off file\n", ""),
+        ("garbage.off", b"OFF\nthis is not an off file\n", "cannot be read as a mesh"),
         ("empty.obj", b"", "empty"),
         ("nan.obj", b"v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "NaN"),
     ],
 )
-def test_bad_template_files_fail_before_any_work(tmp_path, name, content, message):
+def test_bad_template_files_fail_before_any_work(tmp_path, monkeypatch, name, content, message):
     path = tmp_path / name
     if content is not None:
         path.write_bytes(content)
-    t0 = time.perf_counter()
+
+    def work(*args, **kwargs):
+        raise AssertionError("load_template started on the mesh before refusing the file")
+
+    # the first step after reading the file: a bad file is refused before it
+    monkeypatch.setattr(template_module, "mesh_stats", work)
     with pytest.raises(TemplateError) as e:
         load_template(path)
     assert name in str(e.value) and message in str(e.value)
-    assert time.perf_counter() - t0 < 2.0
 
 
 def test_bad_arguments_are_refused(tmp_path):
@@ -225,30 +225,29 @@ def test_other_mirror_axis(tmp_path):
         assert load_template(tmp_path / "z.obj", axis=0, subdivisions=1).homogenised
 
 
-REAL = sorted(p.name for p in TEMPLATES.iterdir()) if TEMPLATES.is_dir() else []
+# parametrised at collection time, so the folder is looked up here rather than through the shared_data fixture
+_DATA = find_data_dir()
+REAL = sorted(p.name for p in (_DATA / "templates").iterdir()) if _DATA is not None else []
 
 
-@pytest.mark.skipif(not REAL, reason=f"third-party templates absent: {TEMPLATES}")
+@pytest.mark.skipif(not REAL, reason="third-party templates absent (../shared/data/templates)")
 @pytest.mark.parametrize("name", REAL)
-def test_real_templates_load(name):
+def test_real_templates_load(name, need_data):
     # the boot's left-right axis is z; loaded about x it still homogenises (into the x-symmetric wrap nearest
-    # to it) and says which axis it should have been
+    # to it) and says which axis it should have been. How long each takes: bench/templates.py.
     expect_warning = name == "boot_genus12.obj"
-    t0 = time.perf_counter()
     if expect_warning:
         with pytest.warns(UserWarning, match="axis=2"):
-            t = load_template(TEMPLATES / name)
+            t = load_template(need_data("templates", name))
     else:
-        t = load_template(TEMPLATES / name)
-    dt = time.perf_counter() - t0
-    msg = _report(name, t, dt)
+        t = load_template(need_data("templates", name))
+    msg = _report(name, t)
     assert t.n_verts <= 3000
     if t.homogenised:
         assert t.n_verts == 642
         if not expect_warning:
             _check_wrap_quality(t, msg)
     print(msg)
-    assert dt < 60.0, msg  # ~1-3 s on an idle machine; generous for a loaded CI box
     if name == "bird_ucmr555.obj":
         assert not t.homogenised and t.n_verts == 555
         # its texture coordinates are a chart unwrap, not a spherical map: the vertex directions are used
@@ -257,9 +256,9 @@ def test_real_templates_load(name):
         assert t.homogenised
 
 
-def _report(name, t, dt):
+def _report(name, t):
     st = _check_template(t)
-    msg = f"{name}: {dt:.2f} s, {t.n_verts} V / {t.n_faces} F, homogenised={t.homogenised}, area CV {st['area_cv']:.3f}"
+    msg = f"{name}: {t.n_verts} V / {t.n_faces} F, homogenised={t.homogenised}, area CV {st['area_cv']:.3f}"
     if t.homogenised:
         w, rel = t.shrinkwrap, t.scale / 2.0  # distances as fractions of the template's extent
         msg += (f", dist to file surface mean {w.mean_dist * rel:.4f} max {w.max_dist * rel:.4f}, back mean "
@@ -276,13 +275,9 @@ def _check_wrap_quality(t, msg):
     assert w.area_cv < 3.5, msg
 
 
-def test_real_boot_homogenises_about_its_own_axis():
-    path = TEMPLATES / "boot_genus12.obj"
-    if not path.exists():
-        pytest.skip(f"third-party data absent: {path}")
-    t0 = time.perf_counter()
-    t = load_template(path, axis=2)
-    msg = _report("boot_genus12.obj (axis 2)", t, time.perf_counter() - t0)
+def test_real_boot_homogenises_about_its_own_axis(need_data):
+    t = load_template(need_data("templates", "boot_genus12.obj"), axis=2)
+    msg = _report("boot_genus12.obj (axis 2)", t)
     print(msg)
     assert t.homogenised and t.n_verts == 642
     _check_wrap_quality(t, msg)

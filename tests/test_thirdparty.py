@@ -30,7 +30,6 @@ from fitter.thirdparty import (
     write_softras_collection,
 )
 
-DATA = Path(__file__).parents[1] / ".." / "shared" / "data"
 
 
 def _random_rotations(n: int, seed: int) -> np.ndarray:
@@ -276,16 +275,10 @@ def test_write_reoriented_mesh(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ real data
-def _need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"third-party data not present: {path}")
-    return path
-
-
-def test_ners_collection_cameras_consistent_with_masks(tmp_path):
+def test_ners_collection_cameras_consistent_with_masks(tmp_path, need_data):
     """NeRS's optimised cameras, converted, put the car template over each photo's mask (frame conversion check)."""
-    ners = _need(DATA / "collections" / "ners_car")
-    tmpl = _need(DATA / "templates" / "car_ners_642.obj")
+    ners = need_data("collections", "ners_car")
+    tmpl = need_data("templates", "car_ners_642.obj")
     from deformable.io import load_mesh
 
     P = frame_rotation("x", "-z", "y")
@@ -309,8 +302,8 @@ def test_ners_collection_cameras_consistent_with_masks(tmp_path):
     assert (R.T @ [0, 0, 1])[1] > 0.9
 
 
-def test_softras_real_collection_masks(tmp_path):
-    sr = _need(DATA / "collections" / "softras_car")
+def test_softras_real_collection_masks(tmp_path, need_data):
+    sr = need_data("collections", "softras_car")
     ids = write_softras_collection(sr / "source.npy", sr / "camera.npy", tmp_path / "sr", stride=40)
     assert len(ids) == 3
     col = load_collection(tmp_path / "sr")
@@ -344,10 +337,10 @@ def test_bench_skips_absent_data_and_refuses_repo_out(tmp_path, capsys):
     assert "inside the repository" in capsys.readouterr().err
 
 
-def test_bench_prepares_real_collections_in_our_frame(tmp_path):
+def test_bench_prepares_real_collections_in_our_frame(tmp_path, shared_data, need_data):
     """Without fitting: the prepared collections load, templates come out with x = left-right and z = up."""
-    _need(DATA / "collections" / "ners_car")
-    _need(DATA / "collections" / "shoes10")
+    need_data("collections", "ners_car")
+    need_data("collections", "shoes10")
     bench = _bench_module()
     from deformable.io import load_mesh
 
@@ -355,7 +348,7 @@ def test_bench_prepares_real_collections_in_our_frame(tmp_path):
         softras_stride, softras_template, cub_n = 40, "aeroplane", 6
 
     for name, (lr, length, up) in {"ners_car": (0.78, 2.0, 0.58), "shoes10": (0.11, 0.31, 0.2)}.items():
-        prep = bench.PREPARE[name](DATA, tmp_path / name, A)
+        prep = bench.PREPARE[name](shared_data, tmp_path / name, A)
         col = load_collection(prep.collection)
         assert len(col.ids) in (8, 10)
         ext = np.ptp(load_mesh(prep.template)[0], axis=0)
