@@ -1,10 +1,11 @@
-# Two entry points: `make demo` (the main job on the built-in synthetic collection) and `make test`.
+# Two entry points: `make demo` (the main job on the built-in synthetic collection) and `make test` (lint, then
+# every test; what CI runs). `make test-fast` skips the slow end-to-end tests, `make lint` only lints.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 DEMO := demo
 
-.PHONY: demo test setup clean
+.PHONY: demo test test-fast lint setup clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,8 +21,14 @@ demo: setup
 	$(PY) scripts/make_synthetic.py $(DEMO)/collection --n 120 --test 20 --seed 0
 	$(PY) scripts/fit_collection.py $(DEMO)/collection --out $(DEMO)/run
 
-test: setup
+lint: setup
+	$(PY) -m ruff check .
+
+test: lint
 	$(PY) -m pytest -q tests
+
+test-fast: setup
+	$(PY) -m pytest -q tests -m "not slow"
 
 clean:
 	rm -rf $(VENV) $(DEMO)

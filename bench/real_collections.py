@@ -316,8 +316,9 @@ def run_one(name: str, data: Path, out_root: Path, args) -> dict:
     cmd = (f"OMP_NUM_THREADS=1 python scripts/fit_collection.py {prep.collection} --out {run} "
            f"--template {prep.template} --config {out / 'fit_config.json'} --quiet")
     rec.update(collection=str(prep.collection), template=str(prep.template), run=str(run), command=cmd,
-               notes=prep.notes, git=_git_state(), config_base=base, config={k: getattr(cfg, k) for k in ("grid", "elevation", "size", "rounds",
-                                                                      "coarse_size", "prune_round", "init_sizes")})
+               notes=prep.notes, git=_git_state(), config_base=base,
+               config={k: getattr(cfg, k) for k in ("grid", "elevation", "size", "rounds", "coarse_size", "prune_round",
+                                                    "init_sizes")})
     print(f"[{name}] {'; '.join(prep.notes)}; config: {base}{' + --fast' if args.fast else ''}; "
           f"code {rec['git']}\n  $ {cmd}", flush=True)
     try:

@@ -38,7 +38,8 @@ SUPPRESS = argparse.SUPPRESS
 # ----------------------------------------------------------------------------------------------------------------
 # cmfit-fit (scripts/fit_collection.py)
 # ----------------------------------------------------------------------------------------------------------------
-FIT_DOC = "Fit shape, texture and camera-multiplexes to a whole collection: ``fit_collection.py COLLECTION [--out RUN]``."
+FIT_DOC = ("Fit shape, texture and camera-multiplexes to a whole collection: "
+           "``fit_collection.py COLLECTION [--out RUN]``.")
 
 # command-line destination -> FitConfig field, for the options that are plain config fields
 _FIT_FIELDS = {"up": "up", "forward": "forward", "grid": "grid", "elevation": "elevation", "size": "size",
@@ -310,7 +311,8 @@ def masks_main(argv: list[str] | None = None) -> int:
 # ----------------------------------------------------------------------------------------------------------------
 # cmfit-synthetic (scripts/make_synthetic.py)
 # ----------------------------------------------------------------------------------------------------------------
-SYNTHETIC_DOC = """Write the built-in synthetic category (the embedded demo) as a folder-layout collection with ground truth.
+SYNTHETIC_DOC = """Write the built-in synthetic category (the embedded demo) as a folder-layout collection with ground \
+truth.
 
     python scripts/make_synthetic.py OUT --n 120 --test 20 --seed 0
     python scripts/make_synthetic.py OUT --cameras-from ../shared/data/cub_sfm/anno_train.mat

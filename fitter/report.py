@@ -363,7 +363,8 @@ def _render_meshes(verts, faces, R, s, t, size, uv_images, sphere, shade, colour
     for a in range(0, verts.shape[0], chunk):
         b = slice(a, a + chunk)
         vc = torch.einsum("bij,bvj->bvi", R[b].float(), verts[b].float())
-        ndc = torch.cat((s[b].float()[:, None, None] * vc[..., :2] + t[b].float()[:, None], s[b].float()[:, None, None] * vc[..., 2:]), -1)
+        sb = s[b].float()[:, None, None]
+        ndc = torch.cat((sb * vc[..., :2] + t[b].float()[:, None], sb * vc[..., 2:]), -1)
         if uv_images is not None:
             tex = sample_face_textures(uv_images[b].float(), texel_uv)  # (b, F, T*T, 3)
         else:

@@ -1081,7 +1081,8 @@ image, (0, 0) its top-left corner |
 | `gt/<id>_uv.png` | each instance's UV texture ({cat.uv_size[0]} x {cat.uv_size[1]}, row 0 = the +Z pole, \
 left-right flip = mirror) |
 | `gt/morphable.npz` | the shape space: `mean + coefficients @ basis` gives the gt meshes; `sphere` the UV map |
-| `keypoints.json` | id -> {N_KEYPOINTS} x [col, row, visible]: the template vertices `meta.json` lists under `keypoints`, projected; visible = not occluded |
+| `keypoints.json` | id -> {N_KEYPOINTS} x [col, row, visible]: the template vertices `meta.json` lists under \
+`keypoints`, projected; visible = not occluded |
 | `meta.json` | settings, palette, per-instance coefficients, colours, image sizes and viewpoints |
 
 Frame: +X the object's left, +Y towards the tail, +Z up (CUB SfM); conventions in deformable/cameras.py.

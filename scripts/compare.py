@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Amortised vs test-time optimisation vs amortised + refinement on held-out images: ``compare.py COLLECTION --run RUN``.
+"""Amortised vs test-time optimisation vs amortised + refinement on held-out images:
+``compare.py COLLECTION --run RUN``.
 
 The command lives in learn.commands.compare_main (installed as ``cmfit-compare``); this file runs it from a checkout.
 """

@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Evaluate a fitted run against a collection's ground truth: ``evaluate.py RUN COLLECTION [--split S] [--out metrics.json]``.
+"""Evaluate a fitted run against a collection's ground truth:
+``evaluate.py RUN COLLECTION [--split S] [--out metrics.json]``.
 
 The command lives in fitter.commands.evaluate_main (installed as ``cmfit-evaluate``); this file runs it from a checkout.
 """

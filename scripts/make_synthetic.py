@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Write the built-in synthetic category as a collection with ground truth: ``make_synthetic.py OUT [--n N]``.
 
-The command lives in fitter.commands.synthetic_main (installed as ``cmfit-synthetic``); this file runs it from a checkout.
+The command lives in fitter.commands.synthetic_main (installed as ``cmfit-synthetic``); this file runs it from a
+checkout.
 """
 import sys
 from pathlib import Path

@@ -9,14 +9,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_axis_angle, quat_from_azelcr,
+from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_azelcr,
                                 quat_mul, quat_to_matrix,
                                 random_rotation_quats, rotation_error_deg)
 from deformable.io import load_mesh, save_obj

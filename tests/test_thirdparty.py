@@ -353,4 +353,4 @@ def test_bench_prepares_real_collections_in_our_frame(tmp_path, shared_data, nee
         assert len(col.ids) in (8, 10)
         ext = np.ptp(load_mesh(prep.template)[0], axis=0)
         np.testing.assert_allclose(ext / ext.max(), np.array([lr, length, up]) / max(lr, length, up), atol=0.03)
-        assert not (Path(__file__).parents[1] in Path(prep.collection).resolve().parents)
+        assert Path(__file__).parents[1] not in Path(prep.collection).resolve().parents
