@@ -47,8 +47,8 @@ import torch
 from deformable.cameras import PixelCamera
 from fitter import metrics
 
-__all__ = ["EvaluationError", "load_mesh", "pixel_camera_to_canvas_ndc", "render_silhouette", "resample_mask", "evaluate_run",
-           "format_report"]
+__all__ = ["EvaluationError", "load_evaluated_mesh", "pixel_camera_to_canvas_ndc", "render_silhouette", "resample_mask",
+           "evaluate_run", "format_report"]
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +57,9 @@ class EvaluationError(ValueError):
     """Bad run or collection data; the message names the file."""
 
 
-def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and faces of a mesh file (:func:`deformable.io.load_mesh`: duplicated vertices merged, geometry
-    untouched).
+def load_evaluated_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of a mesh file being evaluated (:func:`deformable.io.load_mesh`: duplicated vertices
+    merged, geometry untouched), with a failure as an EvaluationError.
 
     Returns:
         verts (V, 3) float64, faces (F, 3) int64.
@@ -200,7 +200,7 @@ def evaluate_run(
         render_size: silhouette render side for the mask IoU (None: the original resolution).
         n_samples: surface samples per mesh for the shape error.
         progress: show progress bars.
-        load_mesh_fn: mesh reader (default :func:`load_mesh`).
+        load_mesh_fn: mesh reader (default :func:`load_evaluated_mesh`).
         pck_alpha: keypoint-transfer threshold as a fraction of the target's box size.
     Returns:
         JSON-serialisable dict: ``split``, ``n_split`` (instances in the split), ``n_fitted`` (of them with a
@@ -218,7 +218,7 @@ def evaluate_run(
     from fitter.collection import CollectionError, load_collection, read_cameras_json
 
     run_dir, collection_dir = Path(run_dir), Path(collection_dir)
-    read_mesh = load_mesh_fn or load_mesh
+    read_mesh = load_mesh_fn or load_evaluated_mesh
     cam_path = run_dir / "cameras.json"
     if not cam_path.is_file():
         raise EvaluationError(f"{cam_path}: run has no cameras.json")

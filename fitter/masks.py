@@ -24,7 +24,7 @@ __all__ = [
     "default_box",
     "largest_component",
     "fill_holes",
-    "mask_iou",
+    "binary_iou",
 ]
 
 
@@ -63,7 +63,7 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return ndimage.binary_fill_holes(mask)
 
 
-def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+def binary_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two (H, W) masks (object where > 0.5); 1.0 when both are empty."""
     a, b = np.asarray(a) > 0.5, np.asarray(b) > 0.5
     union = np.logical_or(a, b).sum()

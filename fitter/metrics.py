@@ -47,15 +47,14 @@ __all__ = [
     "circular_wasserstein",
     "circular_wasserstein_reference",
     "wasserstein_azel",
-    "soft_iou",
-    "hard_iou",
+    "soft_iou_per_image",
+    "hard_iou_per_image",
     "mask_iou",
     "sample_surface",
     "point_mesh_distance",
     "point_mesh_distance_reference",
     "shape_error",
     "evaluate_cameras",
-    "evaluate_run",
 ]
 
 HIST_BINS = 100
@@ -272,7 +271,7 @@ def _mask_pairs(pred_alpha, gt_mask) -> list[tuple[np.ndarray, np.ndarray]]:
     return pairs
 
 
-def soft_iou(pred_alpha, gt_mask) -> np.ndarray:
+def soft_iou_per_image(pred_alpha, gt_mask) -> np.ndarray:
     """Per-image soft IoU ``sum(S * Sh) / sum(S + Sh - S * Sh)`` (SPEC 7), no thresholding.
 
     Args:
@@ -289,10 +288,10 @@ def soft_iou(pred_alpha, gt_mask) -> np.ndarray:
     return np.asarray(out, dtype=np.float64)
 
 
-def hard_iou(pred_alpha, gt_mask, threshold: float = 0.5) -> np.ndarray:
+def hard_iou_per_image(pred_alpha, gt_mask, threshold: float = 0.5) -> np.ndarray:
     """Per-image IoU of the masks thresholded at ``threshold`` (object where ``value > threshold``).
 
-    Args: as :func:`soft_iou`.
+    Args: as :func:`soft_iou_per_image`.
     Returns:
         (N,) float64; 1 where both thresholded masks are empty.
     """
@@ -307,12 +306,12 @@ def hard_iou(pred_alpha, gt_mask, threshold: float = 0.5) -> np.ndarray:
 def mask_iou(pred_alpha, gt_mask, threshold: float = 0.5) -> dict:
     """Mean soft IoU (the paper's metric) and mean thresholded IoU over images.
 
-    Args: as :func:`soft_iou`.
+    Args: as :func:`soft_iou_per_image`.
     Returns:
         ``{"soft": float, "hard": float, "n": int}`` (soft and hard None when N = 0).
     """
-    soft = soft_iou(pred_alpha, gt_mask)
-    hard = hard_iou(pred_alpha, gt_mask, threshold)
+    soft = soft_iou_per_image(pred_alpha, gt_mask)
+    hard = hard_iou_per_image(pred_alpha, gt_mask, threshold)
     if soft.size == 0:
         return {"soft": None, "hard": None, "n": 0}
     return {"soft": float(soft.mean()), "hard": float(hard.mean()), "n": int(soft.size)}
@@ -555,11 +554,3 @@ def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCame
                entropy_pred=viewpoint_entropy(azel_p), entropy_gt=viewpoint_entropy(azel_g),
                w_az=w["az"], w_el=w["el"], w_az_wrap=w["az_wrap"])
     return out
-
-
-def evaluate_run(run_dir, collection_dir, split: str = "all", **kwargs) -> dict:
-    """Every metric of a run folder against a collection: :func:`fitter.evaluate.evaluate_run` (loading, rendering
-    and aggregation live there; this alias keeps ``fitter.metrics.evaluate_run`` working)."""
-    from fitter.evaluate import evaluate_run as _evaluate_run
-
-    return _evaluate_run(run_dir, collection_dir, split, **kwargs)

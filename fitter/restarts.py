@@ -82,7 +82,7 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
         mask, dt, image = d.masks[n], d.dts[n], d.images[n].permute(1, 2, 0)
 
-        def camera_loss_tensor(q, s, t) -> torch.Tensor:
+        def search_loss_tensor(q, s, t) -> torch.Tensor:
             """w_mask L_mask + w_pixel L_pixel of one camera: q (1, 4), s (1, 1), t (1, 1, 2)."""
             alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex,
                                              cull_backfaces=cfg.cull_backfaces)
@@ -93,8 +93,8 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
                 val = val + cfg.w_pixel * lp
             return val
 
-        def camera_loss(q, s, t) -> float:
-            return float(camera_loss_tensor(q, s, t))
+        def search_loss(q, s, t) -> float:
+            return float(search_loss_tensor(q, s, t))
 
         def polish(q, s, t):
             """The local stage: Adam steps of the camera on the same loss, with torch gradients. The hypothesis
@@ -107,7 +107,7 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
                 for _ in range(cfg.restart_polish_steps):
                     opt.zero_grad()
                     s_, t_, q_ = offset_cameras(s, t, q[None], d_rot, d_trans, d_scale)
-                    camera_loss_tensor(q_[0], s_, t_).backward()
+                    search_loss_tensor(q_[0], s_, t_).backward()
                     opt.step()
             s_, t_, q_ = offset_cameras(s, t, q[None], d_rot.detach(), d_trans.detach(), d_scale.detach())
             return quat_normalize(q_[0]), s_, t_
@@ -116,7 +116,7 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
             az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)
             q = quat_mul(quat_from_azelcr(az, el, cr), qbase)[None]  # (1, 4)
             s, t = moment_matched_scale_translation(verts[0], fitter.faces, q, mask[None], image_size=size)
-            val = camera_loss(q, s, t)
+            val = search_loss(q, s, t)
             near = rotation_error_deg(q, others) if others.shape[0] else torch.zeros(1)
             repel = torch.relu(1.0 - near / (2.0 * cfg.restart_collapse_deg)).pow(2).sum()
             return val, float(repel), q[0], s[0, 0], t[0, 0]
@@ -144,13 +144,13 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
             continue
         if cfg.restart_polish_steps > 0:
             q, s_, t_ = polish(best["q"][None], best["s"].view(1, 1), best["t"].view(1, 1, 2))
-            val = camera_loss(q, s_, t_)
+            val = search_loss(q, s_, t_)
             if val < best["val"]:
                 best.update(val=val, q=q[0], s=s_[0, 0], t=t_[0, 0])
         # the same loss at the same resolution for the hypothesis being replaced and the instance's best
-        before = camera_loss(mp.q[n, k][None], mp.s[n, k].view(1, 1), mp.t[n, k].view(1, 1, 2))
+        before = search_loss(mp.q[n, k][None], mp.s[n, k].view(1, 1), mp.t[n, k].view(1, 1, 2))
         b = int(mp.weights[n].argmax())
-        best_before = camera_loss(mp.q[n, b][None], mp.s[n, b].view(1, 1), mp.t[n, b].view(1, 1, 2))
+        best_before = search_loss(mp.q[n, b][None], mp.s[n, b].view(1, 1), mp.t[n, b].view(1, 1, 2))
         improved = best["val"] < before
         # a collapsed hypothesis is redundant, so it is always moved; a poor one only for something better
         accepted = reason == "collapsed" or improved

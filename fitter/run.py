@@ -122,7 +122,7 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     if warnings_:
         summary["warnings"] = warnings_
     if evaluate and col.cameras:
-        from fitter.metrics import evaluate_run
+        from fitter.evaluate import evaluate_run
         metrics = evaluate_run(out, collection_dir, split)
         atomic.write_json(out / "metrics.json", finite_json(metrics), indent=2)
         summary["metrics"] = metrics

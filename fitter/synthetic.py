@@ -55,7 +55,7 @@ __all__ = [
     "read_sfm_rotations",
     "fit_camera_to_image",
     "random_background",
-    "MorphableModel",
+    "SyntheticShapeModel",
     "build_morphable_model",
     "Palette",
     "build_palette",
@@ -402,8 +402,9 @@ def random_background(H: int, W: int, rng: np.random.Generator) -> np.ndarray:
 # The symmetric morphable model (ground-truth shape space)
 # ----------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class MorphableModel:
-    """``shape(c) = mean + sum_k c_k basis_k`` with coefficients ~ N(0, 1) clipped to ``[-clip, clip]``.
+class SyntheticShapeModel:
+    """``shape(c) = mean + sum_k c_k basis_k`` with coefficients ~ N(0, 1) clipped to ``[-clip, clip]``: the
+    generator's ground-truth shape space (the fitter learns its own, :class:`fitter.model.MorphableModel`).
 
     Every mode is mirror-symmetric about x = 0 on the template's vertex pairs, so every instance is too.
     """
@@ -505,7 +506,7 @@ def build_morphable_model(
     raw_points: np.ndarray | None = None,
     to_template_scale: float = 1.0,
     n_modes: int = 6,
-) -> MorphableModel:
+) -> SyntheticShapeModel:
     """The ground-truth shape space of the synthetic category.
 
     Args:
@@ -515,7 +516,7 @@ def build_morphable_model(
             (then all modes are smooth random fields).
         n_modes: total number of modes (part modes first, then smooth fields).
     Returns:
-        a :class:`MorphableModel` whose basis is symmetric and scaled to the amplitudes above.
+        a :class:`SyntheticShapeModel` whose basis is symmetric and scaled to the amplitudes above.
     """
     names: list[str] = []
     modes: list[np.ndarray] = []
@@ -529,7 +530,7 @@ def build_morphable_model(
         for k, m in enumerate(smooth_random_fields(faces, len(verts), n_smooth, rng)):
             names.append(f"smooth_{k}")
             modes.append(SMOOTH_MODE_AMPLITUDE * _unit_max(symmetrize(m)))
-    return MorphableModel(np.asarray(verts, dtype=np.float64), np.stack(modes), tuple(names))
+    return SyntheticShapeModel(np.asarray(verts, dtype=np.float64), np.stack(modes), tuple(names))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -784,7 +785,7 @@ class SyntheticCategory:
     """Everything shared by the instances: template, shape space, palette, UV painting geometry."""
 
     template: object  # deformable.template.Template
-    model: MorphableModel
+    model: SyntheticShapeModel
     palette: Palette
     uv_size: tuple[int, int]  # (H_uv, W_uv)
     uv_points: np.ndarray  # (H_uv * W_uv, 3) where each UV pixel lands on the template, in the painter's frame

@@ -189,8 +189,11 @@ def test_collection_without_ground_truth(tiny, tmp_path):
     assert "no ground truth" in E.format_report(r)
 
 
-def test_metrics_alias(tiny):
-    from fitter.metrics import evaluate_run
+def test_metrics_does_not_import_evaluate():
+    """fitter.evaluate builds on fitter.metrics, never the other way round (no import circle)."""
+    import subprocess
+    import sys
 
-    r = evaluate_run(tiny["run"], tiny["coll"], "test", progress=False, n_samples=500)
-    assert r["n_split"] == 1 and r["cameras"]["rotation_mean"] < 1e-5
+    code = "import sys, fitter.metrics; print('fitter.evaluate' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr

@@ -12,7 +12,7 @@ import pytest
 from scipy import ndimage
 
 from fitter.collection import load_collection, read_image, read_mask
-from fitter.masks import default_box, grabcut_mask, mask_iou, white_background_mask
+from fitter.masks import default_box, grabcut_mask, binary_iou, white_background_mask
 
 ROOT = Path(__file__).parents[1]
 
@@ -39,7 +39,7 @@ def test_white_background_fills_holes_and_drops_specks():
     assert m.dtype == bool and m.shape == expected.shape
     assert m[60, 80] and m[45, 70]  # the enclosed hole and the highlight are filled
     assert not m[5:7, 5:7].any()  # the speck is another component
-    assert mask_iou(m, expected) > 0.97
+    assert binary_iou(m, expected) > 0.97
     # uint8 input gives the same mask
     np.testing.assert_array_equal(white_background_mask((img * 255).round().astype(np.uint8)), m)
     # without hole filling the hole would be missing: the test can tell
@@ -53,7 +53,7 @@ def test_white_background_on_real_shoes(need_data):
     for p in sorted((root / "images").iterdir()):
         ours = white_background_mask(read_image(p))
         given = read_mask(root / "masks" / f"{p.stem}.png") > 0.5
-        ious.append(mask_iou(ours, given))
+        ious.append(binary_iou(ours, given))
         # how far the provided mask reaches beyond ours, in pixels (the provided masks are a little too large)
         d = ndimage.distance_transform_edt(~ours)
         extra.append(float(d[given & ~ours].max()) if (given & ~ours).any() else 0.0)
@@ -77,10 +77,10 @@ def _textured_scene(H=150, W=200, seed=0):
 def test_grabcut_on_textured_background():
     img, obj = _textured_scene()
     m = grabcut_mask(img)
-    iou = mask_iou(m, obj)
+    iou = binary_iou(m, obj)
     print(f"\nGrabCut IoU (default box): {iou:.3f}")
     assert iou > 0.8
-    assert mask_iou(grabcut_mask(img, box=(40, 30, 170, 130)), obj) > 0.8
+    assert binary_iou(grabcut_mask(img, box=(40, 30, 170, 130)), obj) > 0.8
     assert default_box(150, 200, 0.05) == (10, 8, 190, 142)
     with pytest.raises(ValueError, match="whole image"):
         grabcut_mask(img, box=(0, 0, 200, 150))
@@ -103,7 +103,7 @@ def test_make_masks_script(tmp_path, capsys):
     assert "blank.png" in r.stderr and "no object" in r.stderr
     assert "2 masks written" in r.stdout
     assert sorted(p.name for p in (tmp_path / "masks").iterdir()) == ["p0.png", "p1.png"]
-    assert mask_iou(read_mask(tmp_path / "masks/p0.png"), expected) > 0.97
+    assert binary_iou(read_mask(tmp_path / "masks/p0.png"), expected) > 0.97
     col = load_collection(tmp_path)  # the result is a usable folder collection
     assert col.ids == ["p0", "p1"]
 
@@ -113,7 +113,7 @@ def test_make_masks_script(tmp_path, capsys):
     spec.loader.exec_module(mm)
     assert mm.main([str(tmp_path / "images"), "--mode", "grabcut", "--box", "30,10,130,110",
                     "--out", str(tmp_path / "gc")]) == 0
-    assert mask_iou(read_mask(tmp_path / "gc/p1.png"), expected) > 0.9
+    assert binary_iou(read_mask(tmp_path / "gc/p1.png"), expected) > 0.9
     # existing masks are kept unless --overwrite
     assert mm.main([str(tmp_path), "--mode", "white"]) == 0
     assert "0 masks written" in capsys.readouterr().out

@@ -236,9 +236,9 @@ def test_soft_and_hard_iou_known_values():
     pred = np.array([[1.0, 0.5], [0.0, 0.0]])
     gt = np.array([[1.0, 1.0], [0.0, 0.0]])
     # soft: intersection 1 + 0.5, union (1 + 1 - 1) + (0.5 + 1 - 0.5) = 2
-    assert M.soft_iou(pred[None], gt[None])[0] == pytest.approx(0.75)
+    assert M.soft_iou_per_image(pred[None], gt[None])[0] == pytest.approx(0.75)
     # hard: pred > 0.5 keeps one pixel of the two
-    assert M.hard_iou(pred[None], gt[None])[0] == pytest.approx(0.5)
+    assert M.hard_iou_per_image(pred[None], gt[None])[0] == pytest.approx(0.5)
     pred2 = np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.8]])
     gt2 = np.array([[1, 0, 0], [0, 0, 1]], dtype=bool)
     # soft: (0.2 + 0.8) / (1 + 1) = 0.5; hard: {(1,2)} / {(0,0), (1,2)} = 0.5
@@ -249,15 +249,15 @@ def test_soft_and_hard_iou_known_values():
 def test_iou_identical_disjoint_and_empty():
     m = np.zeros((4, 5))
     m[1:3, 1:4] = 1
-    assert M.soft_iou(m[None], m[None])[0] == 1.0
-    assert M.soft_iou((1 - m)[None], m[None])[0] == 0.0
+    assert M.soft_iou_per_image(m[None], m[None])[0] == 1.0
+    assert M.soft_iou_per_image((1 - m)[None], m[None])[0] == 0.0
     assert M.mask_iou(np.zeros((1, 3, 3)), np.zeros((1, 3, 3))) == {"soft": 1.0, "hard": 1.0, "n": 1}
 
 
 def test_iou_uint8_gt_and_torch_pred():
     gt = np.array([[255, 0], [200, 100]], dtype=np.uint8)  # object where > 127
     pred = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
-    assert M.soft_iou([pred], [gt])[0] == 1.0
+    assert M.soft_iou_per_image([pred], [gt])[0] == 1.0
 
 
 def test_iou_bad_input():
