@@ -200,7 +200,7 @@ def azel_errors(R_fit: np.ndarray, R_ref: np.ndarray) -> dict:
 
 def compare_rotations(R_fit: np.ndarray, R_ref: np.ndarray, hyps: list[np.ndarray] | None = None) -> dict:
     """Absolute (same frame), relative (frame free) and aligned errors of fitted against reference rotations."""
-    from fitter.thirdparty import geodesic_deg
+    from deformable.cameras import geodesic_deg
 
     rel = relative_rotation_errors(R_fit, R_ref)
     al = align_rotations(R_fit, R_ref, robust=True)

@@ -69,6 +69,8 @@ __all__ = [
     "multiplex_grid",
     "viewpoint_azel",
     "rotation_error_deg",
+    "rotation_angle_deg",
+    "geodesic_deg",
     "random_rotation_quats",
 ]
 
@@ -292,8 +294,39 @@ def viewpoint_azel(q: torch.Tensor) -> torch.Tensor:
     return torch.stack((az, el), dim=-1)
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angle of rotation matrices, in degrees.
+
+    ``atan2(sin, cos)`` of the angle's sine (half the norm of the skew part) and cosine (``(tr R - 1) / 2``):
+    accurate near 0 and 180 degrees, where ``acos((tr R - 1) / 2)`` loses half the digits.
+
+    Args:
+        R: (..., 3, 3) rotation matrices.
+    Returns:
+        (...) float64 degrees in [0, 180].
+    """
+    R = np.asarray(R, dtype=np.float64)
+    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    v = np.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), axis=-1)
+    sin = 0.5 * np.linalg.norm(v, axis=-1)
+    return np.degrees(np.arctan2(sin, cos))
+
+
+def geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Geodesic angle between rotation matrices: :func:`rotation_angle_deg` of ``A B^T``.
+
+    Args:
+        A, B: (..., 3, 3) broadcastable.
+    Returns:
+        (...) float64 degrees in [0, 180].
+    """
+    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
+    return rotation_angle_deg(A @ np.swapaxes(B, -1, -2))
+
+
 def rotation_error_deg(q_pred: torch.Tensor, q_gt: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle between rotations, handling the q / -q double cover (SPEC 7).
+    """Geodesic angle between rotations given as quaternions, handling the q / -q double cover (SPEC 7); for
+    matrices, :func:`geodesic_deg` (or ``fitter.metrics.rotation_errors``, through this function).
 
     Args:
         q_pred, q_gt: (..., 4)

@@ -12,7 +12,22 @@ from pathlib import Path
 
 from deformable.frame import TemplateFrame
 
-__all__ = ["FitConfig"]
+__all__ = ["FitConfig", "blur_sigma"]
+
+
+def blur_sigma(sigma_128: float, size: int) -> float:
+    """The soft rasteriser's blur (NDC^2) at ``size`` pixels for ``sigma_128`` at 128 (``FitConfig.sigma``).
+
+    The blur is fixed in pixels, and a pixel spans ``2 / size`` in NDC, so sigma scales with ``(128 / size)^2``.
+
+    Args:
+        sigma_128: the blur at 128 px, NDC^2.
+        size: the render's side in pixels.
+
+    Returns:
+        the blur at ``size`` px, NDC^2.
+    """
+    return sigma_128 * (128.0 / size) ** 2
 
 
 @dataclass
@@ -79,6 +94,7 @@ class FitConfig:
     batch_renders: int = 120
     init_batch_renders: int = 960    # the same for the multiplex initialisation (no shared step there)
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
+                                     # (blur_sigma)
     gamma: float = 1e-2
     # Front faces alone cover a closed mesh's silhouette at half the cost, but leave seams (alpha 0.75 on shared
     # edges) inside it; with back faces the layers cover each other's seams (soft IoU of the true shape at the

@@ -203,7 +203,7 @@ def offset_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, d_rot: tor
 
 def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
                       image_size: int, sigma: float, gamma: float, face_textures: torch.Tensor | None = None,
-                      flip: bool = False, cull_backfaces: bool = True):
+                      flip: bool = False, *, cull_backfaces: bool):
     """Render every instance under each of its hypotheses.
 
     Args:
@@ -212,7 +212,8 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor,
         s: (B, K), t: (B, K, 2), q: (B, K, 4) NDC cameras.
         face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
         flip: render with the reflection cameras of SPEC 1.6 (the mirrored image of the mirrored object).
-        cull_backfaces: skip faces turned away from the camera (the template is closed and outward-oriented).
+        cull_backfaces: skip faces turned away from the camera (the template is closed and outward-oriented). No
+            default: the fit takes ``FitConfig.cull_backfaces``, the amortisation its own (learn.decoder).
     Returns:
         alpha (B, K, S, S) and rgb (B, K, S, S, 3) or None.
     """
@@ -251,6 +252,9 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
     K = q.shape[0]
     s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
     proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=verts.dtype), q)
+    # Front faces only, whatever FitConfig.cull_backfaces says: they cover a closed template's outline at half the
+    # cost, and the area and centroid taken here only start the scale and translation that the fit's losses (where
+    # the seams between front faces cost accuracy) then refine.
     alpha = soft_rasterize(proj, faces, image_size, sigma=sigma, cull_backfaces=True).alpha   # (K, S0, S0)
     area_k, cen_k = image_moments(alpha)
     area_m, cen_m = image_moments(masks.to(verts.dtype))
@@ -318,6 +322,7 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     dt = verts.dtype
     s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
     proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=dt, device=verts.device), q)
+    # front faces only, as in moment_matched_scale_translation: a starting point scored by moments and dice
     alpha = soft_rasterize(proj, faces, image_size, sigma=sigma, cull_backfaces=True).alpha   # (K, S0, S0)
     area_k, cen_k = image_moments(alpha)
     area_m, cen_m = image_moments(masks.to(dt))

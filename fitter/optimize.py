@@ -111,7 +111,9 @@ class CollectionFitter:
 
     def sigma(self, size: int) -> float:
         """The blur is fixed in pixels, so it scales with the NDC size of a pixel."""
-        return self.cfg.sigma * (128.0 / size) ** 2
+        from fitter.config import blur_sigma
+
+        return blur_sigma(self.cfg.sigma, size)
 
     def full_verts(self, free: torch.Tensor) -> torch.Tensor:
         return self.sym.to_full(free)

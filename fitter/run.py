@@ -111,8 +111,7 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     state = fitter.fit(state, on_round=on_round)
     rolled_back = write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances,
                             last_finite=last_finite)
-    summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(data.ids), "skipped": len(skipped),
-               "split": split,
+    summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(data.ids), "skipped": len(skipped), "split": split,
                "seconds": round(time.time() - t_start, 1), "rounds": state.round,
                "restarts": len(state.restarts),
                "restarts_improved": int(sum(e["improved"] for e in state.restarts)),

@@ -41,7 +41,7 @@ from typing import Sequence
 import numpy as np
 
 from deformable import atomic
-from deformable.cameras import PixelCamera
+from deformable.cameras import PixelCamera, geodesic_deg, rotation_angle_deg
 
 __all__ = [
     "P3D_TO_CMFIT",
@@ -54,7 +54,6 @@ __all__ = [
     "project_softras",
     "rotation_from_softras",
     "pixel_camera_from_softras",
-    "geodesic_deg",
     "relative_rotation_errors",
     "RotationAlignment",
     "align_rotations",
@@ -254,27 +253,6 @@ def pixel_camera_from_softras(distance: float, elevation: float, azimuth: float,
 # ----------------------------------------------------------------------------------------------------------------
 # Metrics
 # ----------------------------------------------------------------------------------------------------------------
-def geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Geodesic angle between rotation matrices, ``acos((tr(A B^T) - 1) / 2)``.
-
-    Args:
-        A, B: (..., 3, 3) broadcastable.
-    Returns:
-        (...) degrees in [0, 180].
-    """
-    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
-    return _angle_deg(A @ np.swapaxes(B, -1, -2))
-
-
-def _angle_deg(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (...) rotation angle in degrees; atan2 of (sin, cos) stays accurate near 0 and 180 degrees,
-    where ``acos((tr - 1) / 2)`` loses half the digits."""
-    cos = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    v = np.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), axis=-1)
-    sin = 0.5 * np.linalg.norm(v, axis=-1)
-    return np.degrees(np.arctan2(sin, cos))
-
-
 def relative_rotation_errors(R_pred: np.ndarray, R_gt: np.ndarray) -> dict:
     """How well fitted cameras reproduce the ground truth's rotations *between views* (frame independent).
 
@@ -298,7 +276,7 @@ def relative_rotation_errors(R_pred: np.ndarray, R_gt: np.ndarray) -> dict:
     rel_p = Rp[i] @ np.swapaxes(Rp[j], -1, -2)
     rel_g = Rg[i] @ np.swapaxes(Rg[j], -1, -2)
     geo = geodesic_deg(rel_p, rel_g)
-    diff = np.abs(_angle_deg(rel_p) - _angle_deg(rel_g))
+    diff = np.abs(rotation_angle_deg(rel_p) - rotation_angle_deg(rel_g))
     per_view = np.array([np.median(geo[(i == k) | (j == k)]) for k in range(N)])
     return {
         "geodesic": {"mean": float(geo.mean()), "median": float(np.median(geo)), "p90": float(np.percentile(geo, 90))},

@@ -12,6 +12,7 @@ import torch
 
 from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
+from fitter.config import blur_sigma
 from fitter.model import MorphableModel, instance_shapes
 from fitter.multiplex import render_hypotheses
 
@@ -25,11 +26,12 @@ class MeshDecoder:
         model: the RUN's learned model (``basis`` holds only its active modes).
         template: the RUN's template (faces, symmetry, UV sphere).
         texels: texels per face edge T (the RUN's ``FitConfig.texels``).
-        sigma, gamma: the RUN's rasteriser settings at 128 px (``FitConfig.sigma`` / ``gamma``).
+        sigma, gamma: the RUN's rasteriser settings at 128 px (``FitConfig.sigma`` / ``gamma``). No defaults: a
+            decoder renders as the fit it decodes did, so these come from the RUN's config.
     """
 
-    def __init__(self, model: MorphableModel, template: Template, texels: int = 4, sigma: float = 1e-4,
-                 gamma: float = 1e-2, device="cpu"):
+    def __init__(self, model: MorphableModel, template: Template, texels: int, sigma: float, gamma: float,
+                 device="cpu"):
         self.device = torch.device(device)
         self.model = model.to(self.device)
         self.template = template
@@ -48,7 +50,7 @@ class MeshDecoder:
         return int(self.model.basis.shape[0])
 
     def sigma(self, size: int) -> float:
-        return self.sigma0 * (128.0 / size) ** 2
+        return blur_sigma(self.sigma0, size)
 
     def free_verts(self, coef: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """(B, M), (B, P+L, 3) -> (B, P+L, 3) free vertices."""
@@ -77,8 +79,11 @@ class MeshDecoder:
         Args:
             verts: (B, V, 3); uv: (B, 3, H, W) or None (silhouette only); s: (B,), t: (B, 2), q: (B, 4).
             face_textures: (B, F, T*T, 3) texel colours to render instead of ``uv``'s.
-            cull_backfaces: skip faces turned away from the camera (as the fitter renders); pictures with a blur
-                much below a pixel should keep them, or the seams between front faces show (D = 1/2 on each side).
+            cull_backfaces: skip faces turned away from the camera. True by default, unlike the fit
+                (``FitConfig.cull_backfaces``): the training's render losses and inference's silhouette box take
+                the path at half the cost, where the seams only blur what they compare; pictures with a blur much
+                below a pixel should keep the back faces, or the seams between front faces show (D = 1/2 on each
+                side).
         Returns:
             alpha (B, S, S), rgb (B, S, S, 3) or None (black background).
         """

@@ -65,6 +65,16 @@ def _render_pixel(verts: np.ndarray, faces: np.ndarray, cam: PixelCamera, hw, uv
     return alpha, rgb
 
 
+# the toy RUN's fit settings; decoders of it render as that fit did
+TOY_FIT = FitConfig(size=64, uv_size=(16, 32), texels=4)
+
+
+def _decoder(model: MorphableModel, tmpl):
+    from learn.decoder import MeshDecoder
+
+    return MeshDecoder(model, tmpl, TOY_FIT.texels, TOY_FIT.sigma, TOY_FIT.gamma)
+
+
 def _toy_model(tmpl) -> MorphableModel:
     free = torch.as_tensor(tmpl.free_verts(), dtype=torch.float32)
     basis = torch.stack((free * torch.tensor([0.0, 0.15, 0.0]), free * torch.tensor([0.12, 0.0, 0.12])))
@@ -84,7 +94,6 @@ def toy(tmp_path_factory):
     from fitter.optimize import CollectionFitter
     from fitter.outputs import write_run
     from fitter.preprocess import prepare
-    from learn.decoder import MeshDecoder
     from learn.warmstart import fit_state_from_cameras
 
     root = tmp_path_factory.mktemp("learn")
@@ -97,7 +106,7 @@ def toy(tmp_path_factory):
     assert not tmpl.homogenised
     save_obj(coll / "template.obj", tmpl.verts, tmpl.faces)
     model = _toy_model(tmpl)
-    dec = MeshDecoder(model, tmpl)
+    dec = _decoder(model, tmpl)
     g = torch.Generator().manual_seed(3)
     coef = 0.7 * torch.randn(N_INST, 2, generator=g)
     code = 0.7 * torch.randn(N_INST, 2, generator=g)
@@ -124,7 +133,7 @@ def toy(tmp_path_factory):
     (coll / "splits.json").write_text(json.dumps({"train": ids[:-N_TEST], "test": ids[-N_TEST:]}))
     col = load_collection(coll)
     train = col.subset("train")
-    cfg = FitConfig(size=64, uv_size=(16, 32), texels=4)
+    cfg = TOY_FIT
     data, skipped = prepare(col, train, size=64, padding=cfg.padding, progress=False)
     fitter = CollectionFitter(tmpl, data, cfg, progress=False)
     rows = [ids.index(i) for i in train]
@@ -295,10 +304,9 @@ def test_unaugmented_samples_are_the_nominal_crops(toy):
 @pytest.mark.parametrize("mirror", [0.0, 1.0])
 def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_crop(toy, mirror):
     from fitter.preprocess import mask_bbox
-    from learn.decoder import MeshDecoder
     from learn.novel_views import render_novel_views
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S, pad = 64, 0.05
@@ -331,10 +339,9 @@ def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_
 
 def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symmetry(toy):
     from deformable.uv import sample_face_textures
-    from learn.decoder import MeshDecoder
     from learn.novel_views import mirror_texel_map, photo_face_textures
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     col = load_collection(toy["coll"])
     S = 128
@@ -385,10 +392,9 @@ def _objective_on_views(toy, dec, views, S, samples=None):
 
 def test_texture_swapped_views_show_the_donor_texture_and_train_f_towards_the_donor_code(toy):
     from deformable.uv import sample_face_textures
-    from learn.decoder import MeshDecoder
     from learn.novel_views import render_novel_views
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S = 32
@@ -430,10 +436,9 @@ def test_model_samples_have_the_fitted_coefficients_mean_and_covariance():
 
 
 def test_model_sample_views_show_the_drawn_shape_and_train_f_towards_it(toy):
-    from learn.decoder import MeshDecoder
     from learn.novel_views import join_views, render_novel_views, sample_model_shapes
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     N = inst.coef.shape[0]
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
@@ -554,7 +559,6 @@ def test_training_on_novel_views_lowers_their_rotation_error(toy, trained, tmp_p
 
 
 def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_views(toy):
-    from learn.decoder import MeshDecoder
     from learn.networks import AmortizedNet, NetConfig
     from learn.novel_views import render_novel_views
     from learn.train import recalibrate_batchnorm
@@ -564,7 +568,7 @@ def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_vi
     bank = CropBank(col, toy["train"], 64, padding=0.05, margin=0.35)
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
-    views = render_novel_views(MeshDecoder(toy["model"], toy["tmpl"]), inst.coef, inst.residual, inst.tex_code,
+    views = render_novel_views(_decoder(toy["model"], toy["tmpl"]), inst.coef, inst.residual, inst.tex_code,
                                q_fit, 2, 64, 0.05, aug, generator=torch.Generator().manual_seed(0))
     torch.manual_seed(0)
     net = AmortizedNet(NetConfig(n_modes=2, n_free=int(toy["model"].mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),

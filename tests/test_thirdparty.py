@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from deformable.cameras import geodesic_deg
 from fitter.collection import load_collection
 from fitter.thirdparty import (
     P3D_TO_CMFIT,
     align_rotations,
     frame_rotation,
-    geodesic_deg,
     pixel_camera_from_pytorch3d,
     pixel_camera_from_softras,
     project_pytorch3d_fov,
