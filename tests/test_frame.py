@@ -107,6 +107,7 @@ def _fit(col: Path, out: Path, cfg: Path, *flags: str) -> dict:
     return read_cameras_json(out / "cameras.json")
 
 
+@pytest.mark.slow
 def test_fit_of_a_y_up_suite_collection_with_up_y_gives_the_same_cameras(tmp_path, shared_data):
     """The issue's test: a suite collection with its template turned to y-up, fitted with --up y, gives the same
     cameras as in the documented frame (within a degree; here exactly, the rotation being a signed permutation)."""

@@ -646,6 +646,7 @@ def test_refined_method_starts_from_the_mean_or_fs_codes(toy, trained, tmp_path,
         compare(toy["coll"], toy["run"], tmp_path / "bad", dataclasses.replace(cfg, refine_codes="f"), progress=False)
 
 
+@pytest.mark.slow
 def test_compare_writes_runs_of_all_three_methods(toy, trained, tmp_path):
     from fitter.evaluate import evaluate_run
     from learn.compare import CompareConfig, compare

@@ -10,10 +10,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import test_evaluate as TE  # the rotation and polygon-fill helpers of the small runs
 import torch
 
-from deformable.cameras import (PixelCamera, multiplex_grid, quat_from_axis_angle, quat_to_matrix,
-                                random_rotation_quats)
+from deformable.cameras import PixelCamera, multiplex_grid, quat_to_matrix, random_rotation_quats
 from deformable.io import save_obj
 from deformable.symmetry import find_symmetry
 from deformable.template import icosphere
@@ -31,29 +31,6 @@ def _has_rasterizer() -> bool:
 
 
 needs_rasterizer = pytest.mark.skipif(not _has_rasterizer(), reason="deformable/rasterizer.py is not available")
-
-
-def _rz(deg: float) -> np.ndarray:
-    return quat_to_matrix(quat_from_axis_angle((0.0, 0.0, 1.0), torch.tensor(math.radians(deg), dtype=torch.float64))).numpy()
-
-
-def _fill_silhouette(verts: np.ndarray, faces: np.ndarray, cam: PixelCamera, hw: tuple[int, int]) -> np.ndarray:
-    """uint8 255 where a pixel centre lies in a projected triangle (independent of the rasteriser)."""
-    tri = cam.project(verts)[:, :2][faces]
-    H, W = hw
-    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    P = np.stack((jj.ravel(), ii.ravel()), axis=1)
-    a, b, c = tri[:, None, 0], tri[:, None, 1], tri[:, None, 2]
-
-    def cross(u, w):
-        return u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0]
-
-    area = cross(b - a, c - a)
-    keep = np.abs(area[:, 0]) > 1e-12
-    w1 = cross(P - a, c - a)[keep] / area[keep]
-    w2 = cross(b - a, P - a)[keep] / area[keep]
-    inside = ((w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)).any(axis=0)
-    return (inside.reshape(H, W) * 255).astype(np.uint8)
 
 
 def make_fake_run(root: Path, n: int = 3, K: int = 4, seed: int = 0, subdivisions: int = 2) -> dict:
@@ -88,15 +65,15 @@ def make_fake_run(root: Path, n: int = 3, K: int = 4, seed: int = 0, subdivision
         H, W = (90, 120) if k % 2 else (110, 80)
         cam = PixelCamera(R_gt[k], 0.3 * min(H, W), np.array([0.5 * W, 0.48 * H]))
         gt[i] = cam
-        best[i] = PixelCamera(_rz(10.0 * k) @ cam.R, cam.s, cam.t)  # instance k is off by 10 k degrees
-        mask = _fill_silhouette(full[k], f, cam, (H, W))
+        best[i] = PixelCamera(TE._rz(10.0 * k) @ cam.R, cam.s, cam.t)  # instance k is off by 10 k degrees
+        mask = TE._fill_silhouette(full[k], f, cam, (H, W))
         img = (rng.uniform(0, 255, size=(H, W, 3))).astype(np.uint8)
         img[mask > 0] = (40, 160, 220)
         cv2.imwrite(str(coll / "images" / f"{i}.png"), img)
         cv2.imwrite(str(coll / "masks" / f"{i}.png"), mask)
         w = rng.dirichlet(np.ones(K))
         w = np.sort(w)[::-1]
-        hyps = [best[i]] + [PixelCamera(best[i].R @ _rz(60.0 * j), cam.s, cam.t) for j in range(1, K)]  # other azimuths
+        hyps = [best[i]] + [PixelCamera(best[i].R @ TE._rz(60.0 * j), cam.s, cam.t) for j in range(1, K)]  # other azimuths
         multiplex[i] = [dict(h.to_json(), weight=float(w[j]), mask_loss=0.1 * j, pixel_loss=0.2 * j)
                         for j, h in enumerate(hyps)]
         uv = torch.sigmoid(torch.from_numpy(tex_mean + np.einsum("m,mchw->chw", tex_code[k], tex_basis)))
