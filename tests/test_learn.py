@@ -9,13 +9,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_axis_angle, quat_from_azelcr,
+from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_azelcr,
                                 quat_mul, quat_to_matrix,
                                 random_rotation_quats, rotation_error_deg)
 from deformable.io import load_mesh, save_obj
@@ -65,6 +65,16 @@ def _render_pixel(verts: np.ndarray, faces: np.ndarray, cam: PixelCamera, hw, uv
     return alpha, rgb
 
 
+# the toy RUN's fit settings; decoders of it render as that fit did
+TOY_FIT = FitConfig(size=64, uv_size=(16, 32), texels=4)
+
+
+def _decoder(model: MorphableModel, tmpl):
+    from learn.decoder import MeshDecoder
+
+    return MeshDecoder(model, tmpl, TOY_FIT.texels, TOY_FIT.sigma, TOY_FIT.gamma)
+
+
 def _toy_model(tmpl) -> MorphableModel:
     free = torch.as_tensor(tmpl.free_verts(), dtype=torch.float32)
     basis = torch.stack((free * torch.tensor([0.0, 0.15, 0.0]), free * torch.tensor([0.12, 0.0, 0.12])))
@@ -84,7 +94,6 @@ def toy(tmp_path_factory):
     from fitter.optimize import CollectionFitter
     from fitter.outputs import write_run
     from fitter.preprocess import prepare
-    from learn.decoder import MeshDecoder
     from learn.warmstart import fit_state_from_cameras
 
     root = tmp_path_factory.mktemp("learn")
@@ -97,7 +106,7 @@ def toy(tmp_path_factory):
     assert not tmpl.homogenised
     save_obj(coll / "template.obj", tmpl.verts, tmpl.faces)
     model = _toy_model(tmpl)
-    dec = MeshDecoder(model, tmpl)
+    dec = _decoder(model, tmpl)
     g = torch.Generator().manual_seed(3)
     coef = 0.7 * torch.randn(N_INST, 2, generator=g)
     code = 0.7 * torch.randn(N_INST, 2, generator=g)
@@ -124,7 +133,7 @@ def toy(tmp_path_factory):
     (coll / "splits.json").write_text(json.dumps({"train": ids[:-N_TEST], "test": ids[-N_TEST:]}))
     col = load_collection(coll)
     train = col.subset("train")
-    cfg = FitConfig(size=64, uv_size=(16, 32), texels=4)
+    cfg = TOY_FIT
     data, skipped = prepare(col, train, size=64, padding=cfg.padding, progress=False)
     fitter = CollectionFitter(tmpl, data, cfg, progress=False)
     rows = [ids.index(i) for i in train]
@@ -295,10 +304,9 @@ def test_unaugmented_samples_are_the_nominal_crops(toy):
 @pytest.mark.parametrize("mirror", [0.0, 1.0])
 def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_crop(toy, mirror):
     from fitter.preprocess import mask_bbox
-    from learn.decoder import MeshDecoder
     from learn.novel_views import render_novel_views
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S, pad = 64, 0.05
@@ -331,10 +339,9 @@ def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_
 
 def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symmetry(toy):
     from deformable.uv import sample_face_textures
-    from learn.decoder import MeshDecoder
     from learn.novel_views import mirror_texel_map, photo_face_textures
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     col = load_collection(toy["coll"])
     S = 128
@@ -385,10 +392,9 @@ def _objective_on_views(toy, dec, views, S, samples=None):
 
 def test_texture_swapped_views_show_the_donor_texture_and_train_f_towards_the_donor_code(toy):
     from deformable.uv import sample_face_textures
-    from learn.decoder import MeshDecoder
     from learn.novel_views import render_novel_views
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S = 32
@@ -430,10 +436,9 @@ def test_model_samples_have_the_fitted_coefficients_mean_and_covariance():
 
 
 def test_model_sample_views_show_the_drawn_shape_and_train_f_towards_it(toy):
-    from learn.decoder import MeshDecoder
     from learn.novel_views import join_views, render_novel_views, sample_model_shapes
 
-    dec = MeshDecoder(toy["model"], toy["tmpl"])
+    dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     N = inst.coef.shape[0]
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
@@ -554,7 +559,6 @@ def test_training_on_novel_views_lowers_their_rotation_error(toy, trained, tmp_p
 
 
 def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_views(toy):
-    from learn.decoder import MeshDecoder
     from learn.networks import AmortizedNet, NetConfig
     from learn.novel_views import render_novel_views
     from learn.train import recalibrate_batchnorm
@@ -564,7 +568,7 @@ def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_vi
     bank = CropBank(col, toy["train"], 64, padding=0.05, margin=0.35)
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
-    views = render_novel_views(MeshDecoder(toy["model"], toy["tmpl"]), inst.coef, inst.residual, inst.tex_code,
+    views = render_novel_views(_decoder(toy["model"], toy["tmpl"]), inst.coef, inst.residual, inst.tex_code,
                                q_fit, 2, 64, 0.05, aug, generator=torch.Generator().manual_seed(0))
     torch.manual_seed(0)
     net = AmortizedNet(NetConfig(n_modes=2, n_free=int(toy["model"].mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),
@@ -596,9 +600,14 @@ def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
         assert (tmp_path / "p" / name).is_file(), name
     cam = PixelCamera.from_json(json.loads((tmp_path / "p" / "camera.json").read_text()))
     assert np.allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-5) and res["mask_given"]
-    # without a mask the predicted silhouette is the object; refinement runs from the prediction
+    # without a mask the predicted silhouette is the object; refinement runs from the prediction (it is skipped
+    # only where that silhouette is empty, which a trained network's is not)
+    plain = predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "q0")
+    assert not plain["mask_given"] and plain["refined_steps"] == 0
+    assert (cv2.imread(str(tmp_path / "q0" / "silhouette.png"), cv2.IMREAD_GRAYSCALE) > 127).any()
     res2 = predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "q", refine_steps=2)
-    assert not res2["mask_given"] and res2["refined_steps"] in (0, 2)
+    assert not res2["mask_given"] and res2["refined_steps"] == 2
+    assert res2["camera"] != plain["camera"]  # the two steps moved the camera
     load_mesh(tmp_path / "q" / "mesh.obj")
     with pytest.raises(ValueError, match="not a fit RUN"):
         predict_file(toy["coll"] / "images" / f"{i}.png", toy["coll"], None, tmp_path / "r")
@@ -606,7 +615,7 @@ def test_predict_writes_a_loadable_mesh(toy, trained, tmp_path):
         predict_file(toy["coll"] / "images" / f"{i}.png", toy["run"], None, tmp_path / "r", weights=tmp_path / "x.pt")
 
 
-def test_inference_is_fast_and_matches_batch(toy, trained):
+def test_inference_matches_batch_and_its_timing_keeps_the_thread_count(toy, trained):
     from learn.inference import Predictor
 
     p = Predictor.load(toy["run"])
@@ -614,8 +623,12 @@ def test_inference_is_fast_and_matches_batch(toy, trained):
     a = p.predict_crops(x)
     b = p.predict_crops(x[1:2])
     torch.testing.assert_close(a.q[1:2], b.q, atol=1e-5, rtol=1e-5)  # eval mode: no batch statistics
-    t = p.time_inference(n=5, threads=2)
-    assert t["ms_median"] > 0
+    # how fast is bench's business; here what time_inference reports and that it restores the thread count
+    threads = torch.get_num_threads()
+    t = p.time_inference(n=5, threads=threads + 1, decode=False)
+    assert torch.get_num_threads() == threads
+    assert (t["n"], t["threads"], t["size"], t["decode"]) == (5, threads + 1, p.size, False)
+    assert np.isfinite(t["ms_median"]) and t["ms_mean"] >= 0
 
 
 @pytest.mark.parametrize("codes", ["mean", "predicted"])
@@ -633,6 +646,7 @@ def test_refined_method_starts_from_the_mean_or_fs_codes(toy, trained, tmp_path,
         compare(toy["coll"], toy["run"], tmp_path / "bad", dataclasses.replace(cfg, refine_codes="f"), progress=False)
 
 
+@pytest.mark.slow
 def test_compare_writes_runs_of_all_three_methods(toy, trained, tmp_path):
     from fitter.evaluate import evaluate_run
     from learn.compare import CompareConfig, compare

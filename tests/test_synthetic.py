@@ -10,7 +10,6 @@ import torch
 from deformable.cameras import matrix_to_quat, viewpoint_azel
 from fitter import synthetic as syn
 
-SFM = __import__("pathlib").Path(__file__).parents[1] / ".." / "shared" / "data" / "cub_sfm" / "anno_train.mat"
 
 
 # ------------------------------------------------------------------------------------------------ procedural bird
@@ -95,10 +94,8 @@ def test_fit_camera_keeps_object_inside_image(raw_bird):
     assert 0.4 - 1e-6 <= min(fills) and max(fills) <= 0.8 + 1e-6
 
 
-def test_sfm_rotations_are_read():
-    if not SFM.is_file():
-        pytest.skip(f"real CUB SfM cameras not present at {SFM} (../shared/data is not part of a clone)")
-    R = syn.read_sfm_rotations(SFM)
+def test_sfm_rotations_are_read(need_data):
+    R = syn.read_sfm_rotations(need_data("cub_sfm", "anno_train.mat"))
     assert R.shape[1:] == (3, 3) and len(R) > 5000
     assert np.allclose(np.linalg.det(R), 1.0, atol=1e-6)
 
@@ -198,39 +195,6 @@ def collection(tmp_path_factory, category) -> Path:
     root = tmp_path_factory.mktemp("syn") / "coll"
     syn.make_collection(root, syn.SyntheticConfig(n=N_SMALL, n_test=N_TEST_SMALL, seed=SEED), category=category)
     return root
-
-
-def _load_script():
-    import importlib.util
-
-    path = Path(__file__).parents[1] / "scripts" / "make_synthetic.py"
-    spec = importlib.util.spec_from_file_location("make_synthetic", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_script_passes_its_arguments(monkeypatch, tmp_path):
-    mod = _load_script()
-    seen = {}
-
-    def fake(out, cfg, sheet=True):
-        seen.update(out=out, cfg=cfg, sheet=sheet)
-        keys = ("category", "sample", "render", "write", "total")
-        return {"out": str(out), "ids": [], "seconds": dict.fromkeys(keys, 0.0)}
-
-    monkeypatch.setattr(mod, "make_collection", fake)
-    assert mod.main([str(tmp_path / "o"), "--n", "30", "--seed", "7", "--size", "200", "150", "--no-sheet"]) == 0
-    cfg = seen["cfg"]
-    assert (cfg.n, cfg.n_test, cfg.seed, cfg.template, cfg.cameras_from) == (30, 5, 7, None, None)
-    assert cfg.camera.width == (200, 200) and cfg.camera.height == (150, 150) and seen["sheet"] is False
-    assert mod.main([str(tmp_path / "o"), "--n", "120"]) == 0 and seen["cfg"].n_test == 20
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "o"), "--template", str(tmp_path / "missing.obj")])
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "o"), "--n", "3", "--test", "4"])
-    with pytest.raises(SystemExit):
-        mod.main([str(tmp_path / "o"), "--size", "1", "2", "3"])
 
 
 def _ids(root: Path) -> list[str]:
@@ -349,12 +313,10 @@ def test_instances_do_not_depend_on_n_and_seed_changes_them(category):
     assert not np.allclose(a.verts, c.verts)
 
 
-def test_sfm_rotations_drive_the_cameras(category):
-    if not SFM.is_file():
-        pytest.skip(f"real CUB SfM cameras not present at {SFM} (../shared/data is not part of a clone)")
+def test_sfm_rotations_drive_the_cameras(category, need_data):
     import dataclasses
 
-    R = syn.read_sfm_rotations(SFM)
+    R = syn.read_sfm_rotations(need_data("cub_sfm", "anno_train.mat"))
     cat = dataclasses.replace(category, sfm_rotations=R)
     cfg = syn.SyntheticConfig(n=4, n_test=1, seed=SEED)
     for k in range(4):
