@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def run_init(collection: str, overrides: dict, up: str | None, forward: str | None) -> dict:
+def run_init(collection: str, overrides: dict, up: str | None, forward: str | None,
+             template: str | None = None) -> dict:
     import numpy as np
     import torch
 
@@ -38,7 +39,7 @@ def run_init(collection: str, overrides: dict, up: str | None, forward: str | No
     cfg = FitConfig.from_json({**overrides, **({"up": up} if up else {}), **({"forward": forward} if forward else {})})
     col = load_collection(collection, ground_truth="warn")
     ids = col.subset(default_split(col, None))
-    tmpl = load_template(col.template_path, subdivisions=cfg.template_subdivisions,
+    tmpl = load_template(template or col.template_path, subdivisions=cfg.template_subdivisions,
                          max_verts=cfg.template_max_verts, frame=cfg.template_frame)
     data, _ = prepare(col, ids, size=cfg.size, padding=cfg.padding, progress=False)
     gt_q = ground_truth_quats(col, data.ids, cfg.template_frame)
@@ -50,7 +51,7 @@ def run_init(collection: str, overrides: dict, up: str | None, forward: str | No
     t0 = time.time()
     fitter.initialise_multiplex(state)
     seconds = time.time() - t0
-    out = {"n": fitter.n, "K": state.multiplex.k, "seconds": round(seconds, 2),
+    out = {"n": fitter.n, "K": state.multiplex.k, "seconds": round(seconds, 2), "template_verts": tmpl.n_verts,
            "faces": {s: int(fitter.init_faces(s).shape[0]) for s in cfg.init_sizes}}
     if gt_q is not None:
         grid = np.array(fitter._oracle_each(state))
@@ -66,6 +67,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("collection")
     p.add_argument("--config", action="append", default=None, help="JSON of FitConfig fields (repeatable)")
+    p.add_argument("--template", default=None, help="template mesh (default: the collection's)")
     p.add_argument("--up", default=None)
     p.add_argument("--forward", default=None)
     p.add_argument("--threads", type=int, default=None)
@@ -85,10 +87,11 @@ def main(argv=None) -> int:
     for path in a.config or [None]:
         overrides = json.loads(Path(path).read_text()) if path else {}
         load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").is_file() else "?"
-        res = run_init(a.collection, overrides, a.up, a.forward)
+        res = run_init(a.collection, overrides, a.up, a.forward, a.template)
         print(json.dumps({"config": overrides, **res}))
         if not a.no_save:
             line = (f"- {time.strftime('%Y-%m-%d')}, commit {commit}, `bench/init.py {a.collection}"
+                    f"{' --template ' + a.template if a.template else ''}"
                     f"{' --config ' + path if path else ''}` ({json.dumps(overrides) if overrides else 'defaults'}), "
                     f"{platform.machine()}, {torch.get_num_threads()} threads, load {load}, {backend()}: "
                     f"{json.dumps(res)}\n")
