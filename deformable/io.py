@@ -53,11 +53,13 @@ def _not_a_text_mesh(path: Path) -> str | None:
         return None
     with open(path, "rb") as f:
         head = f.read(4096)
+    fmt = path.suffix.lower()[1:].upper()
+    a_fmt = ("an " if fmt[:1] in "AEIOU" else "a ") + fmt   # an OBJ, an OFF, a PLY
     for sig, what in _SIGNATURES:
         if head.startswith(sig):
-            return f"is {what}, not a {path.suffix.lower()[1:].upper()} mesh"
+            return f"is {what}, not {a_fmt} mesh"
     if b"\x00" in head:
-        return f"is a binary file, not a {path.suffix.lower()[1:].upper()} mesh (which is text)"
+        return f"is a binary file, not {a_fmt} mesh (which is text)"
     return None
 
 
