@@ -25,7 +25,6 @@ import datetime as dt
 import json
 import multiprocessing as mp
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,6 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench import provenance  # noqa: E402
 
 from fitter.category_suite import FULL, QUICK, SUITE, find_data_dir, make_category_collection  # noqa: E402
 
@@ -122,16 +123,6 @@ def format_table(results: list[dict]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()
-        return out.stdout.strip() + ("+dirty" if dirty else "")
-    except OSError:
-        return "unknown"
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="32 images of 112 px per category instead of 100 of 160")
@@ -170,7 +161,7 @@ def main(argv=None) -> int:
         RESULTS.mkdir(parents=True, exist_ok=True)
         day = dt.date.today().isoformat()
         cmd = "bench/categories.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        meta = {"date": day, "commit": _commit(), "command": cmd, "mode": mode,
+        meta = {"date": day, "commit": provenance.commit(), "command": cmd, "mode": mode,
                 "machine": f"{platform.machine()}, {mp.cpu_count()} cores, no GPU", "jobs": a.jobs,
                 "wall_seconds": round(time.time() - t0, 1), "results": results}
         (RESULTS / f"categories-{day}-{mode}.json").write_text(json.dumps(meta, indent=1))

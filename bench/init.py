@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench import provenance  # noqa: E402
 
 
 def run_init(collection: str, overrides: dict, up: str | None, forward: str | None,
@@ -79,27 +79,17 @@ def main(argv=None) -> int:
         torch.set_num_threads(a.threads)
     from deformable.rasterizer import backend
 
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True).stdout.strip()
-    except OSError:
-        commit = "?"
     for path in a.config or [None]:
         overrides = json.loads(Path(path).read_text()) if path else {}
-        load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").is_file() else "?"
         res = run_init(a.collection, overrides, a.up, a.forward, a.template)
         print(json.dumps({"config": overrides, **res}))
         if not a.no_save:
-            line = (f"- {time.strftime('%Y-%m-%d')}, commit {commit}, `bench/init.py {a.collection}"
-                    f"{' --template ' + a.template if a.template else ''}"
-                    f"{' --config ' + path if path else ''}` ({json.dumps(overrides) if overrides else 'defaults'}), "
-                    f"{platform.machine()}, {torch.get_num_threads()} threads, load {load}, {backend()}: "
-                    f"{json.dumps(res)}\n")
-            f = ROOT / "bench" / "results" / "init.md"
-            if not f.is_file():
-                f.write_text("# bench/init.py results (the multiplex initialisation alone)\n\n")
-            with f.open("a") as fh:
-                fh.write(line)
+            provenance.append("init.md", "bench/init.py results (the multiplex initialisation alone)",
+                              f"- {time.strftime('%Y-%m-%d')}, commit {provenance.commit()}, `bench/init.py "
+                              f"{a.collection}{' --template ' + a.template if a.template else ''}"
+                              f"{' --config ' + path if path else ''}` "
+                              f"({json.dumps(overrides) if overrides else 'defaults'}), {provenance.machine()}, "
+                              f"{torch.get_num_threads()} threads, {provenance.load()}, {backend()}: {json.dumps(res)}")
     return 0
 
 

@@ -15,15 +15,15 @@ import argparse
 import cProfile
 import io
 import json
-import platform
 import pstats
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench import provenance  # noqa: E402
 
 # (label, predicate on (file, function name)); the first match takes a function's own time
 GROUPS = [
@@ -89,21 +89,12 @@ def main(argv=None) -> int:
     pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(40)
     (out / "profile.txt").write_text(buf.getvalue())
     if not a.no_save:
-        try:
-            commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True).stdout.strip()
-        except OSError:
-            commit = "?"
-        load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").is_file() else "?"
         shares = ", ".join(f"{k} {100 * v / total:.0f}%" for k, v in groups.items())
-        line = (f"- {time.strftime('%Y-%m-%d')}, commit {commit}, `bench/profile_fit.py {a.collection} --rounds "
-                f"{a.rounds}{' --config ' + a.config if a.config else ''}`, {platform.machine()}, "
-                f"{torch.get_num_threads()} threads, load {load}, {backend()}: wall {wall:.0f} s; {shares}\n")
-        res = ROOT / "bench" / "results" / "profile.md"
-        if not res.is_file():
-            res.write_text("# bench/profile_fit.py results (own time per group, cProfile)\n\n")
-        with res.open("a") as f:
-            f.write(line)
+        provenance.append("profile.md", "bench/profile_fit.py results (own time per group, cProfile)",
+                          f"- {time.strftime('%Y-%m-%d')}, commit {provenance.commit()}, `bench/profile_fit.py "
+                          f"{a.collection} --rounds {a.rounds}{' --config ' + a.config if a.config else ''}`, "
+                          f"{provenance.machine()}, {torch.get_num_threads()} threads, {provenance.load()}, "
+                          f"{backend()}: wall {wall:.0f} s; {shares}")
     return 0
 
 

@@ -22,7 +22,6 @@ import platform
 import resource
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,6 +29,9 @@ from pathlib import Path
 import torch
 import trimesh
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench import provenance  # noqa: E402
 from deformable import rasterizer
 from deformable.cameras import project, random_rotation_quats
 from deformable.rasterizer import soft_rasterize
@@ -92,24 +94,6 @@ def time_render(verts, faces, size, sigma, textures, backward: bool, reps: int, 
     return statistics.median(walls), statistics.median(cpus), pairs
 
 
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).resolve().parent)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "deformable", "bench/render.py"],
-                               capture_output=True, text=True, timeout=10, cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def _load() -> str:
-    try:
-        return "load " + " ".join(f"{x:.2f}" for x in os.getloadavg())
-    except OSError:
-        return "load unknown"
-
-
 def _set_backend(name: str) -> None:
     os.environ["CMFIT_RASTERIZER"] = name
 
@@ -135,7 +119,7 @@ def main() -> None:
     backends = ["compiled", "torch"] if args.backend == "both" else [args.backend]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {dtype}, sigma {args.sigma}, "
           f"median of {args.reps} (3x that for B=1); ms per render (call / B): wall clock, and in brackets "
-          f"the process CPU time (all threads), which a loaded machine inflates less; {_load()}")
+          f"the process CPU time (all threads), which a loaded machine inflates less; {provenance.load()}")
     for b in backends:
         _set_backend(b)
         print(f"  {b}: {rasterizer.backend(torch.device('cpu'), dtype)}")
@@ -173,8 +157,9 @@ def main() -> None:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
         cmd = " ".join(shlex.quote(a) for a in [".venv/bin/python", "bench/render.py", *sys.argv[1:]])
-        head = (f"- {stamp}, commit {_git_commit()}, `{cmd}`, 2 cores, no GPU ({platform.processor() or platform.machine()}), "
-                f"{_load()} at the end, torch {torch.__version__}, {args.threads} threads, {str(dtype)[6:]}; "
+        rev = provenance.commit(("deformable", "bench/render.py"))
+        head = (f"- {stamp}, commit {rev}, `{cmd}`, 2 cores, no GPU ({platform.processor() or platform.machine()}), "
+                f"{provenance.load()} at the end, torch {torch.__version__}, {args.threads} threads, {str(dtype)[6:]}; "
                 f"ms per render, wall (process CPU)")
         with open(RESULTS, "a") as f:
             if f.tell() == 0:
