@@ -37,7 +37,7 @@ Memory grows with the pairs in the boxes (about 1.6 x the pairs kept), not with 
 :func:`soft_rasterize_reference` evaluates every pixel-face pair with plain autograd; it is for tests only.
 
 On CPU (float32 / float64), :func:`soft_rasterize` runs the compiled kernel of :mod:`deformable.rasterizer_compiled`
-when it builds here (same results to rounding, about 10-20 times faster); the pure-torch path below is the
+when it builds here (same results to rounding, several times faster); the pure-torch path below is the
 fallback (CUDA, no compiler) and what the tests compare it with. ``CMFIT_RASTERIZER=torch`` forces the pure-torch
 path, ``CMFIT_RASTERIZER=compiled`` the kernel; :func:`backend` says which one runs.
 """
@@ -570,7 +570,7 @@ def _geometry_grads(gx, gl, lin, d2, u, m, g_coef, g_L, sl: slice, g: _Grid, Q: 
 # ----------------------------------------------------------------------------------------------------------------
 # The chunk loops run in worker threads whose torch ops are single-threaded, each worker on its own chunks.
 # torch's intra-op threads would meet at a barrier in every one of the thousands of small ops of a call,
-# which is cheap on an idle machine but 10x slower than one thread on a loaded one (measured here).
+# which is cheap on an idle machine but far slower than one thread on a loaded one.
 _MAX_WORKERS = 4
 _WORKERS: int | None = None  # fixed worker count (tests); None: torch.get_num_threads(), at most _MAX_WORKERS
 _POOL: ThreadPoolExecutor | None = None

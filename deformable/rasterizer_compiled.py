@@ -15,9 +15,8 @@ gradients (the exact gradient of the squared distance to the closest point of th
 clipped barycentrics) and texel gradients. The whole forward is one OpenMP parallel region over
 torch.get_num_threads() threads: on a loaded machine each fork or barrier is expensive.
 
-Measured here (2 cores, float32, 1280-face icosphere at 128 px, B = 40; kernel CPU time on one thread): about
-0.6 ms forward and 0.65 ms backward per silhouette render, 1.5 and 2 ms textured (T = 6), against 4-5 and
-6-8 ms (silhouette) for the pure-torch path; see bench/results/render.md for wall-clock runs.
+It is several times faster than the pure-torch path; ``bench/render.py`` measures both
+(``bench/results/render.md``, ``bench/results/defaults.md``).
 
 ``python -m deformable.rasterizer_compiled`` builds the library and prints which path soft_rasterize uses.
 """

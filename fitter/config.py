@@ -1,7 +1,8 @@
 """Fitting configuration: every weight, learning rate and schedule of the collection fitter in one dataclass.
 
 The defaults are the settings the README demo uses (a 100-image synthetic collection fits in minutes on two
-CPU cores). ``configs/quality.json`` raises resolution and rounds for large real collections.
+CPU cores). ``configs/quality.json`` raises resolution and rounds for large real collections. Each default's
+comment says why; the measurements behind them are in ``bench/results/defaults.md``.
 """
 from __future__ import annotations
 
@@ -34,8 +35,7 @@ def blur_sigma(sigma_128: float, size: int) -> float:
 class FitConfig:
     # --- what is fitted -------------------------------------------------------------------------------------
     # The shared bases are deliberately small: every degree of freedom a shape or texture has is one it can use
-    # to explain a wrong camera (SPEC 11). On the demo collection, 8 texture modes at 32 x 64 left the median
-    # rotation error near 9 degrees where 2 modes at 16 x 32 reach about 6 (closing note of the fitter issue).
+    # to explain a wrong camera (SPEC 11).
     n_modes: int = 8                 # shape basis size M (grown one mode at a time)
     grow_every: int = 2              # rounds between adding basis modes (Cashman & Fitzgibbon)
     initial_modes: int = 8           # modes active from the first round
@@ -52,8 +52,8 @@ class FitConfig:
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
     # Each grid view starts at the roll (within +-init_max_roll degrees, 15-degree steps) whose template silhouette
     # best matches the mask (fitter.multiplex.silhouette_matched_cameras): the grid has no roll, but tilted
-    # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: it finds the
-    # right view more often, but the suite's final errors did not improve across categories (bench/results).
+    # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: finding the
+    # right view more often did not lower the final errors.
     init_max_roll: float = 0.0
     # The initialisation renders a homogenised template's coarser icosphere level where its faces would be
     # sub-pixel (CollectionFitter.init_faces): the same silhouettes within the blur, at a fraction of the cost.
@@ -63,14 +63,13 @@ class FitConfig:
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
     # Both prunes (after the initialisation and after the coarse rounds) keep hypotheses at least this far apart
     # (greedy non-maximum suppression; 0 = the reference's plain top-k, SPEC 2.3). Plain top-k often keeps two
-    # copies of one pose and drops the only hypothesis near the truth: on the demo, 20 degrees gave 4.9 / 6.4
-    # degrees mean error over seeds 0 / 1 against 6.4 / 10.4 for top-k; 40 keeps poor poses (14.4; fitter note).
+    # copies of one pose and drops the only hypothesis near the truth; a much larger angle keeps poor poses.
     prune_min_angle: float = 20.0
     softmin_peakiness: float = 20.0  # SPEC 3
     # Rounds before this one weigh the hypotheses by their mask loss alone, while the texture is learned from all
     # of them: an early, still arbitrary texture otherwise picks one of the two exact silhouette twins (SPEC 1.6)
-    # and the instance's codes then adapt to the pick. 0: the pixel loss weighs from the start (the reference);
-    # 8 halved the bird's suite error but raised the horse's (bench/results/categories.md).
+    # and the instance's codes then adapt to the pick. 0: the pixel loss weighs from the start (the reference),
+    # since a later round helped one category and hurt another.
     pixel_weights_round: int = 0
     # The pixel loss that weighs the hypotheses renders the category's mean texture (codes zero), not the
     # instance's own: the instance's codes are fitted under its current best camera and so favour it, whereas the
@@ -91,21 +90,18 @@ class FitConfig:
     coarse_size: int = 64            # resolution before pruning
     init_sizes: tuple[int, ...] = (32, 64)
     init_steps: tuple[int, ...] = (10, 4)
-    # Alternation rounds in total (including the coarse ones). The error still falls at round 24: resuming the
-    # demo's 24-round fits to 32 took them from 4.9 / 6.6 / 6.4 degrees mean to 4.2 / 4.5 / 5.8 (fitter closing note)
+    # Alternation rounds in total (including the coarse ones): the error still falls at round 24.
     rounds: int = 32
     passes_per_round: int = 2        # passes over the collection per round
     # Instances per mini-batch = batch_renders // K (// 2 with the flip loss). The shared model steps once per
-    # mini-batch, so smaller batches give it more steps a round: one step per pass (960) left the demo at 11.0 /
-    # 5.6 degrees mean / median, 240 gave 7.5 / 4.6, 120 gave 6.6 / 4.1, 60 gave 8.7 / 4.5 (fitter closing note).
+    # mini-batch, so smaller batches give it more steps a round, until its steps get too noisy.
     batch_renders: int = 120
     init_batch_renders: int = 960    # the same for the multiplex initialisation (no shared step there)
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
                                      # (blur_sigma)
     gamma: float = 1e-2
     # Front faces alone cover a closed mesh's silhouette at half the cost, but leave seams (alpha 0.75 on shared
-    # edges) inside it; with back faces the layers cover each other's seams (soft IoU of the true shape at the
-    # true camera, 64 px: 0.82 culled, 0.91 not), and the fit's mean rotation error is about 1 degree lower.
+    # edges) inside it; with back faces the layers cover each other's seams, and the cameras come out better.
     cull_backfaces: bool = False
     # --- loss weights (SPEC 4.8; L1 + SSIM replace the unavailable AlexNet distance) -----------------------
     w_mask: float = 10.0
@@ -123,9 +119,8 @@ class FitConfig:
     lr_cam_trans: float = 0.01
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06
-    # Per-round factor on every learning rate after pruning. On the demo the shared model is still learning at
-    # the last round, so decay only slows it: 0.9 left 8.5 / 5.5 degrees mean / median at round 20, 0.97 gave
-    # 6.8 / 4.0 at the end, 1.0 (none) 6.4 / 3.9 and azimuth Wasserstein 3.3 instead of 3.8 (fitter closing note).
+    # Per-round factor on every learning rate after pruning. The shared model is still learning at the last
+    # round, so decay only slows it.
     lr_decay: float = 1.0
     lr_coef: float = 0.1
     lr_residual: float = 2e-3

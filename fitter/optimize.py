@@ -315,7 +315,7 @@ class CollectionFitter:
         """(c) the shared model: one step on a mini-batch's gradient plus ``fraction`` (its share) of the priors.
 
         Stepping once per mini-batch rather than once per pass gives the shared model several steps a round,
-        which on the demo collection took the mean / median rotation error from 11.0 / 5.6 to 6.8 / 3.9 degrees.
+        and the cameras follow a better-fitted shape (``FitConfig.batch_renders``).
         """
         cfg = self.cfg
         prior = cfg.w_mean_prior * (model.mean - self.template_free).pow(2).sum(-1).mean() \

@@ -66,16 +66,14 @@ class CompareConfig:
         spread: azimuth step (degrees) between predicted hypotheses beyond the twin.
         refine_codes: what the refinement's shape and texture codes start from: ``"mean"`` (zero codes, the
             learned mean shape and texture) or ``"predicted"`` (f's). f's codes are fitted to g's camera, so where
-            g is wrong they hold the refinement in g's view: on the demo's held-out split, 16 rounds gave 6.4
-            degrees mean from f's codes and 4.9 from the mean codes (amortisation closing note).
+            g is wrong they hold the refinement in g's view.
         optimize_overrides: FitConfig fields changed for the test-time optimisation (e.g. {"rounds": 8}).
         render_size: silhouette render side for the mask IoU (None: original resolution).
     """
 
     split: str = "test"
     methods: tuple[str, ...] = METHODS
-    # from the mean codes on the demo's held-out split: 4.9 / 4.7 degrees mean / median after 16 rounds, 4.9 / 4.5
-    # after 20, 4.6 / 3.4 after 24, at 4.0, 5.1 and 5.8 s per image on one thread
+    # more rounds keep lowering the error at a linear cost per image (bench/results/defaults.md)
     refine_rounds: int = 24
     refine_passes: int | None = None
     hypotheses: int = 12

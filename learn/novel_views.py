@@ -2,8 +2,8 @@
 
 A fit RUN holds, for every instance, a textured mesh in the template's frame. Rendering instance ``i`` under a
 camera it was never seen from gives a sample whose camera target is exact by construction, which a collection of
-a hundred photos cannot provide: g sees each photo from one viewpoint only, and on the demo it stays at about
-20 degrees on its own training crops.
+a hundred photos cannot provide: g sees each photo from one viewpoint only, and from photos alone it stays far
+from the targets even of its own training crops.
 
 The view camera of a sample is the fitted rotation of another instance ``j`` of the collection, turned about the
 object's up axis and tilted about the camera's x axis,

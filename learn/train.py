@@ -66,21 +66,19 @@ __all__ = ["TrainConfig", "find_collection", "train_amortized", "load_amortized_
 
 @dataclass
 class TrainConfig:
-    """Everything that sets a training run (saved in ``config.json``; a resume must match it except ``epochs``)."""
+    """Everything that sets a training run (saved in ``config.json``; a resume must match it except ``epochs``).
 
-    # 64 px crops train about twice as fast as 128 px (on a CPU the time goes into the encoder), so more epochs
-    # fit in the same time. g's held-out error on the demo (w_cam = 10): 30.3 degrees after 60 epochs at 128 px,
-    # 29.8 after 120 at 64 px, 25.4 after 240 at 64 px. With novel views g still underfits at 240 epochs (8 to 10
-    # degrees from the targets of its own augmented training samples, 5 to 6 after 960): 8.4 and 9.0 degrees
-    # held out (two seeds), 7.4 and 8.1 after 480, 6.9 and 7.6 after 960 (about 2 s an epoch on 2 cores;
-    # amortisation closing note).
+    Each default's comment says why; the measurements behind them are in ``bench/results/defaults.md``.
+    """
+
+    # 64 px crops train about twice as fast as 128 px on a CPU (the time goes into the encoder), so more epochs
+    # fit in the same time; with novel views g still underfits well past a few hundred epochs.
     epochs: int = 960
     batch_size: int = 16
     lr: float = 1e-3
     lr_final_fraction: float = 0.02    # cosine decay to lr * this at the last epoch
     grad_clip: float = 100.0
-    # AdamW's decoupled weight decay (0: plain Adam). On the demo g's held-out error was 7.8 and 9.5 degrees with
-    # 0.5 (two seeds), 8.6 with 2, against 8.4 and 9.0 with 0: within the noise (amortisation closing note)
+    # AdamW's decoupled weight decay (0: plain Adam): decay did not help g beyond the noise.
     weight_decay: float = 0.0
     # --- networks ---
     size: int = 64                     # crop side fed to the encoder
@@ -93,7 +91,7 @@ class TrainConfig:
     aug_scale: float = 0.1
     aug_jitter: float = 0.05
     aug_mirror: float = 0.5
-    aug_rotate: float = 0.0            # degrees of in-plane rotation (10 hurt g on the synthetic demo)
+    aug_rotate: float = 0.0            # degrees of in-plane rotation (off: rotated crops hurt g)
     mask_input: float = 0.8            # probability that a sample's background is whitened with its mask (inference
                                        # whitens it whenever a mask is given; the rest keeps clutter for mask-free use)
     # --- loss weights ---
@@ -101,9 +99,7 @@ class TrainConfig:
     w_shape: float = 10.0
     w_code: float = 1.0
     w_uv: float = 1.0
-    # 1 - |q . q*| ~ theta^2 / 8 is flat near the target: weigh it up. g's held-out error on the demo (mirror
-    # averaged, 240 epochs): 10.2 degrees with 10, 9.7 and 9.8 with 30 (two seeds); at 960 epochs 100 gave 7.35
-    # against 6.88 with 30 (one seed each; amortisation closing note)
+    # 1 - |q . q*| ~ theta^2 / 8 is flat near the target: weigh it up (much more than this did not help).
     w_cam: float = 30.0
     w_mask: float = 1.0
     w_pixel: float = 0.5
@@ -113,28 +109,23 @@ class TrainConfig:
                                        # the step time on a CPU); 0 = all
     bn_recalibrate: int = 4            # passes over the data to recompute BatchNorm statistics at the end (0: off)
     # --- novel views of the fitted instances (learn.novel_views) ---
-    # g's held-out error on the demo (240 epochs): 25.4 degrees from the photos alone, 10.7 to 12.4 with 16 novel
-    # views of each instance (three trainings: two fit RUNs, two draws of the views; 9.9 to 12.1 with inference's
-    # mirror averaging; amortisation closing note)
+    # A photo shows its instance from one viewpoint only; renders from new viewpoints give g exact cameras there.
     novel_views: int = 16              # views rendered of each fitted instance (0: photos only)
     novel_batch: int = 16              # novel views added to every batch of photos
     novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
     # Tilt about the camera's x axis. Views stay within this of the fitted elevations, and g regresses towards
-    # them: on the demo's held-out images 10 gave g 10.7 degrees and a +4.1 degree elevation bias (low views
-    # were seen higher), 40 gave 8.4 and 9.0 (two seeds) with +1.7 and +2.3, 60 gave 9.2 (amortisation closing note)
+    # them, so a small tilt biases its elevations; a much larger one spends views on poses no photo shows.
     novel_tilt_deg: float = 40.0
     # Paint the views with each instance's photo projected through its fitted camera (mirror-completed), not with
-    # its low-rank fitted texture, whose views are blurred birds unlike the photos (learn.novel_views). On the
-    # demo g's held-out error moved within its noise (10.2 against 10.6 degrees, one training each); the fitted
-    # textures of real photos are blurrier still (amortisation closing note).
+    # its low-rank fitted texture, whose views are blurred birds unlike the photos (learn.novel_views), and the
+    # fitted textures of real photos are blurrier still.
     novel_photo_textures: bool = True
-    # Probability that a view paints its shape with another instance's texture (learn.novel_views). On the demo
-    # g's held-out error was 9.5 and 10.6 degrees with 0.5 (two seeds), 9.8 and 9.7 with 0 (amortisation closing note)
+    # Probability that a view paints its shape with another instance's texture (learn.novel_views); off, since
+    # swapping did not help g.
     novel_texture_swap: float = 0.0
     # New shapes drawn from the learned morphable model (learn.novel_views, model samples), each shown in
-    # novel_views views; f's shape targets for them are the drawn coefficients (0: the fitted shapes only). On
-    # the demo (240 epochs) 100 gave g 9.5 and 9.0 degrees held out (two seeds), against 8.4 and 9.0 without: its
-    # errors there are not the new shapes' (amortisation closing note)
+    # novel_views views; f's shape targets for them are the drawn coefficients (0: the fitted shapes only). Off:
+    # g's errors are not for lack of shapes.
     novel_shapes: int = 0
     seed: int = 0
 
