@@ -1,7 +1,7 @@
 """Weak-perspective cameras, rotations and the camera-multiplex grid.
 
-Conventions (the one place they are written down; every other module follows them)
------------------------------------------------------------------------------------
+Conventions (every other module follows them; docs/conventions.md#cameras states them for readers)
+--------------------------------------------------------------------------------------------------
 Object frame
     The template's frame. For birds this is CMR's SfM frame: +X the object's anatomical left, +Y towards the
     tail, +Z up. The bilateral symmetry plane is ``x = 0`` (axis 0 by default).
@@ -25,20 +25,20 @@ NDC of a square ``S x S`` render (what the rasteriser consumes)
 Rotations
     Unit quaternions ``q = (w, x, y, z)``, Hamilton product, scalar first; ``R(q) X = q (0, X) q*``.
     Euler triples ``(az, el, cr)`` are rotations about the *camera* axes y, x, z, azimuth applied first:
-    ``R(az, el, cr) = R_z(cr) R_x(el) R_y(az)`` (SPEC 1.3).
+    ``R(az, el, cr) = R_z(cr) R_x(el) R_y(az)``.
     The base (head-on) view ``R_base`` is +90 degrees about x: object up (+Z) -> image up (-y), object +Y (tail)
     -> away from the viewer (+z), object +X -> image right (+x). Multiplex camera k is
     ``R_k = R_x(el_k) R_y(az_k) R_base``.
 
-Viewing-sphere coordinates (plots and the distribution metrics, SPEC 1.3 / 7)
+Viewing-sphere coordinates (plots and the distribution metrics)
     ``p = R_z(-90) R_x(90) R_base R^T (0, 0, -1)``, ``az = atan2(p_y, p_x)``, ``el = acos(p_z / |p|) - 90``.
     A grid camera (az_k, el_k) maps to ``(-az_k mod 360, el_k)``; positive elevation means the camera is above.
 
-Flip (reflection) camera (SPEC 1.6)
+Flip (reflection) camera
     Mirroring the object in x and the image left-right maps ``R -> M R M`` with ``M = diag(-1, 1, 1)``,
     i.e. ``q -> (w, x, -y, -z)``; ``t_x -> -t_x`` in NDC and ``t_col -> W - t_col`` in pixels.
 
-Crops (SPEC 1.7)
+Crops
     A :class:`CropTransform` is a square window of side ``side`` (original pixels) with top-left corner ``(x0, y0)``,
     resized to ``size`` pixels. Crop pixel = ``(original - (x0, y0)) * size / side``. Cameras move between the
     original image and a crop exactly, because a crop-and-resize is a similarity transform of the image plane.
@@ -235,7 +235,7 @@ def project(verts: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tens
 
 
 def flip_camera(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor):
-    """The reflection camera of SPEC 1.6 for NDC cameras.
+    """The reflection camera for NDC cameras (docs/conventions.md#reflection).
 
     Rendering the x-mirrored object with the returned camera gives the left-right mirrored image.
 
@@ -254,7 +254,7 @@ def multiplex_grid(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """Initial rotations of a camera-multiplex (SPEC 1.4), azimuth-major.
+    """Initial rotations of a camera-multiplex (docs/conventions.md#multiplex-grid), azimuth-major.
 
     Args:
         n_az: azimuths 0, 360/n_az, ... degrees.
@@ -275,7 +275,7 @@ def multiplex_grid(
 
 
 def viewpoint_azel(q: torch.Tensor) -> torch.Tensor:
-    """Viewing-sphere coordinates of cameras (SPEC 1.3), used by the distribution metrics and plots.
+    """Viewing-sphere coordinates of cameras (docs/conventions.md#viewing-sphere), used by the distribution metrics and plots.
 
     Args:
         q: (..., 4) camera rotations.
@@ -289,7 +289,7 @@ def viewpoint_azel(q: torch.Tensor) -> torch.Tensor:
     M = (rzm90 @ rx90 @ quat_to_matrix(base_quaternion(R.dtype))).to(R.device)
     p = torch.einsum("ij,...j->...i", M, d)
     az = torch.rad2deg(torch.atan2(p[..., 1], p[..., 0]))
-    # SPEC 7: el = acos(p_z / |p|) - 90 degrees, i.e. -asin(p_z / |p|)
+    # el = acos(p_z / |p|) - 90 degrees, i.e. -asin(p_z / |p|), which is accurate near the poles
     el = -torch.rad2deg(torch.asin((p[..., 2] / p.norm(dim=-1).clamp_min(1e-12)).clamp(-1.0, 1.0)))
     return torch.stack((az, el), dim=-1)
 
@@ -325,7 +325,7 @@ def geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def rotation_error_deg(q_pred: torch.Tensor, q_gt: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle between rotations given as quaternions, handling the q / -q double cover (SPEC 7); for
+    """Geodesic angle between rotations given as quaternions, handling the q / -q double cover (docs/conventions.md#metrics); for
     matrices, :func:`geodesic_deg` (or ``fitter.metrics.rotation_errors``, through this function).
 
     Args:

@@ -242,7 +242,7 @@ def save_obj(
         verts: (V, 3).
         faces: (F, 3) int.
         texture: (H_uv, W_uv, 3) float in [0, 1], the UV image (row 0 = the +Z pole, see :mod:`deformable.uv`).
-        sphere: (V, 3) sphere points of the UV map; default the normalised vertex directions (SPEC 4.9).
+        sphere: (V, 3) sphere points of the UV map; default the normalised vertex directions (docs/conventions.md#uv-map).
     """
     path = Path(path)
     verts = np.asarray(verts, dtype=np.float64)

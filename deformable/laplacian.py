@@ -1,4 +1,4 @@
-"""Mesh Laplacians built once from the template (SPEC 4.3, 4.4).
+"""Mesh Laplacians built once from the template (docs/conventions.md#losses).
 
 Both operators are returned as symmetric ``scipy.sparse.csr_matrix`` with zero row sums, so ``L @ 1 = 0``:
 
@@ -42,7 +42,7 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
 
 
 def graph_laplacian(faces: np.ndarray, n_verts: int) -> sp.csr_matrix:
-    """Uniform graph Laplacian ``L = D - A`` on the unique undirected edges (SPEC 4.3).
+    """Uniform graph Laplacian ``L = D - A`` on the unique undirected edges.
 
     Args:
         faces: (F, 3) integer vertex indices.
@@ -63,7 +63,7 @@ def graph_laplacian(faces: np.ndarray, n_verts: int) -> sp.csr_matrix:
 def _half_cotangents(verts: np.ndarray, faces: np.ndarray, eps: float) -> np.ndarray:
     """(F, 3) ``cot(angle at corner k) / 2`` per face, zero for degenerate faces.
 
-    Uses SPEC 4.4's form ``(l_a^2 + l_b^2 - l_opp^2) / (4 A)`` with ``A = 2 * area``. A face whose doubled area
+    Uses the half-cotangent ``(l_a^2 + l_b^2 - l_opp^2) / (4 A)`` with ``A = 2 * area``. A face whose doubled area
     is below ``eps`` times its squared longest edge is treated as having no area: its cotangents would be
     unbounded and carry no geometric meaning, so it contributes nothing.
     """
@@ -87,7 +87,7 @@ def _half_cotangents(verts: np.ndarray, faces: np.ndarray, eps: float) -> np.nda
 
 
 def cotangent_laplacian(verts: np.ndarray, faces: np.ndarray, eps: float = 1e-12) -> sp.csr_matrix:
-    """Cotangent Laplace-Beltrami operator without mass matrix (SPEC 4.4).
+    """Cotangent Laplace-Beltrami operator without mass matrix.
 
     Args:
         verts: (V, 3) template vertices.

@@ -1,10 +1,10 @@
-"""SoftRas-style soft rasteriser in pure torch (SPEC 6), fast on CPU.
+"""SoftRas-style soft rasteriser in pure torch (docs/conventions.md#rasteriser), fast on CPU.
 
 Conventions follow :mod:`deformable.cameras`: vertices come in NDC with x right, y *down* and z the depth
 (larger z is farther). Pixel ``[i, j]`` of an ``S x S`` render has its centre at
 ``((2j + 1 - S) / S, (2i + 1 - S) / S)``.
 
-Per pixel p and face f (SPEC 6, adapted to this NDC):
+Per pixel p and face f (SoftRas's definitions in this NDC):
 
 * ``d^2`` is the squared distance from p to the closest point of the triangle's boundary, ``delta = +1``
   strictly inside and ``-1`` otherwise, and the coverage is ``D = sigmoid(delta * d^2 / sigma)``;

@@ -1,4 +1,4 @@
-"""Bilateral symmetry of the template and the symmetric shape parametrisation (SPEC 4.10).
+"""Bilateral symmetry of the template and the symmetric shape parametrisation (docs/conventions.md#symmetry).
 
 The template's vertices split into *on-plane* vertices (coordinate 0 on the mirror axis), *left* vertices
 (positive coordinate; +X is the object's anatomical left) and their *right* mirror partners. Shapes and
@@ -182,7 +182,7 @@ def find_symmetry(
         tol: largest accepted distance between a vertex's mirror image and its partner (absolute units). ``None``:
             a quarter of the median edge length (of ``faces``, or of the distances to the six nearest vertices).
             Real templates are only nearly symmetric (the bird template's near-plane vertices are up to 0.01 off
-            the plane), hence the loose default; use a tiny value (e.g. 1e-6 times the extent, SPEC 4.10) to
+            the plane), hence the loose default; use a tiny value (e.g. 1e-6 times the extent) to
             accept only exactly symmetric input.
         faces: (F, 3) optional: sets the default ``tol`` and is needed by ``require_topology``.
         require_topology: also require that the pairing maps the triangulation onto itself.

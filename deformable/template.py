@@ -545,7 +545,7 @@ def load_template(
 
     Sphere points (the UV map): the icosphere for a homogenised template; for a kept mesh the file's texture
     coordinates when they are a symmetric spherical embedding (as :func:`deformable.io.save_obj` writes them, so a
-    saved template keeps its UV map), otherwise the normalised vertex directions (SPEC 4.9).
+    saved template keeps its UV map), otherwise the normalised vertex directions (docs/conventions.md#uv-map).
 
     Args:
         path: mesh file.

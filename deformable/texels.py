@@ -1,4 +1,4 @@
-"""Per-face texel layout shared by the UV sampler and the rasteriser (SoftRas "surface" layout, SPEC 4.9).
+"""Per-face texel layout shared by the UV sampler and the rasteriser (SoftRas "surface" layout, docs/conventions.md#uv-map).
 
 Each face carries ``T * T`` texels. Split the face into ``T^2`` sub-triangles on a regular grid over the
 barycentric coordinates ``(w1, w2)`` (``w0 = 1 - w1 - w2``). A point with cell ``(a, b) = floor(T * (w1, w2))``

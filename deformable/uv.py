@@ -1,4 +1,4 @@
-"""Spherical UV map and the UV texture image (SPEC 4.9).
+"""Spherical UV map and the UV texture image (docs/conventions.md#uv-map).
 
 Every template vertex has a point on the unit sphere (``Template.sphere``). A sphere point maps to ``(u, v)`` in
 ``[-1, 1]^2`` (grid_sample order: u along the image width, v along its height) by the equirectangular map with
@@ -38,7 +38,7 @@ __all__ = [
 
 
 def uv_image_size(n_faces: int, T: int = 6) -> tuple[int, int]:
-    """UV image size of SPEC 4.9: ``H = 2^floor(log2(sqrt(F) * T))``, ``W = 2 H`` (128 x 256 for 1280 faces).
+    """UV image size: ``H = 2^floor(log2(sqrt(F) * T))``, ``W = 2 H`` (128 x 256 for 1280 faces).
 
     Returns:
         (H_uv, W_uv)
@@ -80,7 +80,7 @@ def uv_to_sphere(uv: torch.Tensor) -> torch.Tensor:
 
 
 def face_texel_uv(sphere: torch.Tensor, faces: torch.Tensor, T: int = 6) -> torch.Tensor:
-    """UV of every texel centroid of every face (the constant grid of SPEC 4.9).
+    """UV of every texel centroid of every face (a constant grid, docs/conventions.md#uv-map).
 
     The texel's point is its barycentric centroid (:func:`deformable.texels.texel_barycentrics`) on the flat
     triangle between the three sphere points (a chord point, not re-projected), converted to UV.

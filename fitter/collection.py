@@ -11,7 +11,7 @@ Folder layout (the one users make)::
     root/splits.json                 optional {"train": [ids], "test": [ids]}
     root/keypoints.json              optional {id: [[x, y, visible], ...]} in original-image pixels (fitter/keypoints.py)
 
-CUB-200-2011 with the CMR / U-CMR annotations (SPEC 9)::
+CUB-200-2011 with the CMR / U-CMR annotations (docs/conventions.md#cub-layout)::
 
     root/images/<rel_path>                              the CUB images
     root/cachedir/cub/data/{split}_cub_cleaned.mat      struct array ``images``: rel_path, bbox, full-image mask,

@@ -159,7 +159,7 @@ def fit_main(argv: list[str] | None = None) -> int:
 # ----------------------------------------------------------------------------------------------------------------
 # cmfit-evaluate (scripts/evaluate.py)
 # ----------------------------------------------------------------------------------------------------------------
-EVALUATE_DOC = """Evaluate a fitted run against a collection's ground truth (SPEC 7 metrics).
+EVALUATE_DOC = """Evaluate a fitted run against a collection's ground truth (docs/conventions.md#metrics).
 
     python scripts/evaluate.py RUN COLLECTION [--split test|train|all] [--out metrics.json]
 

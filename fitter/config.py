@@ -35,7 +35,7 @@ def blur_sigma(sigma_128: float, size: int) -> float:
 class FitConfig:
     # --- what is fitted -------------------------------------------------------------------------------------
     # The shared bases are deliberately small: every degree of freedom a shape or texture has is one it can use
-    # to explain a wrong camera (SPEC 11).
+    # to explain a wrong camera, and then no camera is preferred over another.
     n_modes: int = 8                 # shape basis size M (grown one mode at a time)
     grow_every: int = 2              # rounds between adding basis modes (Cashman & Fitzgibbon)
     initial_modes: int = 8           # modes active from the first round
@@ -62,12 +62,12 @@ class FitConfig:
     prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
     # Both prunes (after the initialisation and after the coarse rounds) keep hypotheses at least this far apart
-    # (greedy non-maximum suppression; 0 = the reference's plain top-k, SPEC 2.3). Plain top-k often keeps two
+    # (greedy non-maximum suppression; 0 = the reference's plain top-k, docs/conventions.md#pruning). Plain top-k often keeps two
     # copies of one pose and drops the only hypothesis near the truth; a much larger angle keeps poor poses.
     prune_min_angle: float = 20.0
-    softmin_peakiness: float = 20.0  # SPEC 3
+    softmin_peakiness: float = 20.0  # docs/conventions.md#softmin-weights
     # Rounds before this one weigh the hypotheses by their mask loss alone, while the texture is learned from all
-    # of them: an early, still arbitrary texture otherwise picks one of the two exact silhouette twins (SPEC 1.6)
+    # of them: an early, still arbitrary texture otherwise picks one of the two exact silhouette twins (depth-reversed)
     # and the instance's codes then adapt to the pick. 0: the pixel loss weighs from the start (the reference),
     # since a later round helped one category and hurt another.
     pixel_weights_round: int = 0
@@ -103,7 +103,7 @@ class FitConfig:
     # Front faces alone cover a closed mesh's silhouette at half the cost, but leave seams (alpha 0.75 on shared
     # edges) inside it; with back faces the layers cover each other's seams, and the cameras come out better.
     cull_backfaces: bool = False
-    # --- loss weights (SPEC 4.8; L1 + SSIM replace the unavailable AlexNet distance) -----------------------
+    # --- loss weights (docs/conventions.md#loss-weights; L1 + SSIM replace the AlexNet distance) -------------
     w_mask: float = 10.0
     w_pixel: float = 1.0
     w_ssim: float = 0.5
@@ -113,9 +113,9 @@ class FitConfig:
     w_coef: float = 0.01
     w_mean_prior: float = 1.0        # keeps the mean shape near the template (fixes the scale gauge)
     w_tex_code: float = 0.01
-    flip_texture: bool = True        # flip-camera texture loss after pruning (SPEC 1.6)
+    flip_texture: bool = True        # flip-camera texture loss after pruning (docs/conventions.md#reflection)
     # --- learning rates (Adam) ------------------------------------------------------------------------------
-    lr_cam_rot: float = 0.04         # radians per step: hypotheses must be able to move (SPEC 2.5)
+    lr_cam_rot: float = 0.04         # radians per step: hypotheses must be able to move (docs/conventions.md#camera-offsets)
     lr_cam_trans: float = 0.01
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06

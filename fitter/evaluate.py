@@ -1,4 +1,5 @@
-"""Evaluating a fitted run against a collection's ground truth (SPEC 7; the wiring around :mod:`fitter.metrics`).
+"""Evaluating a fitted run against a collection's ground truth (docs/conventions.md#metrics;
+the wiring around :mod:`fitter.metrics`).
 
 A run folder holds ``cameras.json`` (id -> :class:`deformable.cameras.PixelCamera` of the original image, the
 collection schema) and optionally ``instances/<id>.obj`` (fitted meshes in the template frame). The collection
@@ -191,7 +192,7 @@ def evaluate_run(
     load_mesh_fn: Callable[[Path], tuple[np.ndarray, np.ndarray]] | None = None,
     pck_alpha: float = 0.1,
 ) -> dict:
-    """All SPEC 7 metrics of a run against a collection's ground truth.
+    """All metrics (docs/conventions.md#metrics) of a run against a collection's ground truth.
 
     Args:
         run_dir: the run folder (``cameras.json``, optional ``instances/<id>.obj``).

@@ -1,8 +1,8 @@
-"""Per-render losses and shape regularisers (SPEC 4.1-4.5), as small pure functions over batched tensors.
+"""Per-render losses and shape regularisers (docs/conventions.md#losses), as small pure functions over batched tensors.
 
 Every per-render loss returns one value per render, so the camera-multiplex can weight, rank and prune
 hypotheses with them. Images are RGB in [0, 1]; masks are soft in [0, 1]; ``dt`` is the one-sided distance
-transform of the mask (SPEC 4.1), 0 inside the object.
+transform of the mask, 0 inside the object.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ __all__ = [
 
 
 def mask_loss(alpha: torch.Tensor, mask: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
-    """Silhouette loss ``mean_pixels( dt * A + (A - S)^2 )`` (SPEC 4.1).
+    """Silhouette loss ``mean_pixels( dt * A + (A - S)^2 )``, over all pixels (not the mask's area).
 
     The one-sided distance-transform term pulls mass that lies outside the mask back towards it even when
     the rendered silhouette does not overlap the mask at all.
@@ -37,7 +37,7 @@ def mask_loss(alpha: torch.Tensor, mask: torch.Tensor, dt: torch.Tensor) -> torc
 
 
 def pixel_l1_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Masked L1 colour loss, both images masked by the *target* mask (SPEC 4.2), per mask pixel.
+    """Masked L1 colour loss, both images masked by the *target* mask (as the reference's), per mask pixel.
 
     Args:
         rgb: (..., H, W, 3) rendered colour.
@@ -84,7 +84,7 @@ def box_filter_reference(x: torch.Tensor, window: int) -> torch.Tensor:
 def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window: int = 7) -> torch.Tensor:
     """Structural term ``1 - SSIM`` of the masked images, averaged over the mask (Wang et al. 2004).
 
-    Replaces the reference's ImageNet AlexNet distance, which cannot be downloaded here (SPEC 4.2):
+    Replaces the reference's ImageNet AlexNet distance, which cannot be downloaded here:
     SSIM compares local means, contrasts and correlations, so it rewards texture structure aligned with the
     image rather than mean colour alone. It is computed on luminance (Rec. 601 weights), since colour is already
     in the L1 term, with a square ``window`` (the box-window variant of SSIM): through cumulative sums a box filter
@@ -115,7 +115,7 @@ def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window
 
 
 def laplacian_loss(L: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
-    """Mean per-vertex norm of ``L @ V`` (SPEC 4.3 / 4.4: unsquared, so a few sharp features are cheap).
+    """Mean per-vertex norm of ``L @ V`` (unsquared, as the reference, so a few sharp features are cheap).
 
     Args:
         L: (V, V) sparse or dense Laplacian.
@@ -130,7 +130,7 @@ def laplacian_loss(L: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
 
 
 def deformation_loss(delta: torch.Tensor) -> torch.Tensor:
-    """Mean per-vertex norm of a deformation (SPEC 4.5).
+    """Mean per-vertex norm of a deformation (unsquared, as the reference).
 
     Args:
         delta: (N, V, 3)
@@ -141,7 +141,7 @@ def deformation_loss(delta: torch.Tensor) -> torch.Tensor:
 
 
 def soft_iou(alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Soft IoU ``sum(S A) / sum(S + A - S A)`` per render (SPEC 7).
+    """Soft IoU ``sum(S A) / sum(S + A - S A)`` per render (docs/conventions.md#metrics).
 
     Args:
         alpha: (..., H, W), mask: (..., H, W)

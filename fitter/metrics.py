@@ -1,18 +1,19 @@
-"""Evaluation metrics against ground truth (SPEC 7): rotation error, viewpoint distribution, mask IoU, shape error.
+"""Evaluation metrics against ground truth: rotation error, viewpoint distribution, mask IoU, shape error
+(docs/conventions.md#metrics).
 
 Everything here is a pure function over arrays (numpy, or torch where the input is torch); loading a run,
 rendering and aggregating over a collection live in :mod:`fitter.evaluate`.
 
-Viewpoint-distribution binning (recorded explicitly, as SPEC 7 asks)
+Viewpoint-distribution binning (recorded explicitly: results depend on it)
 ---------------------------------------------------------------------
-Cameras are mapped to viewing-sphere coordinates with :func:`deformable.cameras.viewpoint_azel` (SPEC 1.3),
+Cameras are mapped to viewing-sphere coordinates with :func:`deformable.cameras.viewpoint_azel`,
 then normalised to ``u = az / 180`` and ``v = el / 90``. The joint histogram is
 ``numpy.histogram2d(u, v, bins=100, range=[[-1.0001, 1.0001]] * 2, density=True)``: row ``i`` is an azimuth bin
 (about 3.6 degrees), column ``j`` an elevation bin (about 1.8 degrees). The azimuth marginal sums over
 columns, the elevation marginal over rows.
 
-* Entropy: ``-sum_b p_b ln p_b`` (nats) of that histogram normalised to sum 1 (SPEC 7's inferred
-  reconstruction of the paper's Table 2; ground-truth CUB is about 7.44 nats).
+* Entropy: ``-sum_b p_b ln p_b`` (nats) of that histogram normalised to sum 1 (the reference code does not
+  compute it; this is the reading that matches the paper's Table 2; ground-truth CUB is about 7.44 nats).
 * Wasserstein, as the reference: ``scipy.stats.wasserstein_distance`` between the marginals' masses placed on
   the endpoint-inclusive supports ``linspace(-180, 180, 100)`` (azimuth) and ``linspace(-90, 90, 100)``
   (elevation), in degrees. Azimuth wrap-around is not handled there.
@@ -65,7 +66,7 @@ HIST_RANGE = 1.0001  # the reference's histogram2d range, [-1.0001, 1.0001]^2 in
 # Rotations
 # ----------------------------------------------------------------------------------------------------------------
 def rotation_errors(R_pred, R_gt):
-    """Geodesic angle between predicted and ground-truth rotations (SPEC 7), no symmetry handling.
+    """Geodesic angle between predicted and ground-truth rotations, no symmetry handling (as the reference).
 
     Computed in float64 through quaternions, so the q / -q double cover is handled and identical rotations give
     exactly 0 (the reference clamps ``|w| <= 1 - 1e-6``, which floors its errors at about 0.16 degrees).
@@ -106,7 +107,7 @@ def summarize_errors(errors) -> dict:
 
 
 def azel_from_rotations(R) -> np.ndarray:
-    """Viewing-sphere coordinates of camera rotations (SPEC 1.3), for the distribution metrics.
+    """Viewing-sphere coordinates of camera rotations (docs/conventions.md#viewing-sphere), for the distribution metrics.
 
     Args:
         R: (N, 3, 3) rotation matrices, numpy or torch.
@@ -169,7 +170,7 @@ def histogram_entropy(H) -> float:
 
 
 def viewpoint_entropy(azel_deg, bins: int = HIST_BINS) -> float:
-    """Entropy (nats) of the ``bins x bins`` joint azimuth-elevation histogram (SPEC 7; GT CUB about 7.44).
+    """Entropy (nats) of the ``bins x bins`` joint azimuth-elevation histogram (ground-truth CUB: about 7.44).
 
     Args:
         azel_deg: (N, 2) degrees, N >= 1.
@@ -216,7 +217,7 @@ def _normalised_pair(p, q) -> tuple[np.ndarray, np.ndarray]:
 
 
 def wasserstein_azel(azel_pred, azel_gt, bins: int = HIST_BINS) -> dict:
-    """1-D Wasserstein distances between the azimuth and elevation marginals (SPEC 7), in degrees.
+    """1-D Wasserstein distances between the azimuth and elevation marginals, in degrees.
 
     Args:
         azel_pred: (N, 2) degrees, N >= 1.
@@ -272,7 +273,7 @@ def _mask_pairs(pred_alpha, gt_mask) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def soft_iou_per_image(pred_alpha, gt_mask) -> np.ndarray:
-    """Per-image soft IoU ``sum(S * Sh) / sum(S + Sh - S * Sh)`` (SPEC 7), no thresholding.
+    """Per-image soft IoU ``sum(S * Sh) / sum(S + Sh - S * Sh)`` as the reference evaluates it, no thresholding.
 
     Args:
         pred_alpha: (N, H, W) array, or a list of N (H_i, W_i) arrays, rendered alpha Sh in [0, 1].
@@ -522,7 +523,7 @@ def shape_error(verts_a, faces_a, verts_b, faces_b, n_samples: int = 4000, seed:
 # Camera metrics bundled
 # ----------------------------------------------------------------------------------------------------------------
 def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCamera], frame=None) -> dict:
-    """All camera metrics of SPEC 7 over the instances present in both ``pred`` and ``gt``.
+    """All camera metrics (docs/conventions.md#metrics) over the instances present in both ``pred`` and ``gt``.
 
     The distribution metrics (entropies, Wasserstein) use the same common instances for both sides, so the
     entropy of the prediction and of the ground truth are comparable.

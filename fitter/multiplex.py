@@ -1,9 +1,10 @@
-"""The camera-multiplex: K weak-perspective hypotheses per instance, their softmin weights, pruning (SPEC 2-3).
+"""The camera-multiplex: K weak-perspective hypotheses per instance, their softmin weights, pruning
+(docs/conventions.md#softmin-weights, #pruning).
 
 Cameras are NDC cameras of each instance's square crop (conventions in :mod:`deformable.cameras`).
 Updates are on the rotation manifold: a step ``omega`` (axis-angle, camera axes) is left-multiplied,
-``q <- exp(omega) (x) q``, as the reference's offsets are (SPEC 1.5), but without their +-30 degree bound so
-hypotheses can travel as far as the losses ask.
+``q <- exp(omega) (x) q``, as the reference's offsets are (docs/conventions.md#camera-offsets), but without
+their +-30 degree bound so hypotheses can travel as far as the losses ask.
 """
 from __future__ import annotations
 
@@ -85,7 +86,7 @@ class Multiplex:
         return self.s[i, b], self.t[i, b], self.q[i, b]
 
     def prune(self, keep: int, min_angle: float = 0.0) -> "Multiplex":
-        """Keep ``keep`` high-weight hypotheses per instance (SPEC 2.3), weights renormalised.
+        """Keep ``keep`` high-weight hypotheses per instance (docs/conventions.md#pruning), weights renormalised.
 
         With ``min_angle > 0`` the choice is greedy non-maximum suppression: hypotheses are taken in order of
         weight, skipping any within ``min_angle`` degrees of one already kept (then, if fewer than ``keep``
@@ -138,7 +139,7 @@ class Multiplex:
 
 
 def softmin_weights(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None, peakiness: float = 20.0) -> torch.Tensor:
-    """Softmin weights of SPEC 3 over the last dimension, from detached losses.
+    """Softmin weights (docs/conventions.md#softmin-weights) over the last dimension, from detached losses.
 
     Each loss is min-max normalised over the hypotheses, the two are averaged 0.5/0.5, normalised again and
     passed through ``softmax(-peakiness * r)``: the temperature adapts to the spread of the losses.
@@ -159,7 +160,7 @@ def range_normalise(x: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def normalised_losses(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None) -> torch.Tensor:
-    """SPEC 3's combined loss r in [0, 1] over the last dimension (0 = the best hypothesis), detached.
+    """The softmin's combined loss r in [0, 1] over the last dimension (0 = the best hypothesis), detached.
 
     Args:
         mask_loss: (..., K); pixel_loss: (..., K) or None.
@@ -211,7 +212,7 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor,
         faces: (F, 3)
         s: (B, K), t: (B, K, 2), q: (B, K, 4) NDC cameras.
         face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
-        flip: render with the reflection cameras of SPEC 1.6 (the mirrored image of the mirrored object).
+        flip: render with the reflection cameras of docs/conventions.md#reflection (the mirrored image of the mirrored object).
         cull_backfaces: skip faces turned away from the camera (the template is closed and outward-oriented). No
             default: the fit takes ``FitConfig.cull_backfaces``, the amortisation its own (learn.decoder).
     Returns:
@@ -303,9 +304,9 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
                                grid: int = 32, reach: float = 1.6, sigma: float = 1e-4):
     """Each grid rotation turned about the viewing axis to the roll whose silhouette best matches each mask.
 
-    The grid (SPEC 1.4) has no in-plane rotation, but objects in photos are tilted (a perched bird's body, a
-    camera held askew); a grid view without the right roll explains a tilted outline with a wrong azimuth or
-    elevation instead. Rolling a camera rolls its silhouette in the image, so each grid view's template
+    The grid (docs/conventions.md#multiplex-grid) has no in-plane rotation, but objects in photos are tilted (a perched
+    bird's body, a camera held askew); a grid view without the right roll explains a tilted outline with a wrong
+    azimuth or elevation instead. Rolling a camera rolls its silhouette in the image, so each grid view's template
     silhouette is rendered once and compared with every mask at in-plane angles up to ``max_roll``, both resampled in
     their moment frames (centroid, sqrt of the area): a dice score per (instance, view, roll) from one matrix
     product. Scale and translation then match the mask's area and centroid in closed form.

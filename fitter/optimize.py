@@ -1,6 +1,6 @@
 """The alternating collection optimiser: camera-multiplexes, morphable model and textures, fitted jointly.
 
-Stages (SPEC 2, paper 3; a classical optimiser in the style of Cashman & Fitzgibbon, no network):
+Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cashman & Fitzgibbon, no network):
 
 1. **Multiplex initialisation.** Every instance gets the K grid rotations with scale and translation matched to
    its mask's moments, then all hypotheses descend the silhouette loss of the template, coarse to fine.
@@ -19,7 +19,7 @@ Stages (SPEC 2, paper 3; a classical optimiser in the style of Cashman & Fitzgib
 3. **Restarts**: hypotheses that collapse onto a better one or stay poor are re-seeded by an nlopt global
    search over the viewing sphere away from the other hypotheses (:mod:`fitter.restarts`).
 4. **Pruning** K -> ``prune_to`` by p_k after ``prune_round`` rounds, then the full resolution and the
-   flip-camera texture loss (SPEC 1.6).
+   flip-camera texture loss (docs/conventions.md#reflection).
 
 Per-instance state is only touched a mini-batch at a time, so memory does not grow with the collection beyond
 that state, and the shared gradients are plain sums over a mini-batch's instances (what a sharded run would
@@ -353,7 +353,7 @@ class CollectionFitter:
         return lm, lp, alpha
 
     def _instance_regularisers(self, verts, free, coef, residual, code, model: MorphableModel) -> torch.Tensor:
-        """Per-instance mean of the shape and code priors (SPEC 4.3, 4.5)."""
+        """Per-instance mean of the shape and code priors (docs/conventions.md#losses)."""
         cfg = self.cfg
         delta = self.full_verts(free - model.mean)
         reg = cfg.w_glap * laplacian_loss(self.L, verts) + cfg.w_def * deformation_loss(delta) \

@@ -1,9 +1,9 @@
-"""Square crops, resizing and mask distance transforms (SPEC 5.2), keeping each crop as an exact similarity.
+"""Square crops, resizing and mask distance transforms (docs/conventions.md#crops), keeping each crop as an exact similarity.
 
 Every instance is cropped to a square around its mask's bounding box and resized to the fitting resolution.
 The crop is a :class:`deformable.cameras.CropTransform`, so a camera fitted in the crop converts exactly back
-to the original image's pixels (SPEC 1.7: a re-implementation may carry the crop affine instead of the
-reference's SfM anchor). Unlike the reference, the crop window is not rounded to whole pixels: the warp
+to the original image's pixels (the crop affine is carried instead of the reference's SfM anchor camera,
+docs/conventions.md#crops). Unlike the reference, the crop window is not rounded to whole pixels: the warp
 resamples at the exact window, so nothing is lost by rounding.
 
 The benchmark protocol uses a tight crop (``padding = 0``); fitting uses ``padding = 0.05`` (the reference's
@@ -75,7 +75,7 @@ def mask_bbox(mask: np.ndarray) -> np.ndarray:
 
 
 def square_crop(mask_bbox_or_mask: np.ndarray | Sequence[float], padding: float = 0.05, size: int = 128) -> CropTransform:
-    """Square window centred on a box, of side ``max(w, h) * (1 + 2 * padding)`` (SPEC 5.2 steps 2-3).
+    """Square window centred on a box, of side ``max(w, h) * (1 + 2 * padding)``, as the reference's squared box.
 
     Args:
         mask_bbox_or_mask: an (H, W) mask, or a box (x1, y1, x2, y2) in continuous pixel coordinates.
@@ -174,7 +174,7 @@ def crop_image_reference(image: np.ndarray, crop: CropTransform, fill: float) ->
 
 
 def mask_distance_transform(mask: np.ndarray, threshold: float = 0.5) -> np.ndarray:
-    """One-sided distance to the object for the silhouette loss (SPEC 4.1).
+    """One-sided distance to the object for the silhouette loss (docs/conventions.md#losses).
 
     Every pixel outside the object (mask < threshold) gets its Euclidean distance, in pixels, to the nearest
     object pixel, divided by max(H, W); object pixels get 0. ``threshold=1.0`` is the reference's EDT(1 - S),
@@ -209,7 +209,7 @@ class PreparedBatch:
     Attributes:
         ids: N instance ids.
         images: (N, 3, S, S) float32 RGB in [0, 1], white outside the original image.
-        masks: (N, S, S) float32 soft masks in [0, 1] (resampled, never binarised, SPEC 4.1).
+        masks: (N, S, S) float32 soft masks in [0, 1] (resampled, never binarised, as the reference).
         dts: (N, S, S) float32 :func:`mask_distance_transform` of the masks.
         crops: N :class:`CropTransform` mapping original pixels to these S x S crops.
     """

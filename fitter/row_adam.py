@@ -2,8 +2,8 @@
 
 A standard optimiser over an ``(N, ...)`` tensor would move every instance at every step through its
 momentum; here an instance's moments and step count advance only when the instance is in the mini-batch
-(the reference's "NonZeroGradOnly" Adam, SPEC 2.5), so the result does not depend on batch order artefacts
-and the state shards over instances.
+(the reference's "NonZeroGradOnly" Adam, docs/conventions.md#camera-offsets), so the result does not depend on
+batch order artefacts and the state shards over instances.
 """
 from __future__ import annotations
 

@@ -760,7 +760,7 @@ class SyntheticConfig:
     cameras_from: str | None = None  # a CMR SfM .mat file: draw real rotations from it
     template: str | None = None  # a mesh file: build the category on it instead of the procedural bird
     n_modes: int = 6
-    texels: int = 6  # T, texels per face edge (SPEC 4.9)
+    texels: int = 6  # T, texels per face edge (docs/conventions.md#uv-map)
     mc_resolution: int = 96
     subdivisions: int = 3  # icosphere level of the homogenised template (642 vertices)
     camera: CameraDistribution = field(default_factory=CameraDistribution)

@@ -4,21 +4,22 @@ Targets (distillation) come from a fit RUN through its documented outputs (:mod:
 camera of every instance (``cameras.json``, original-image pixels) and its shape coefficients, residual and texture
 codes (``model/model.npz``).
 
-Augmentation (SPEC 1.6, 1.7)
+Augmentation
 ----------------------------
 Each instance is cropped once, around its mask as :func:`fitter.preprocess.square_crop` does, into a *base crop*
 that is ``1 + margin`` times larger than the nominal window, at the same pixel size. A sample's window is the
 nominal one scaled by ``a ~ exp(U(-log(1 + scale), log(1 + scale)))`` and shifted by ``U(-jitter, jitter)`` times its
 side, a :class:`~deformable.cameras.CropTransform` of the original image, resampled bilinearly from the base crop.
 Because a crop is a similarity of the image plane, the target camera of the sample is exactly
-``window.camera_to_ndc(fitted pixel camera)`` (SPEC 1.7 with the crop affine carried instead of an SfM anchor).
+``window.camera_to_ndc(fitted pixel camera)`` (the crop affine carried instead of an SfM anchor,
+docs/conventions.md#crops).
 
 Mirroring flips the crop left-right, which is the image of the object mirrored in its symmetry plane; the target
-camera becomes the flip camera (SPEC 1.6: ``t_x -> -t_x``, ``q -> (w, x, -y, -z)``). The fitted shapes are symmetric,
-so the shape targets (coefficients and free-vertex residual) are unchanged. The mirrored texture is the left-right
-flip of the UV image (:mod:`deformable.uv`); its target codes are the least-squares codes of that flipped image in
-the model's texture basis (:func:`mirrored_code_map`, exact when the basis span is closed under mirroring), and the
-UV-space loss compares with the flipped image itself.
+camera becomes the flip camera (docs/conventions.md#reflection: ``t_x -> -t_x``, ``q -> (w, x, -y, -z)``). The fitted
+shapes are symmetric, so the shape targets (coefficients and free-vertex residual) are unchanged. The mirrored
+texture is the left-right flip of the UV image (:mod:`deformable.uv`); its target codes are the least-squares codes
+of that flipped image in the model's texture basis (:func:`mirrored_code_map`, exact when the basis span is closed
+under mirroring), and the UV-space loss compares with the flipped image itself.
 """
 from __future__ import annotations
 
@@ -142,7 +143,7 @@ def sample_framing(n: int, aug: Augmentation, generator: torch.Generator | None 
 
 def mirror_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, mirrored: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """NDC cameras replaced by their flip cameras (SPEC 1.6) where ``mirrored``.
+    """NDC cameras replaced by their flip cameras (docs/conventions.md#reflection) where ``mirrored``.
 
     Args:
         s: (N,), t: (N, 2), q: (N, 4); mirrored: (N,) bool, on the cameras' device.
@@ -177,7 +178,7 @@ def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: tor
 def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mirrored: torch.Tensor,
                    angles: torch.Tensor | None = None, dtype=torch.float32, device=None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """NDC cameras of sample windows, rotated in plane and reflected as the samples were (SPEC 1.6, 1.7).
+    """NDC cameras of sample windows, rotated in plane and reflected as the samples were (docs/conventions.md#reflection, #crops).
 
     A window's camera is ``window.camera_to_ndc`` (exact: a crop is a similarity). Content rotated by ``phi``
     about the window centre (``u = Rot(phi) x`` in NDC) has the camera ``(s, Rot(phi) t, q_z(phi) (x) q)``; mirroring

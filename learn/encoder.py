@@ -1,6 +1,7 @@
-"""The shared image encoder of f and g (SPEC 8.1): ResNet-18 in plain torch, then a conv to a 4 x 4 x 256 latent.
+"""The shared image encoder of f and g: ResNet-18 in plain torch, then a conv to a 4 x 4 x 256 latent.
 
-Input images are **RGB** in [0, 1] (what :mod:`fitter.collection` decodes; the reference fed BGR, SPEC 10.14) and are
+The layout follows docs/conventions.md#networks. Input images are **RGB** in [0, 1] (what :mod:`fitter.collection`
+decodes; the reference fed BGR images to RGB statistics, a channel swap a pretrained network would not expect) and are
 normalised inside the encoder with the ImageNet RGB statistics ``mean = (0.485, 0.456, 0.406)``,
 ``std = (0.229, 0.224, 0.225)``, so a user's local torchvision ResNet-18 weights file sees the input it was trained on.
 
@@ -9,7 +10,7 @@ then applies a 4 x 4 stride-2 conv to 256 channels; here the final conv is chose
 is always ``256 x 4 x 4``: stride 2 (kernel 4) while the feature map is larger than 4, stride 1 (kernel 3) at 4,
 and an adaptive average pool for anything else (e.g. 2 x 2 at 64 px is repeated to 4 x 4).
 
-Weights are randomly initialised (He init for the ResNet, N(0, 0.02) for the final conv as SPEC 8.1). Nothing is
+Weights are randomly initialised (He init for the ResNet, N(0, 0.02) for the final conv as the reference). Nothing is
 downloaded; :func:`load_resnet_weights` reads a local file whose keys follow torchvision's ``resnet18`` naming.
 """
 from __future__ import annotations
@@ -86,7 +87,7 @@ def _feature_side(size: int) -> int:
 
 
 class Encoder(nn.Module):
-    """Image -> latent ``z`` (B, C, 4, 4), C = ``latent_channels`` (256 as SPEC 8.1).
+    """Image -> latent ``z`` (B, C, 4, 4), C = ``latent_channels`` (256 as the reference).
 
     Args:
         size: input crop side S in pixels (sets the final conv, see the module docstring).

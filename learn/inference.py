@@ -42,10 +42,10 @@ def mirror_average(pred: Prediction, pred_mirrored: Prediction, code_map: tuple[
                    ) -> Prediction:
     """Average a prediction with the one of the left-right mirrored crop, mapped back through the mirror.
 
-    The category is bilaterally symmetric, so the mirrored crop is the image of the mirrored object under the flip
-    camera (SPEC 1.6): its prediction, reflected back, is a second estimate of the same quantities, and their
-    mean cancels part of the network's error that is not mirror-symmetric (about 7% of g's rotation error on the
-    demo). Shapes are symmetric and average as they are; the texture code maps back through ``code_map``
+    The category is bilaterally symmetric, so the mirrored crop is the image of the mirrored object under the flip camera
+    (docs/conventions.md#reflection): its prediction, reflected back, is a second estimate of the same quantities,
+    and their mean cancels the part of the network's error that is not mirror-symmetric. Shapes are symmetric and
+    average as they are; the texture code maps back through ``code_map``
     (:func:`learn.data.mirrored_code_map`), the UV residual flips left-right, the camera through the flip
     camera, and the two rotations meet at their geodesic midpoint.
 

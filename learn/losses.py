@@ -1,4 +1,4 @@
-"""Distillation losses of f and g (SPEC 8.3), one value per sample so they can be weighted and logged.
+"""Distillation losses of f and g (docs/conventions.md#networks), one value per sample so they can be weighted and logged.
 
 The render losses (mask and pixel, through the soft rasteriser) reuse :mod:`fitter.losses`.
 """
@@ -10,7 +10,7 @@ __all__ = ["quaternion_loss", "camera_loss", "coefficient_loss", "vertex_loss", 
 
 
 def quaternion_loss(q: torch.Tensor, q_target: torch.Tensor) -> torch.Tensor:
-    """``1 - |q . q*|`` (SPEC 8.3): 0 iff the two unit quaternions are the same rotation, and sign invariant.
+    """``1 - |q . q*|``: 0 iff the two unit quaternions are the same rotation, and sign invariant.
 
     Args:
         q: (..., 4) predicted quaternions (normalised here).
@@ -25,7 +25,7 @@ def quaternion_loss(q: torch.Tensor, q_target: torch.Tensor) -> torch.Tensor:
 
 def camera_loss(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, s_target: torch.Tensor, t_target: torch.Tensor,
                 q_target: torch.Tensor) -> torch.Tensor:
-    """The camera loss of g (SPEC 8.3): quaternion loss plus the mean squared error of (s, t_x, t_y).
+    """The camera loss of g (docs/conventions.md#networks): quaternion loss plus the mean squared error of (s, t_x, t_y).
 
     Args:
         s: (B,), t: (B, 2), q: (B, 4) predicted NDC cameras; s_target, t_target, q_target the targets.

@@ -1,4 +1,4 @@
-"""The amortised predictors f (shape + texture) and g (camera) on a shared encoder (SPEC 8.2, 8.3).
+"""The amortised predictors f (shape + texture) and g (camera) on a shared encoder (docs/conventions.md#networks).
 
 f predicts the instance in the *fitted morphable model's* coordinates, so its output is exactly what a fit RUN
 stores per instance (:class:`fitter.model.InstanceState`) and the fitter can continue from it:
@@ -10,13 +10,13 @@ stores per instance (:class:`fitter.model.InstanceState`) and the fitter can con
   residual UV image in logit space (added to ``tex_mean + code @ tex_basis``), initialised to zero.
 * g, the camera head: FC 4096 -> 200 -> 200, then scale ``relu(lin + scale_bias) + 1e-6``, translation ``lin`` and a
   unit quaternion, an NDC camera of the input crop (:mod:`deformable.cameras`). The quaternion is either
-  ``normalise(lin)`` (``rotation="quat"``, SPEC 8.3) or comes from the continuous 6-D representation of Zhou et al.
+  ``normalise(lin)`` (``rotation="quat"``, as the reference) or comes from the continuous 6-D representation of Zhou et al.
   (CVPR 2019; ``rotation="6d"``): two 3-vectors, Gram-Schmidt to a rotation matrix, then its quaternion. Unit
   quaternions have a discontinuity in any 4-D regression target (q and -q), which the 6-D form avoids; the loss
   (``1 - |q . q*|``) is the same either way.
 
-Deviation from SPEC 8.2/10.10: the residual layer's bias starts at zero (the reference leaves PyTorch's random bias,
-a fixed random offset of up to 0.07 per coordinate).
+The residual layer's bias starts at zero, so an untrained f predicts the mean shape; the reference leaves PyTorch's
+random bias there, a fixed random offset of up to 0.07 per coordinate that no input explains.
 """
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ class NetConfig:
         uv_residual: predict a residual UV image besides the codes.
         scale_bias: initial NDC scale of g (set to the training targets' mean).
         weights: optional local ResNet-18 weights file for the encoder.
-        rotation: "quat" (normalised 4-vector, SPEC 8.3) or "6d" (Gram-Schmidt of two 3-vectors).
+        rotation: "quat" (normalised 4-vector, as the reference) or "6d" (Gram-Schmidt of two 3-vectors).
     """
 
     n_modes: int

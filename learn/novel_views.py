@@ -224,7 +224,7 @@ class NovelViews:
 
     def sample(self, index: torch.Tensor, mirror: float, generator: torch.Generator | None = None,
                device=None) -> tuple[SampleBatch, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-        """Views ``index``, each mirrored with probability ``mirror`` (image flipped, flip camera, SPEC 1.6).
+        """Views ``index``, each mirrored with probability ``mirror`` (image flipped, flip camera).
 
         Returns:
             A :class:`SampleBatch` (``rows`` are the instances shown; no windows) and its target cameras

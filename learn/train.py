@@ -3,8 +3,8 @@
 Per sample (augmented as :mod:`learn.data`), the objective is
 
     w_coef |c - c*|^2 / M + w_shape mean_v |V - V*|^2 + w_code |z - z*|^2 / Mt + w_uv mean |T - T*|
-    + w_cam (1 - |q . q*| + mean((s, t) - (s*, t*))^2)                       (SPEC 8.3)
-    + w_mask L_mask(render(V, g(I)), S) + w_pixel L_pixel(render(V, T, g(I)), I)   (SPEC 4.1, 4.2 via fitter.losses)
+    + w_cam (1 - |q . q*| + mean((s, t) - (s*, t*))^2)                       (docs/conventions.md#networks)
+    + w_mask L_mask(render(V, g(I)), S) + w_pixel L_pixel(render(V, T, g(I)), I)   (docs/conventions.md#losses, fitter.losses)
 
 with starred targets from the RUN (mirrored for mirrored samples), V the mirror-completed vertices and T the UV
 image. Each batch of photo crops is joined by ``novel_batch`` renders of fitted instances from new viewpoints
@@ -13,8 +13,9 @@ viewpoint coverage a hundred photos lack. The render terms use g's camera detach
 camera gradient destabilised g, which the distillation term alone trains well; they still shape f. A random
 ``render_samples`` of each batch is rendered (the rasteriser dominates a CPU step). Inputs are whitened outside
 the mask with probability ``mask_input`` (inference whitens whenever a mask is given). At the end BatchNorm
-statistics are recomputed over the data (``bn_recalibrate``). Unlike the reference (SPEC 10.1) the encoder is trained, with f and g, end to end; Adam with a cosine-decayed
-learning rate and gradient-norm clipping (100, SPEC 4.8).
+statistics are recomputed over the data (``bn_recalibrate``). The encoder is trained with f and g, end to end (the reference's shape training never updates its encoder, which
+leaves ImageNet or random features); Adam with a cosine-decayed learning rate and gradient-norm clipping (100, as the
+reference).
 
 Output folder (default ``RUN/amortized/``)::
 
@@ -84,7 +85,7 @@ class TrainConfig:
     size: int = 64                     # crop side fed to the encoder
     width: int = 64                    # ResNet-18 first-stage width (64 = the standard network)
     uv_residual: bool = False          # also predict a residual UV image
-    rotation: str = "6d"               # g's rotation output: "6d" (continuous, Zhou et al.) or "quat" (SPEC 8.3)
+    rotation: str = "6d"               # g's rotation output: "6d" (continuous, Zhou et al.) or "quat" (the reference's)
     weights: str | None = None         # optional local ResNet-18 weights file
     # --- data and augmentation ---
     padding: float = 0.05              # nominal crop padding (as the fitter)

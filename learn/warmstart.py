@@ -5,7 +5,8 @@ instance) and ``fit(state, initialise=...)``. Starting it *from predictions* nee
 whose codes come from f and whose multiplex comes from g; this module builds one:
 
 * :func:`hypotheses_around` turns one predicted camera into K hypotheses: the prediction, its depth-reversed twin
-  (SPEC 1.6 z-flip, the same silhouette for a symmetric shape: the classic weak-perspective ambiguity), then
+  (docs/conventions.md#reflection: the same silhouette for a symmetric shape, the classic weak-perspective
+  ambiguity), then
   rotations of the prediction about the camera's vertical axis by +-``spread`` degrees, +-2 ``spread``, ...
 * :func:`fit_state_from_cameras` converts original-image pixel cameras into the NDC cameras of the fitter's crops
   (exact, :class:`deformable.cameras.CropTransform`) and stacks them with given instance codes.
@@ -33,7 +34,7 @@ __all__ = ["zflip_camera", "hypotheses_around", "fit_state_from_cameras", "test_
 
 
 def zflip_camera(cam: PixelCamera) -> PixelCamera:
-    """The depth-reversed twin ``R' = diag(1, 1, -1) R diag(-1, 1, 1)`` (SPEC 1.6): same silhouette for a symmetric
+    """The depth-reversed twin ``R' = diag(1, 1, -1) R diag(-1, 1, 1)``: same silhouette for a symmetric
     object (the projection sees the mirrored object, which is the object), opposite depth order."""
     R = np.diag([1.0, 1.0, -1.0]) @ np.asarray(cam.R, dtype=np.float64) @ np.diag([-1.0, 1.0, 1.0])
     return PixelCamera(R, cam.s, np.asarray(cam.t, dtype=np.float64).copy())

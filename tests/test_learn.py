@@ -367,8 +367,8 @@ def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symm
     # seen from its own camera, the photo-painted instance is the photo (the toy's photos are exact renders)
     near, near_grey = err(ft, s, t, q), err(grey, s, t, q)
     assert near < 0.03 and near < 0.2 * near_grey, (near, near_grey)
-    # under the flip camera (SPEC 1.6) the instance shows the side the photo did not: its texels take the colours
-    # of their mirror texels, which is the truth for a symmetric texture, where the fallback is not
+    # under the flip camera (docs/conventions.md#reflection) the instance shows the side the photo did not: its
+    # texels take the colours of their mirror texels, which is the truth for a symmetric texture, where the fallback is not
     far, far_grey = err(ft, *flip_camera(s, t, q)), err(grey, *flip_camera(s, t, q))
     assert far < 0.03 and far < 0.2 * far_grey, (far, far_grey)
 

@@ -1,4 +1,4 @@
-"""Metrics of SPEC 7 on hand-made cases with known answers."""
+"""Metrics (docs/conventions.md#metrics) on hand-made cases with known answers."""
 from __future__ import annotations
 
 import math

@@ -128,7 +128,7 @@ def test_multiplex_azel_of_grid_cameras():
     mp = {"a": [{"R": R[k].tolist(), "weight": 1.0 / 40} for k in range(40)]}
     azel, w = rep.multiplex_azel(mp)
     assert azel.shape == (40, 2) and np.allclose(w, 1 / 40)
-    # SPEC 1.3: grid camera (az_k, el_k) sits at (-az_k mod 360, el_k) on the viewing sphere
+    # docs/conventions.md#viewing-sphere: grid camera (az_k, el_k) sits at (-az_k mod 360, el_k) on the viewing sphere
     az_k = np.repeat(np.arange(8) * 45.0, 5)
     el_k = np.tile(np.linspace(-90, 90, 7)[1:-1], 8)
     d_az = (azel[:, 0] + az_k + 180.0) % 360.0 - 180.0

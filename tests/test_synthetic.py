@@ -70,7 +70,7 @@ def test_camera_distribution_statistics():
     assert np.mean(el > 0) > 0.6  # mostly seen from above, as birds are photographed
     counts = np.histogram(azel[:, 0], bins=8, range=(-180, 180))[0]
     assert counts.min() > 0.7 * len(R) / 8  # every octant of azimuth is covered, roughly uniformly
-    # the grid angles map to the viewing sphere as SPEC 1.3 says: (az, el) -> (-az, el)
+    # the grid angles map to the viewing sphere as docs/conventions.md#viewing-sphere says: (az, el) -> (-az, el)
     assert np.allclose(el, ang[:, 1], atol=1e-6)
     daz = (azel[:, 0] + ang[:, 0] + 180) % 360 - 180
     assert np.abs(daz).max() < 1e-6

@@ -71,7 +71,7 @@ def test_symmetric_file_is_kept_centred_scaled_and_recoverable(tmp_path):
     # extent=None keeps the file's scale
     t2 = load_template(tmp_path / "blob.obj", extent=None)
     assert t2.scale == 1.0 and abs(np.ptp(t2.verts, axis=0).max() - np.ptp(file_v, axis=0).max()) < 1e-12
-    # the sphere of a kept mesh is the normalised vertex directions (SPEC 4.9)
+    # the sphere of a kept mesh is the normalised vertex directions (docs/conventions.md#uv-map)
     np.testing.assert_allclose(t.sphere, t.verts / np.linalg.norm(t.verts, axis=1, keepdims=True), atol=1e-15)
 
 
