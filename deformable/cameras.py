@@ -356,6 +356,21 @@ class PixelCamera:
         Xc = np.asarray(X, dtype=np.float64) @ np.asarray(self.R, dtype=np.float64).T
         return np.concatenate((self.s * Xc[:, :2] + self.t, self.s * Xc[:, 2:]), axis=1)
 
+    def project_canvas_ndc(self, X: np.ndarray, side: float) -> np.ndarray:
+        """Project object points into the NDC of a square canvas whose top-left corner is the image's.
+
+        A canvas of side ``max(H, W)`` holds the whole image, so one render of it, cropped to ``H x W``, is the
+        image's render.
+
+        Args:
+            X: (V, 3) object-frame points.
+            side: canvas side S in original pixels.
+        Returns:
+            (V, 3) float64 ``(x, y, z)``: ``x, y = 2 (col, row) / S - 1`` and ``z = 2 depth / S``.
+        """
+        p = self.project(X)
+        return np.concatenate((2.0 * p[:, :2] / side - 1.0, 2.0 * p[:, 2:] / side), axis=1)
+
     def flipped(self, width: float) -> "PixelCamera":
         """Camera of the x-mirrored object in the left-right mirrored image of the given width."""
         M = np.diag([-1.0, 1.0, 1.0])

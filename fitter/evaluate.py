@@ -48,7 +48,7 @@ import torch
 from deformable.cameras import PixelCamera
 from fitter import metrics
 
-__all__ = ["EvaluationError", "load_evaluated_mesh", "pixel_camera_to_canvas_ndc", "render_silhouette", "resample_mask",
+__all__ = ["EvaluationError", "load_evaluated_mesh", "render_silhouette", "resample_mask",
            "evaluate_run", "format_report"]
 
 log = logging.getLogger(__name__)
@@ -73,22 +73,6 @@ def load_evaluated_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         return _load(path)
     except ValueError as e:  # deformable.io.MeshFileError names the file
         raise EvaluationError(str(e)) from None
-
-
-def pixel_camera_to_canvas_ndc(verts: np.ndarray, camera: PixelCamera, side: float) -> np.ndarray:
-    """Project object points with a pixel camera into the NDC of a square canvas of ``side`` pixels.
-
-    Args:
-        verts: (V, 3) object-frame points.
-        camera: pixel camera of the original image (top-left corner at the canvas's).
-        side: canvas side S in original pixels.
-    Returns:
-        (V, 3) ``(x, y, z)`` with ``x, y = 2 (s (R X)_xy + t) / S - 1`` and ``z = 2 s (R X)_z / S``.
-    """
-    p = camera.project(verts)  # (col, row, depth) in pixels
-    xy = 2.0 * p[:, :2] / side - 1.0
-    z = 2.0 * p[:, 2:] / side
-    return np.concatenate((xy, z), axis=1)
 
 
 def _crop_shape(hw: tuple[int, int], side: int, r: int) -> tuple[int, int]:
@@ -121,7 +105,7 @@ def render_silhouette(
     r = S if render_size is None else max(1, min(int(render_size), S))
     if sigma is None:
         sigma = 0.0016 / r ** 2
-    ndc = pixel_camera_to_canvas_ndc(verts, camera, S)
+    ndc = camera.project_canvas_ndc(verts, S)
     v = torch.as_tensor(ndc, dtype=torch.float32)[None]
     f = torch.as_tensor(np.asarray(faces), dtype=torch.long)
     with torch.no_grad():

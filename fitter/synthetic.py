@@ -67,8 +67,6 @@ __all__ = [
     "build_category",
     "sample_instance",
     "render_instances",
-    "front_face_soup",
-    "pixel_to_ndc_verts",
     "affine_paint_basis",
     "smooth_random_fields",
     "bird_part_modes",
@@ -925,49 +923,13 @@ def sample_instance(cat: SyntheticCategory, cfg: SyntheticConfig, index: int) ->
     return Instance(f"{cfg.id_prefix}{index:04d}", coeffs, verts, colours, code, uv, cam, (H, W), ang[0], bg)
 
 
-def pixel_to_ndc_verts(verts: np.ndarray, cam: PixelCamera, S: int) -> np.ndarray:
-    """Vertices in the NDC of an ``S x S`` canvas whose top-left corner is the image's (deformable/cameras.py).
-
-    Returns:
-        (V, 3): ``x = 2 col / S - 1``, ``y = 2 row / S - 1``, ``z = 2 depth / S``.
-    """
-    P = cam.project(verts)
-    return P * (2.0 / S) - np.array([1.0, 1.0, 0.0])
-
-
-def front_face_soup(verts: torch.Tensor, faces: torch.Tensor, park: float = -10.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-instance back-face culling for a rasteriser whose face list is shared by the batch.
-
-    The mesh becomes a face soup (three private vertices per face); faces turned away from the viewer are
-    collapsed to a point far outside the canvas, so the rasteriser drops them before any pixel work. For a
-    closed outward-oriented surface the front faces alone give the same silhouette and the same nearest
-    surface, at half the pixel-face pairs.
-
-    Args:
-        verts: (B, V, 3) NDC vertices (x right, y down, z away from the viewer).
-        faces: (F, 3) long, oriented outward.
-        park: NDC coordinate of the collapsed faces.
-    Returns:
-        soup verts (B, 3F, 3) and soup faces (F, 3) (``arange(3F)``); face f keeps index f (for its texels).
-    """
-    tri = verts[:, faces]  # (B, F, 3, 3)
-    e1 = tri[:, :, 1, :2] - tri[:, :, 0, :2]
-    e2 = tri[:, :, 2, :2] - tri[:, :, 0, :2]
-    # outward normal's depth component: with x right, y down, z away, a face seen from outside has n_z < 0
-    nz = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
-    park_pt = tri.new_tensor([park, park, 0.0])
-    tri = torch.where((nz >= 0)[..., None, None], park_pt, tri)
-    F = faces.shape[0]
-    return tri.reshape(verts.shape[0], 3 * F, 3), torch.arange(3 * F, device=verts.device).reshape(F, 3)
-
-
 def render_instances(
     cat: SyntheticCategory, instances: Sequence[Instance], cfg: SyntheticConfig,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Near-hard renders composited on the backgrounds.
 
     One square canvas of side ``max(H, W)`` over the batch; each image is its top-left ``H x W`` crop.
-    Back faces are culled (:func:`front_face_soup`).
+    Back faces are culled (the template is closed and outward-oriented): the same image at half the cost.
 
     Returns:
         per instance (image (H, W, 3) uint8 RGB, mask (H, W) uint8 in {0, 255}).
@@ -980,13 +942,13 @@ def render_instances(
     for b0 in range(0, len(instances), cfg.batch):
         chunk = instances[b0:b0 + cfg.batch]
         S = max(max(inst.size) for inst in chunk)
-        verts = torch.as_tensor(np.stack([pixel_to_ndc_verts(inst.verts, inst.camera, S) for inst in chunk]),
+        verts = torch.as_tensor(np.stack([inst.camera.project_canvas_ndc(inst.verts, S) for inst in chunk]),
                                 dtype=torch.float32)
-        soup, soup_faces = front_face_soup(verts, faces)
         uv = torch.as_tensor(np.stack([inst.uv_image for inst in chunk]), dtype=torch.float32).permute(0, 3, 1, 2)
         tex = sample_face_textures(uv, cat.texel_uv.to(torch.float32))
         with torch.no_grad():
-            r = soft_rasterize(soup, soup_faces, S, sigma=cfg.sigma, gamma=cfg.gamma, face_textures=tex)
+            r = soft_rasterize(verts, faces, S, sigma=cfg.sigma, gamma=cfg.gamma, face_textures=tex,
+                               cull_backfaces=True)
         alpha = r.alpha.numpy()
         rgb = r.rgb.numpy()
         for k, inst in enumerate(chunk):

@@ -82,7 +82,7 @@ def tiny(tmp_path_factory):
 def test_canvas_ndc_matches_pixels():
     cam = PixelCamera(_rz(20.0), 40.0, np.array([70.0, 30.0]))
     X = np.random.default_rng(0).normal(size=(10, 3))
-    ndc = E.pixel_camera_to_canvas_ndc(X, cam, 120.0)
+    ndc = cam.project_canvas_ndc(X, 120.0)
     np.testing.assert_allclose((ndc[:, :2] + 1) * 120.0 / 2, cam.project(X)[:, :2], atol=1e-12)
 
 

@@ -51,8 +51,7 @@ def _render_pixel(verts: np.ndarray, faces: np.ndarray, cam: PixelCamera, hw, uv
     """Near-hard render of a mesh seen by a pixel camera on the (H, W) image: alpha (H, W), rgb (H, W, 3) or None."""
     H, W = hw
     S = max(H, W)
-    p = cam.project(verts)
-    ndc = np.concatenate((2.0 * p[:, :2] / S - 1.0, 2.0 * p[:, 2:] / S), axis=1)
+    ndc = cam.project_canvas_ndc(verts, S)
     f = torch.as_tensor(faces, dtype=torch.long)
     ft = None
     if uv is not None:

@@ -382,18 +382,22 @@ def test_paint_uv_matches_the_painter(category):
         assert np.array_equal(fast, fast[:, ::-1])
 
 
-def test_front_face_soup_keeps_exactly_the_faces_facing_the_camera(category):
+def test_backface_culling_keeps_exactly_the_faces_facing_the_camera(category):
+    """The renders cull in the rasteriser: a culled view is the render of the faces facing the camera alone."""
+    from deformable.rasterizer import soft_rasterize
+
     t = category.template
-    R, _ = syn.sample_rotations(5, np.random.default_rng(9))
+    R, _ = syn.sample_rotations(3, np.random.default_rng(9))
     p = t.verts[t.faces]
     n_obj = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # outward (the template has positive volume)
     verts = torch.as_tensor(np.einsum("bij,vj->bvi", R, t.verts) * 0.4, dtype=torch.float64)
-    soup, sf = syn.front_face_soup(verts, torch.as_tensor(t.faces))
-    assert soup.shape == (5, 3 * t.n_faces, 3) and sf.shape == (t.n_faces, 3)
-    kept = (soup[:, :, :2] > -5).all(-1).reshape(5, t.n_faces, 3).all(-1).numpy()
-    facing = np.einsum("bij,fj->bfi", R, n_obj)[..., 2] < 0  # camera z points away from the viewer
-    assert np.array_equal(kept, facing)
-    assert np.allclose(soup.reshape(5, t.n_faces, 3, 3)[kept], verts[:, t.faces][torch.as_tensor(kept)])
+    faces = torch.as_tensor(t.faces)
+    culled = soft_rasterize(verts, faces, 32, sigma=1e-4, cull_backfaces=True).alpha
+    for b in range(3):
+        facing = np.einsum("ij,fj->fi", R[b], n_obj)[:, 2] < 0  # camera z points away from the viewer
+        assert 0 < facing.sum() < t.n_faces
+        alone = soft_rasterize(verts[b:b + 1], faces[torch.as_tensor(facing)], 32, sigma=1e-4).alpha
+        torch.testing.assert_close(culled[b:b + 1], alone, atol=1e-12, rtol=0)
 
 
 def _grid_rotation(az_deg: float, el_deg: float) -> np.ndarray:
