@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
-from deformable.cameras import CropTransform
+from deformable.cameras import CropTransform, quat_to_matrix
 
 from .collection import Collection, CollectionError
 
@@ -31,7 +31,9 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "mask_bbox",
+    "square_window",
     "square_crop",
+    "frame_camera",
     "crop_image",
     "crop_image_reference",
     "mask_distance_transform",
@@ -74,6 +76,38 @@ def mask_bbox(mask: np.ndarray) -> np.ndarray:
     return np.array([cols[0], rows[0], cols[-1] + 1, rows[-1] + 1], dtype=np.float64)
 
 
+def square_window(lo, hi, padding: float):
+    """The square window the crops put around a box: centred on it, of side ``max(w, h) * (1 + 2 * padding)``.
+
+    The one framing rule of masks (:func:`square_crop`) and of projected meshes (:func:`frame_camera`).
+
+    Args:
+        lo, hi: (..., 2) box corners (x1, y1) and (x2, y2), numpy arrays or torch tensors.
+        padding: fraction of the box's longer side added on each side.
+    Returns:
+        centre (..., 2) and side (...), of the input's type.
+    """
+    w, h = (hi - lo)[..., 0], (hi - lo)[..., 1]
+    longer = torch.maximum(w, h) if isinstance(w, torch.Tensor) else np.maximum(w, h)
+    return 0.5 * (lo + hi), longer * (1.0 + 2.0 * padding)
+
+
+def frame_camera(verts: torch.Tensor, q: torch.Tensor, padding: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """NDC scale and translation that frame projected meshes as :func:`square_crop` frames masks.
+
+    Args:
+        verts: (B, V, 3) object-frame shapes; q: (B, 4) rotations.
+        padding: the crop padding (fraction of the box's longer side on each side).
+    Returns:
+        s (B,), t (B, 2): the box of ``(R X)_xy`` maps to the centred square of half-side ``1 / (1 + 2 padding)``.
+    """
+    R = quat_to_matrix(q).to(verts.dtype)
+    xy = torch.einsum("bij,bvj->bvi", R, verts)[..., :2]
+    centre, side = square_window(xy.amin(dim=1), xy.amax(dim=1), padding)
+    s = 2.0 / side
+    return s, -s[:, None] * centre
+
+
 def square_crop(mask_bbox_or_mask: np.ndarray | Sequence[float], padding: float = 0.05, size: int = 128) -> CropTransform:
     """Square window centred on a box, of side ``max(w, h) * (1 + 2 * padding)``, as the reference's squared box.
 
@@ -97,8 +131,7 @@ def square_crop(mask_bbox_or_mask: np.ndarray | Sequence[float], padding: float 
         raise ValueError(f"degenerate box {box.tolist()}")
     if padding < 0 or size < 1:
         raise ValueError(f"need padding >= 0 and size >= 1, got {padding}, {size}")
-    side = max(w, h) * (1.0 + 2.0 * padding)
-    cx, cy = 0.5 * (x1 + x2), 0.5 * (y1 + y2)
+    (cx, cy), side = square_window(box[:2], box[2:], padding)
     return CropTransform(x0=float(cx - side / 2), y0=float(cy - side / 2), side=float(side), size=int(size))
 
 

@@ -645,7 +645,7 @@ def _input_crop(gt: _GroundTruth, id: str, size: int, padding: float):
 def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt: _GroundTruth,
                        n_show: int, size: int, notes: list[str]) -> str | None:
     from fitter.metrics import rotation_errors
-    from fitter.preprocess import square_crop
+    from fitter.preprocess import frame_camera
 
     if shapes is None:
         return None
@@ -668,11 +668,10 @@ def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt:
         cam = rf.cameras[i]
         got = _input_crop(gt, i, size, padding)
         if got is not None:
-            crop = got[2]
+            s_ndc, t_ndc, _ = got[2].camera_to_ndc(cam)
         else:  # no input image: frame the projected mesh itself, as the fitter framed the mask
-            p = cam.project(shapes.verts[r].double().numpy())[:, :2]
-            crop = square_crop(np.concatenate((p.min(0), p.max(0))), padding=padding, size=size)
-        s_ndc, t_ndc, _ = crop.camera_to_ndc(cam)
+            s1, t1 = frame_camera(shapes.verts[r][None].double(), torch.as_tensor(cam.quaternion)[None], padding)
+            s_ndc, t_ndc = float(s1[0]), t1[0].numpy()
         inputs.append(got)
         R_best.append(torch.as_tensor(cam.R, dtype=torch.float32))
         s_best.append(float(s_ndc))

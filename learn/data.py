@@ -37,7 +37,7 @@ from fitter.model import InstanceState, MorphableModel
 from fitter.preprocess import crop_image, square_crop
 
 __all__ = ["Augmentation", "RunTargets", "load_targets", "mirrored_code_map", "CropBank", "SampleBatch",
-           "sample_framing", "mirror_cameras", "sample_windows", "target_cameras", "on_white"]
+           "sample_framing", "reframe_ndc", "mirror_cameras", "sample_windows", "target_cameras", "on_white"]
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,23 @@ def sample_framing(n: int, aug: Augmentation, generator: torch.Generator | None 
     return torch.exp(u[:, 0] * math.log1p(aug.scale)), u[:, 1:] * aug.jitter
 
 
+def reframe_ndc(s: torch.Tensor, t: torch.Tensor, zoom: torch.Tensor, shift: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A camera's NDC scale and translation carried from a nominal window into its augmented window.
+
+    The augmented window is ``zoom`` times the nominal side and centred ``shift`` nominal sides away
+    (:func:`sample_framing`): in the nominal window's NDC its centre is ``2 shift`` and its half-side ``zoom``, so
+    a point's NDC go ``x -> (x - 2 shift) / zoom``.
+
+    Args:
+        s: (N,) scales; t: (N, 2) translations (NDC of the nominal window).
+        zoom: (N,) side factors; shift: (N, 2) centre shifts in nominal sides.
+    Returns:
+        s (N,), t (N, 2) in the NDC of the augmented window.
+    """
+    return s / zoom, (t - 2.0 * shift) / zoom[..., None]
+
+
 def mirror_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, mirrored: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """NDC cameras replaced by their flip cameras (docs/conventions.md#reflection) where ``mirrored``.
@@ -167,12 +184,15 @@ def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: tor
         One :class:`CropTransform` per crop.
     """
     zoom, shift = sample_framing(len(crops), aug, generator)
-    out = []
-    for c, a, (jx, jy) in zip(crops, zoom.tolist(), shift.tolist()):
-        cx, cy = c.x0 + 0.5 * c.side + jx * c.side, c.y0 + 0.5 * c.side + jy * c.side
-        side = c.side * a
-        out.append(CropTransform(x0=cx - 0.5 * side, y0=cy - 0.5 * side, side=side, size=int(size or c.size)))
-    return out
+    # A nominal crop's NDC of original pixels are ``x = s0 p + t0``; carried into the window (reframe_ndc), the
+    # window is where they span [-1, 1].
+    s0 = torch.tensor([2.0 / c.side for c in crops], dtype=torch.float64)
+    t0 = torch.tensor([(-1.0 - 2.0 * c.x0 / c.side, -1.0 - 2.0 * c.y0 / c.side) for c in crops],
+                      dtype=torch.float64).reshape(-1, 2)
+    s, t = reframe_ndc(s0, t0, zoom, shift)
+    corner = -(1.0 + t) / s[:, None]
+    return [CropTransform(x0=float(x0), y0=float(y0), side=float(2.0 / k), size=int(size or c.size))
+            for c, k, (x0, y0) in zip(crops, s.tolist(), corner.tolist())]
 
 
 def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mirrored: torch.Tensor,

@@ -48,29 +48,13 @@ from deformable.cameras import project, quat_from_axis_angle, quat_mul, quat_to_
 from deformable.rasterizer import soft_rasterize
 from deformable.texels import texel_barycentrics
 from deformable.uv import sample_face_textures
+from fitter.preprocess import frame_camera
 
-from .data import Augmentation, SampleBatch, mirror_cameras, sample_framing
+from .data import Augmentation, SampleBatch, mirror_cameras, reframe_ndc, sample_framing
 from .decoder import MeshDecoder
 
-__all__ = ["NovelViews", "frame_camera", "instance_photo_textures", "mirror_texel_map", "photo_face_textures",
+__all__ = ["NovelViews", "instance_photo_textures", "mirror_texel_map", "photo_face_textures",
            "render_novel_views", "sample_model_shapes", "join_views"]
-
-
-def frame_camera(verts: torch.Tensor, q: torch.Tensor, padding: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """NDC scale and translation that frame projected meshes as :func:`fitter.preprocess.square_crop` frames masks.
-
-    Args:
-        verts: (B, V, 3) object-frame shapes; q: (B, 4) rotations.
-        padding: the crop padding (fraction of the box's longer side on each side).
-    Returns:
-        s (B,), t (B, 2): the box of ``(R X)_xy`` maps to the centred square of half-side ``1 / (1 + 2 padding)``.
-    """
-    R = quat_to_matrix(q).to(verts.dtype)
-    xy = torch.einsum("bij,bvj->bvi", R, verts)[..., :2]
-    lo, hi = xy.amin(dim=1), xy.amax(dim=1)
-    side = (hi - lo).amax(dim=1) * (1.0 + 2.0 * padding)
-    s = 2.0 / side
-    return s, -s[:, None] * 0.5 * (lo + hi)
 
 
 def mirror_texel_map(verts: torch.Tensor, faces: torch.Tensor, T: int) -> torch.Tensor:
@@ -303,9 +287,7 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
             ft = face_textures[tr].to(dev)
         q = q_all[idx].to(dev)
         s, t = frame_camera(V, q, padding)
-        # a window a times the nominal side, centred (jx, jy) nominal sides away: x -> (x - 2 j) / a in NDC
-        a, j = zoom[idx].to(dev), shift[idx].to(dev)
-        s, t = s / a, (t - 2.0 * j) / a[:, None]
+        s, t = reframe_ndc(s, t, zoom[idx].to(dev), shift[idx].to(dev))
         alpha, rgb = decoder.render(V, None, s, t, q, S2, sigma=sigma, cull_backfaces=False, face_textures=ft)
         img = rgb * alpha[..., None] + (1.0 - alpha[..., None])
         img = F.avg_pool2d(img.permute(0, 3, 1, 2), 2)
