@@ -39,6 +39,8 @@ __all__ = [
     "shrink_wrap",
     "mesh_stats",
     "symmetry_plane_offset",
+    "sample_surface",
+    "closest_points_on_triangles",
 ]
 
 
@@ -184,53 +186,70 @@ def mesh_stats(verts: np.ndarray, faces: np.ndarray) -> dict:
     }
 
 
-def _sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator):
-    """Area-uniform random points on a mesh. Returns points (n, 3) and their face indices (n,)."""
-    areas = 0.5 * np.linalg.norm(_face_normals(verts, faces), axis=1)
-    fid = rng.choice(faces.shape[0], size=n, p=areas / areas.sum())
+def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Points distributed uniformly over a triangle mesh's area.
+
+    A face is drawn with probability proportional to its area, then a point uniformly inside it (Osada et al.).
+
+    Args:
+        verts: (V, 3), faces: (F, 3).
+        n: number of samples.
+        rng: the random stream (the result is deterministic given its state).
+    Returns:
+        points (n, 3) float64 and their face indices (n,) int64.
+    Raises:
+        ValueError when the mesh has no area.
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    tri = verts[faces]
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not areas.sum() > 0:
+        raise ValueError("mesh has zero surface area")
+    cdf = np.cumsum(areas / areas.sum())
+    cdf /= cdf[-1]
+    fid = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(cdf) - 1)
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
     w = np.stack((1 - s, s * (1 - r2), s * r2), axis=1)
-    return np.einsum("nk,nkc->nc", w, verts[faces[fid]]), fid
+    return np.einsum("nk,nkc->nc", w, tri[fid]), fid
 
 
-def _closest_on_triangles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Closest point on each triangle to each point (Ericson, Real-Time Collision Detection 5.1.5).
+def closest_points_on_triangles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Closest point of each triangle to each point.
+
+    Where a point projects into its triangle the answer is the projection onto the triangle's plane; elsewhere
+    it is the nearest point of the three edges, which also makes a zero-area triangle its segments.
 
     Args:
-        points: (N, 3), tri: (N, 3, 3).
+        points: (..., 3); tri: (..., 3, 3) triangles, broadcast against ``points``.
     Returns:
-        (N, 3)
+        (..., 3) float64 closest points; the distances are their norms from ``points``.
     """
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac, ap = b - a, c - a, points - a
-    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
-    bp = points - b
-    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
-    cp = points - c
-    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    den = va + vb + vc
-    den = np.where(np.abs(den) < 1e-300, 1e-300, den)
-    v = vb / den
-    w = vc / den
-    out = a + ab * v[:, None] + ac * w[:, None]  # interior
-    # edges and vertices override the interior where the point's projection falls outside
-    sel = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    t = d1 / np.where(d1 - d3 == 0, 1e-300, d1 - d3)
-    out = np.where(sel[:, None], a + ab * t[:, None], out)
-    sel = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    t = d2 / np.where(d2 - d6 == 0, 1e-300, d2 - d6)
-    out = np.where(sel[:, None], a + ac * t[:, None], out)
-    sel = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-    t = (d4 - d3) / np.where((d4 - d3) + (d5 - d6) == 0, 1e-300, (d4 - d3) + (d5 - d6))
-    out = np.where(sel[:, None], b + (c - b) * t[:, None], out)
-    out = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, out)
-    out = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, out)
-    out = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, out)
-    return out
+    p = np.asarray(points, dtype=np.float64)
+    tri = np.asarray(tri, dtype=np.float64)
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ab, ac, ap = b - a, c - a, p - a
+    n = np.cross(ab, ac)
+    nn = (n * n).sum(-1)
+    # barycentrics of the projection onto the plane; inside when all are non-negative (degenerate faces never are)
+    safe = np.where(nn > 1e-300, nn, 1.0)
+    w2 = (np.cross(ab, ap) * n).sum(-1) / safe
+    w1 = (np.cross(ap, ac) * n).sum(-1) / safe
+    inside = (nn > 1e-300) & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
+    plane = p - n * ((ap * n).sum(-1) / safe)[..., None]
+    best, best_d = None, None
+    for x0, x1 in ((a, b), (b, c), (c, a)):
+        d = x1 - x0
+        t = np.clip(((p - x0) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-300), 0.0, 1.0)
+        q = x0 + t[..., None] * d
+        dq = ((p - q) ** 2).sum(-1)
+        if best is None:
+            best, best_d = q, dq
+        else:
+            closer = dq < best_d
+            best, best_d = np.where(closer[..., None], q, best), np.where(closer, dq, best_d)
+    return np.where(inside[..., None], plane, best)
 
 
 class _Surface:
@@ -239,7 +258,7 @@ class _Surface:
     def __init__(self, verts: np.ndarray, faces: np.ndarray, n_samples: int, seed: int, k: int = 8):
         self.verts, self.faces = verts, faces
         rng = np.random.default_rng(seed)
-        self.samples, self.sample_face = _sample_surface(verts, faces, n_samples, rng)
+        self.samples, self.sample_face = sample_surface(verts, faces, n_samples, rng)
         # the target's vertices are samples too, so sharp tips are found exactly
         self.samples = np.concatenate((self.samples, verts))
         vf = np.full(verts.shape[0], -1, dtype=np.int64)
@@ -258,7 +277,7 @@ class _Surface:
         cand = self.sample_face[idx]  # (N, k)
         N = points.shape[0]
         P = np.repeat(points, self.k, axis=0)
-        Q = _closest_on_triangles(P, self.verts[self.faces[cand.reshape(-1)]]).reshape(N, self.k, 3)
+        Q = closest_points_on_triangles(P, self.verts[self.faces[cand.reshape(-1)]]).reshape(N, self.k, 3)
         d = ((Q - points[:, None]) ** 2).sum(-1)
         return Q[np.arange(N), d.argmin(1)]
 
@@ -427,7 +446,7 @@ def shrink_wrap(
     if _signed_volume(W, F) < 0:  # cannot happen for a sane wrap; keep the contract "outward" regardless
         F = F[:, ::-1].copy()
     d_fwd = _distance_to_mesh(W, X, faces)
-    back_pts, _ = _sample_surface(X, faces, 4000, np.random.default_rng(seed + 1))
+    back_pts, _ = sample_surface(X, faces, 4000, np.random.default_rng(seed + 1))
     d_back = _distance_to_mesh(back_pts, W, F)
     areas = 0.5 * np.linalg.norm(_face_normals(W, F), axis=1)
     out = W / k + c
@@ -481,7 +500,7 @@ def symmetry_plane_offset(verts: np.ndarray, faces: np.ndarray, axis: int = 0, n
 
 def _mirror_plane(verts: np.ndarray, faces: np.ndarray, axis: int, n_samples: int = 6000) -> tuple[float, float]:
     """(plane offset, residual asymmetry as a fraction of the extent) about ``axis``."""
-    pts, _ = _sample_surface(verts, faces, n_samples, np.random.default_rng(0))
+    pts, _ = sample_surface(verts, faces, n_samples, np.random.default_rng(0))
     tree = cKDTree(pts)
     c0 = float(pts[:, axis].mean())
     ext = float(np.ptp(verts, axis=0).max())

@@ -35,6 +35,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from deformable.cameras import PixelCamera, matrix_to_quat, rotation_error_deg, viewpoint_azel
+from deformable.template import closest_points_on_triangles
+from deformable.template import sample_surface as _sample_surface
 
 __all__ = [
     "HIST_BINS",
@@ -335,7 +337,8 @@ def _mesh_arrays(verts, faces, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_surface(verts, faces, n: int, seed: int = 0) -> np.ndarray:
-    """Points uniformly distributed over a triangle mesh's area (deterministic given ``seed``).
+    """Points uniformly distributed over a triangle mesh's area (deterministic given ``seed``):
+    :func:`deformable.template.sample_surface` of a checked mesh.
 
     Args:
         verts: (V, 3), faces: (F, 3).
@@ -344,46 +347,7 @@ def sample_surface(verts, faces, n: int, seed: int = 0) -> np.ndarray:
         (n, 3) float64.
     """
     v, f = _mesh_arrays(verts, faces, "mesh")
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if not area.sum() > 0:
-        raise ValueError("mesh has zero surface area")
-    rng = np.random.default_rng(seed)
-    cdf = np.cumsum(area) / area.sum()
-    idx = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(f) - 1)
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)  # uniform over the triangle (Osada et al.)
-    w = np.stack((1 - s, s * (1 - r2), s * r2), axis=1)
-    return np.einsum("nk,nkd->nd", w, tri[idx])
-
-
-def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Exact Euclidean distance from points to triangles.
-
-    Args:
-        p: (..., 3) points; tri: (..., 3, 3) triangles (broadcast against p).
-    Returns:
-        (...) distances.
-    """
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    ab, ac, ap = b - a, c - a, p - a
-    n = np.cross(ab, ac)
-    nn = (n * n).sum(-1)
-    # Barycentrics of the projection onto the plane; inside when all are non-negative (degenerate faces never are).
-    safe = np.where(nn > 1e-300, nn, 1.0)
-    w2 = (np.cross(ab, ap) * n).sum(-1) / safe
-    w1 = (np.cross(ap, ac) * n).sum(-1) / safe
-    inside = (nn > 1e-300) & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
-    plane = np.abs((ap * n).sum(-1)) / np.sqrt(safe)
-
-    def seg(x0, x1):
-        d = x1 - x0
-        t = np.clip(((p - x0) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-300), 0.0, 1.0)
-        e = p - (x0 + t[..., None] * d)
-        return np.sqrt((e * e).sum(-1))
-
-    edges = np.minimum(np.minimum(seg(a, b), seg(b, c)), seg(c, a))
-    return np.where(inside, np.minimum(plane, edges), edges)
+    return _sample_surface(v, f, n, np.random.default_rng(seed))[0]
 
 
 def point_mesh_distance_reference(points, verts, faces, chunk: int = 256) -> np.ndarray:
@@ -399,7 +363,8 @@ def point_mesh_distance_reference(points, verts, faces, chunk: int = 256) -> np.
     tri = v[f]
     out = np.empty(len(pts))
     for i in range(0, len(pts), chunk):
-        out[i:i + chunk] = _point_triangle_distance(pts[i:i + chunk, None, :], tri[None]).min(axis=1)
+        p = pts[i:i + chunk, None, :]
+        out[i:i + chunk] = np.linalg.norm(p - closest_points_on_triangles(p, tri[None]), axis=-1).min(axis=1)
     return out
 
 

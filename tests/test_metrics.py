@@ -11,6 +11,7 @@ import trimesh
 
 from deformable.cameras import (PixelCamera, multiplex_grid, quat_from_axis_angle, quat_to_matrix,
                                 random_rotation_quats, rotation_error_deg)
+from deformable.template import closest_points_on_triangles
 from fitter import metrics as M
 
 
@@ -309,11 +310,14 @@ def test_point_triangle_distance_regions():
                     [-1.0, -1.0, 0.0],   # beyond vertex a
                     [0.5, -2.0, 0.0],    # beyond edge ab
                     [1.0, 1.0, 1.0]])    # beyond edge bc: distance to (0.5, 0.5, 0)
-    d = M._point_triangle_distance(pts, np.broadcast_to(tri, (4, 3, 3)))
+    d = np.linalg.norm(pts - closest_points_on_triangles(pts, np.broadcast_to(tri, (4, 3, 3))), axis=-1)
     np.testing.assert_allclose(d, [0.5, math.sqrt(2), 2.0, math.sqrt(0.5 + 1)], atol=1e-12)
     # A degenerate (zero-area) face falls back to its segments.
     flat = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
-    assert M._point_triangle_distance(np.array([1.0, 1.0, 0.0]), flat) == pytest.approx(1.0)
+    assert np.linalg.norm(closest_points_on_triangles(np.array([1.0, 1.0, 0.0]), flat) - (1.0, 1.0, 0.0)) == pytest.approx(1.0)
+    # collinear corners in any order: the closest point is on the segment they span
+    folded = np.array([[0.0, 0, 0], [2, 0, 0], [1, 0, 0]])
+    np.testing.assert_allclose(closest_points_on_triangles(np.array([3.0, 1.0, 0.0]), folded), [2.0, 0.0, 0.0])
 
 
 def test_shape_error_identical_is_zero(sphere):
