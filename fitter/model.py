@@ -16,7 +16,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
-__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "instance_textures", "grow_basis", "smooth_modes"]
+__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "texture_logits", "instance_textures", "grow_basis",
+           "smooth_modes"]
 
 
 @dataclass
@@ -113,19 +114,30 @@ def instance_shapes(mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
     return mean + torch.einsum("bm,mvc->bvc", coef, basis) + residual
 
 
+def texture_logits(tex_mean: torch.Tensor, tex_basis: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+    """UV logits of instances under the low-rank texture model: ``tex_mean + code @ tex_basis``.
+
+    Args:
+        tex_mean: (3, H, W), tex_basis: (Mt, 3, H, W), code: (B, Mt)
+    Returns:
+        (B, 3, H, W)
+    """
+    return tex_mean + torch.einsum("bm,mchw->bchw", code, tex_basis)
+
+
 def instance_textures(tex_mean: torch.Tensor, tex_basis: torch.Tensor, code: torch.Tensor,
-                      tex_free: torch.Tensor | None = None) -> torch.Tensor:
-    """UV textures of instances in [0, 1].
+                      tex_free: torch.Tensor | None = None, residual: torch.Tensor | None = None) -> torch.Tensor:
+    """UV textures of instances in [0, 1]: the sigmoid of their logits (the one texture decoder).
 
     Args:
         tex_mean: (3, H, W), tex_basis: (Mt, 3, H, W), code: (B, Mt)
         tex_free: (B, 3, H, W) per-instance logits that replace the low-rank model, or None.
+        residual: (B, 3, H, W) logits added to the low-rank model's (the amortised f's residual), or None.
     Returns:
         (B, 3, H, W)
     """
-    if tex_free is not None:
-        return torch.sigmoid(tex_free)
-    return torch.sigmoid(tex_mean + torch.einsum("bm,mchw->bchw", code, tex_basis))
+    logits = tex_free if tex_free is not None else texture_logits(tex_mean, tex_basis, code)
+    return torch.sigmoid(logits if residual is None else logits + residual)
 
 
 def smooth_modes(laplacian, symmetry, n_modes: int, amplitude: float, generator: torch.Generator,

@@ -306,7 +306,7 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
     save_obj(out / "model" / "template.obj", to_file(fitter.template.verts), faces, sphere=sphere)
     mean_full = fitter.full_verts(model.mean.detach()[None])[0].cpu().numpy()
     save_obj(out / "model" / "mean.obj", to_file(mean_full), faces,
-             texture=torch.sigmoid(model.tex_mean.detach()).permute(1, 2, 0).cpu().numpy(), sphere=sphere)
+             texture=_mean_texture(model), sphere=sphere)
     inst = state.instances
     arrays = dict(
         ids=np.array(ids), faces=faces, template_verts=fitter.template.verts, sphere=sphere,
@@ -345,21 +345,41 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
     return rolled_back
 
 
+def _mean_texture(model) -> np.ndarray:
+    """(H, W, 3) the category's mean UV texture in [0, 1] (all codes zero)."""
+    code = model.tex_basis.new_zeros(1, model.tex_basis.shape[0])
+    return instance_textures(model.tex_mean.detach(), model.tex_basis.detach(), code)[0].permute(1, 2, 0).cpu().numpy()
+
+
 def load_run_model(run_dir: str | Path, device="cpu"):
-    """The learned morphable model of a RUN and its per-instance codes.
+    """The learned morphable model of a RUN and its per-instance codes (the one reader of ``model/model.npz``'s
+    model arrays; :func:`load_run_template` reads its template).
 
     Returns:
         (model, ids, instances): a :class:`~fitter.model.MorphableModel` with ``n_active`` modes, the fitted ids,
-        and their :class:`~fitter.model.InstanceState`.
+        and their :class:`~fitter.model.InstanceState` (float32 on ``device``).
+    Raises:
+        FileNotFoundError when the file is missing, KeyError when it lacks an array, ValueError when the arrays
+        disagree; each message names the file.
     """
     from fitter.model import InstanceState, MorphableModel
-    z = np.load(Path(run_dir) / "model" / "model.npz")
-    t = lambda k: torch.as_tensor(z[k], dtype=torch.float32, device=device)  # noqa: E731
-    basis = t("basis")
-    model = MorphableModel(mean=t("mean"), basis=basis, n_active=basis.shape[0], tex_mean=t("tex_mean"),
-                           tex_basis=t("tex_basis"))
-    inst = InstanceState(coef=t("coef"), residual=t("residual"), tex_code=t("tex_code"))
-    return model, [str(i) for i in z["ids"]], inst
+    path = Path(run_dir) / "model" / "model.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing")
+    with np.load(path) as z:
+        missing = [k for k in ("ids", "mean", "basis", "coef", "residual", "tex_mean", "tex_basis", "tex_code")
+                   if k not in z.files]
+        if missing:
+            raise KeyError(f"{path}: lacks {', '.join(missing)}")
+        t = lambda k: torch.as_tensor(z[k], dtype=torch.float32, device=device)  # noqa: E731
+        ids = [str(i) for i in z["ids"]]
+        basis, coef = t("basis"), t("coef")
+        model = MorphableModel(mean=t("mean"), basis=basis, n_active=basis.shape[0], tex_mean=t("tex_mean"),
+                               tex_basis=t("tex_basis"))
+        inst = InstanceState(coef=coef, residual=t("residual"), tex_code=t("tex_code"))
+    if coef.dim() != 2 or coef.shape != (len(ids), basis.shape[0]):
+        raise ValueError(f"{path}: coefficients {tuple(coef.shape)} for {len(ids)} ids and {basis.shape[0]} modes")
+    return model, ids, inst
 
 
 def load_run_template(run_dir: str | Path):
@@ -433,7 +453,7 @@ def write_file_meshes(out: Path, fitter, state, ids: list[str], config, write_in
     model = state.model
     mean_full = fitter.full_verts(model.mean.detach()[None])[0].cpu().double().numpy()
     save_obj(out / "model" / "mean_file.obj", to_file(transfer(binding, mean_full, faces)), f_file,
-             texture=torch.sigmoid(model.tex_mean.detach()).permute(1, 2, 0).cpu().numpy(), sphere=sphere)
+             texture=_mean_texture(model), sphere=sphere)
     if write_instances:
         for start in range(0, len(ids), 64):
             rows = torch.arange(start, min(start + 64, len(ids)), device=state.instances.coef.device)

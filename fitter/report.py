@@ -38,6 +38,7 @@ import torch
 from deformable import atomic
 from deformable.cameras import PixelCamera, base_quaternion, quat_from_axis_angle, quat_from_azelcr, quat_mul, quat_to_matrix
 from deformable.frame import TemplateFrame
+from fitter.model import instance_textures
 from fitter.outputs import camera_from_file, load_run_frame
 
 __all__ = [
@@ -191,40 +192,25 @@ class FittedShapes:
                 pass
         if self.tex_mean is None or self.tex_code is None:
             return None
-        logits = self.tex_mean + torch.einsum("m,mchw->chw", self.tex_code[row], self.tex_basis)
-        return torch.sigmoid(logits)
+        return instance_textures(self.tex_mean, self.tex_basis, self.tex_code[row:row + 1])[0]
 
 
 def read_fitted_shapes(run_dir: str | Path) -> FittedShapes:
-    """Rebuild every instance's full vertices from ``model/model.npz`` (:func:`fitter.outputs.load_run_template`).
+    """Rebuild every instance's full vertices from ``model/model.npz`` (:func:`fitter.outputs.load_run_model` and
+    :func:`fitter.outputs.load_run_template`).
 
     Raises:
-        FileNotFoundError / KeyError / ValueError naming the file when it is missing or lacks a key.
+        FileNotFoundError / KeyError / ValueError naming the file when it is missing, lacks a key or disagrees.
     """
     from fitter.model import instance_shapes
-    from fitter.outputs import load_run_template
+    from fitter.outputs import load_run_model, load_run_template
 
-    path = Path(run_dir) / "model" / "model.npz"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing")
-    with np.load(path) as z:
-        need = ("ids", "faces", "sphere", "mean", "basis", "coef", "residual")
-        missing = [k for k in need if k not in z.files]
-        if missing:
-            raise KeyError(f"{path}: lacks {', '.join(missing)}")
-        t = lambda k: torch.as_tensor(z[k], dtype=torch.float32)  # noqa: E731
-        ids = [str(i) for i in z["ids"]]
-        mean, basis, coef, residual = t("mean"), t("basis"), t("coef"), t("residual")
-        nA = min(basis.shape[0], coef.shape[1]) if coef.dim() == 2 else 0
-        tex = [t(k) if k in z.files else None for k in ("tex_mean", "tex_basis", "tex_code")]
-        faces = torch.as_tensor(z["faces"], dtype=torch.long)
-        sphere = t("sphere")
-    sym = load_run_template(run_dir).symmetry
-    free = instance_shapes(mean, basis[:nA], coef[:, :nA], residual)
-    if free.shape[0] != len(ids):
-        raise ValueError(f"{path}: {len(ids)} ids but {free.shape[0]} coefficient rows")
-    return FittedShapes(ids=ids, verts=sym.to_full(free), faces=faces, sphere=sphere,
-                        tex_mean=tex[0], tex_basis=tex[1], tex_code=tex[2])
+    model, ids, inst = load_run_model(run_dir)
+    tmpl = load_run_template(run_dir)
+    free = instance_shapes(model.mean, model.basis, inst.coef, inst.residual)
+    return FittedShapes(ids=ids, verts=tmpl.symmetry.to_full(free), faces=torch.as_tensor(tmpl.faces, dtype=torch.long),
+                        sphere=torch.as_tensor(tmpl.sphere, dtype=torch.float32), tex_mean=model.tex_mean,
+                        tex_basis=model.tex_basis, tex_code=inst.tex_code)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import torch
 from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import blur_sigma
-from fitter.model import MorphableModel, instance_shapes
+from fitter.model import MorphableModel, instance_shapes, instance_textures, texture_logits
 from fitter.multiplex import render_hypotheses
 
 __all__ = ["MeshDecoder"]
@@ -63,13 +63,12 @@ class MeshDecoder:
 
     def texture_logits(self, code: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         """(B, Mt) codes [+ (B, 3, H, W) logit residual] -> (B, 3, H, W) UV logits."""
-        m = self.model
-        x = m.tex_mean + torch.einsum("bm,mchw->bchw", code, m.tex_basis)
+        x = texture_logits(self.model.tex_mean, self.model.tex_basis, code)
         return x if residual is None else x + residual
 
     def textures(self, code: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         """(B, Mt) codes -> (B, 3, H, W) UV images in [0, 1]."""
-        return torch.sigmoid(self.texture_logits(code, residual))
+        return instance_textures(self.model.tex_mean, self.model.tex_basis, code, residual=residual)
 
     def render(self, verts: torch.Tensor, uv: torch.Tensor | None, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
                size: int, sigma: float | None = None, cull_backfaces: bool = True,
