@@ -94,7 +94,7 @@ class FitConfig:
     rounds: int = 32
     passes_per_round: int = 2        # passes over the collection per round
     # Instances per mini-batch = batch_renders // K (// 2 with the flip loss). The shared model steps once per
-    # mini-batch, so smaller batches give it more steps a round, until its steps get too noisy.
+    # mini-batch, so smaller batches give it more steps a round (much smaller ones were worse again).
     batch_renders: int = 120
     init_batch_renders: int = 960    # the same for the multiplex initialisation (no shared step there)
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels

@@ -73,7 +73,7 @@ class CompareConfig:
 
     split: str = "test"
     methods: tuple[str, ...] = METHODS
-    # more rounds keep lowering the error at a linear cost per image (bench/results/defaults.md)
+    # the error still falls from 16 to 24 rounds, at a cost per image that grows with the rounds
     refine_rounds: int = 24
     refine_passes: int | None = None
     hypotheses: int = 12

@@ -13,9 +13,9 @@ viewpoint coverage a hundred photos lack. The render terms use g's camera detach
 camera gradient destabilised g, which the distillation term alone trains well; they still shape f. A random
 ``render_samples`` of each batch is rendered (the rasteriser dominates a CPU step). Inputs are whitened outside
 the mask with probability ``mask_input`` (inference whitens whenever a mask is given). At the end BatchNorm
-statistics are recomputed over the data (``bn_recalibrate``). The encoder is trained with f and g, end to end (the reference's shape training never updates its encoder, which
-leaves ImageNet or random features); Adam with a cosine-decayed learning rate and gradient-norm clipping (100, as the
-reference).
+statistics are recomputed over the data (``bn_recalibrate``). The encoder is trained with f and g, end to end (the
+reference's shape training never updates its encoder, which leaves its features ImageNet's or random); Adam with a
+cosine-decayed learning rate and gradient-norm clipping (100, as the reference).
 
 Output folder (default ``RUN/amortized/``)::
 
@@ -115,7 +115,7 @@ class TrainConfig:
     novel_batch: int = 16              # novel views added to every batch of photos
     novel_turn_deg: float = 30.0       # turn about the object's up axis, away from a fitted viewpoint
     # Tilt about the camera's x axis. Views stay within this of the fitted elevations, and g regresses towards
-    # them, so a small tilt biases its elevations; a much larger one spends views on poses no photo shows.
+    # them, so a small tilt biases its elevations; a much larger one was no better.
     novel_tilt_deg: float = 40.0
     # Paint the views with each instance's photo projected through its fitted camera (mirror-completed), not with
     # its low-rank fitted texture, whose views are blurred birds unlike the photos (learn.novel_views), and the
