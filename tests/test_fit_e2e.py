@@ -208,8 +208,12 @@ def test_the_initialisation_renders_a_coarser_level_where_faces_are_sub_pixel():
     q = torch.nn.functional.normalize(torch.randn(8, 1, 4, generator=torch.Generator().manual_seed(0)), dim=-1)
     s, t = torch.full((8, 1), 0.7), torch.zeros(8, 1, 2)
     sig = cfg.sigma * 16
-    full, _ = render_hypotheses(verts, fitter.faces, s, t, q, 32, sig, cfg.gamma)
-    coarse, _ = render_hypotheses(verts, torch.as_tensor(fitter._init_faces[2]), s, t, q, 32, sig, cfg.gamma)
+    # front faces only, as when this test was written (render_hypotheses culled by default then): a closed
+    # mesh's outline, which is what the two levels must share
+    cull = True
+    full, _ = render_hypotheses(verts, fitter.faces, s, t, q, 32, sig, cfg.gamma, cull_backfaces=cull)
+    coarse, _ = render_hypotheses(verts, torch.as_tensor(fitter._init_faces[2]), s, t, q, 32, sig, cfg.gamma,
+                                  cull_backfaces=cull)
     # the same outline; the soft edge is a little thinner (fewer faces add up in SoftRas's aggregate)
     assert float(soft_iou((coarse[:, 0] > 0.5).float(), (full[:, 0] > 0.5).float()).min()) > 0.93
     assert float((coarse - full).abs().mean()) < 0.05
