@@ -1,18 +1,19 @@
-"""Evaluation metrics against ground truth (SPEC 7): rotation error, viewpoint distribution, mask IoU, shape error.
+"""Evaluation metrics against ground truth: rotation error, viewpoint distribution, mask IoU, shape error
+(docs/conventions.md#metrics).
 
 Everything here is a pure function over arrays (numpy, or torch where the input is torch); loading a run,
 rendering and aggregating over a collection live in :mod:`fitter.evaluate`.
 
-Viewpoint-distribution binning (recorded explicitly, as SPEC 7 asks)
+Viewpoint-distribution binning (recorded explicitly: results depend on it)
 ---------------------------------------------------------------------
-Cameras are mapped to viewing-sphere coordinates with :func:`deformable.cameras.viewpoint_azel` (SPEC 1.3),
+Cameras are mapped to viewing-sphere coordinates with :func:`deformable.cameras.viewpoint_azel`,
 then normalised to ``u = az / 180`` and ``v = el / 90``. The joint histogram is
 ``numpy.histogram2d(u, v, bins=100, range=[[-1.0001, 1.0001]] * 2, density=True)``: row ``i`` is an azimuth bin
 (about 3.6 degrees), column ``j`` an elevation bin (about 1.8 degrees). The azimuth marginal sums over
 columns, the elevation marginal over rows.
 
-* Entropy: ``-sum_b p_b ln p_b`` (nats) of that histogram normalised to sum 1 (SPEC 7's inferred
-  reconstruction of the paper's Table 2; ground-truth CUB is about 7.44 nats).
+* Entropy: ``-sum_b p_b ln p_b`` (nats) of that histogram normalised to sum 1 (the reference code does not
+  compute it; this is the reading that matches the paper's Table 2; ground-truth CUB is about 7.44 nats).
 * Wasserstein, as the reference: ``scipy.stats.wasserstein_distance`` between the marginals' masses placed on
   the endpoint-inclusive supports ``linspace(-180, 180, 100)`` (azimuth) and ``linspace(-90, 90, 100)``
   (elevation), in degrees. Azimuth wrap-around is not handled there.
@@ -34,6 +35,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from deformable.cameras import PixelCamera, matrix_to_quat, rotation_error_deg, viewpoint_azel
+from deformable.template import closest_points_on_triangles
+from deformable.template import sample_surface as _sample_surface
 
 __all__ = [
     "HIST_BINS",
@@ -65,7 +68,7 @@ HIST_RANGE = 1.0001  # the reference's histogram2d range, [-1.0001, 1.0001]^2 in
 # Rotations
 # ----------------------------------------------------------------------------------------------------------------
 def rotation_errors(R_pred, R_gt):
-    """Geodesic angle between predicted and ground-truth rotations (SPEC 7), no symmetry handling.
+    """Geodesic angle between predicted and ground-truth rotations, no symmetry handling (as the reference).
 
     Computed in float64 through quaternions, so the q / -q double cover is handled and identical rotations give
     exactly 0 (the reference clamps ``|w| <= 1 - 1e-6``, which floors its errors at about 0.16 degrees).
@@ -106,7 +109,7 @@ def summarize_errors(errors) -> dict:
 
 
 def azel_from_rotations(R) -> np.ndarray:
-    """Viewing-sphere coordinates of camera rotations (SPEC 1.3), for the distribution metrics.
+    """Viewing-sphere coordinates of camera rotations (docs/conventions.md#viewing-sphere), for the distribution metrics.
 
     Args:
         R: (N, 3, 3) rotation matrices, numpy or torch.
@@ -169,7 +172,7 @@ def histogram_entropy(H) -> float:
 
 
 def viewpoint_entropy(azel_deg, bins: int = HIST_BINS) -> float:
-    """Entropy (nats) of the ``bins x bins`` joint azimuth-elevation histogram (SPEC 7; GT CUB about 7.44).
+    """Entropy (nats) of the ``bins x bins`` joint azimuth-elevation histogram (ground-truth CUB: about 7.44).
 
     Args:
         azel_deg: (N, 2) degrees, N >= 1.
@@ -216,7 +219,7 @@ def _normalised_pair(p, q) -> tuple[np.ndarray, np.ndarray]:
 
 
 def wasserstein_azel(azel_pred, azel_gt, bins: int = HIST_BINS) -> dict:
-    """1-D Wasserstein distances between the azimuth and elevation marginals (SPEC 7), in degrees.
+    """1-D Wasserstein distances between the azimuth and elevation marginals, in degrees.
 
     Args:
         azel_pred: (N, 2) degrees, N >= 1.
@@ -272,7 +275,7 @@ def _mask_pairs(pred_alpha, gt_mask) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def soft_iou_per_image(pred_alpha, gt_mask) -> np.ndarray:
-    """Per-image soft IoU ``sum(S * Sh) / sum(S + Sh - S * Sh)`` (SPEC 7), no thresholding.
+    """Per-image soft IoU ``sum(S * Sh) / sum(S + Sh - S * Sh)`` as the reference evaluates it, no thresholding.
 
     Args:
         pred_alpha: (N, H, W) array, or a list of N (H_i, W_i) arrays, rendered alpha Sh in [0, 1].
@@ -334,7 +337,8 @@ def _mesh_arrays(verts, faces, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_surface(verts, faces, n: int, seed: int = 0) -> np.ndarray:
-    """Points uniformly distributed over a triangle mesh's area (deterministic given ``seed``).
+    """Points uniformly distributed over a triangle mesh's area (deterministic given ``seed``):
+    :func:`deformable.template.sample_surface` of a checked mesh.
 
     Args:
         verts: (V, 3), faces: (F, 3).
@@ -343,46 +347,7 @@ def sample_surface(verts, faces, n: int, seed: int = 0) -> np.ndarray:
         (n, 3) float64.
     """
     v, f = _mesh_arrays(verts, faces, "mesh")
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    if not area.sum() > 0:
-        raise ValueError("mesh has zero surface area")
-    rng = np.random.default_rng(seed)
-    cdf = np.cumsum(area) / area.sum()
-    idx = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(f) - 1)
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)  # uniform over the triangle (Osada et al.)
-    w = np.stack((1 - s, s * (1 - r2), s * r2), axis=1)
-    return np.einsum("nk,nkd->nd", w, tri[idx])
-
-
-def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Exact Euclidean distance from points to triangles.
-
-    Args:
-        p: (..., 3) points; tri: (..., 3, 3) triangles (broadcast against p).
-    Returns:
-        (...) distances.
-    """
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    ab, ac, ap = b - a, c - a, p - a
-    n = np.cross(ab, ac)
-    nn = (n * n).sum(-1)
-    # Barycentrics of the projection onto the plane; inside when all are non-negative (degenerate faces never are).
-    safe = np.where(nn > 1e-300, nn, 1.0)
-    w2 = (np.cross(ab, ap) * n).sum(-1) / safe
-    w1 = (np.cross(ap, ac) * n).sum(-1) / safe
-    inside = (nn > 1e-300) & (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
-    plane = np.abs((ap * n).sum(-1)) / np.sqrt(safe)
-
-    def seg(x0, x1):
-        d = x1 - x0
-        t = np.clip(((p - x0) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-300), 0.0, 1.0)
-        e = p - (x0 + t[..., None] * d)
-        return np.sqrt((e * e).sum(-1))
-
-    edges = np.minimum(np.minimum(seg(a, b), seg(b, c)), seg(c, a))
-    return np.where(inside, np.minimum(plane, edges), edges)
+    return _sample_surface(v, f, n, np.random.default_rng(seed))[0]
 
 
 def point_mesh_distance_reference(points, verts, faces, chunk: int = 256) -> np.ndarray:
@@ -398,7 +363,8 @@ def point_mesh_distance_reference(points, verts, faces, chunk: int = 256) -> np.
     tri = v[f]
     out = np.empty(len(pts))
     for i in range(0, len(pts), chunk):
-        out[i:i + chunk] = _point_triangle_distance(pts[i:i + chunk, None, :], tri[None]).min(axis=1)
+        p = pts[i:i + chunk, None, :]
+        out[i:i + chunk] = np.linalg.norm(p - closest_points_on_triangles(p, tri[None]), axis=-1).min(axis=1)
     return out
 
 
@@ -522,7 +488,7 @@ def shape_error(verts_a, faces_a, verts_b, faces_b, n_samples: int = 4000, seed:
 # Camera metrics bundled
 # ----------------------------------------------------------------------------------------------------------------
 def evaluate_cameras(pred: Mapping[str, PixelCamera], gt: Mapping[str, PixelCamera], frame=None) -> dict:
-    """All camera metrics of SPEC 7 over the instances present in both ``pred`` and ``gt``.
+    """All camera metrics (docs/conventions.md#metrics) over the instances present in both ``pred`` and ``gt``.
 
     The distribution metrics (entropies, Wasserstein) use the same common instances for both sides, so the
     entropy of the prediction and of the ground truth are comparable.
