@@ -42,8 +42,10 @@ def add_common(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
-def setup_logging(debug: bool = False) -> None:
-    logging.basicConfig(level=logging.DEBUG if debug else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+def setup_logging(debug: bool = False, quiet: bool = False) -> None:
+    """INFO logs (DEBUG with ``debug``); ``quiet``: warnings only (the ranks but 0 of a distributed run)."""
+    level = logging.DEBUG if debug else logging.WARNING if quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
 
 def message(e: BaseException) -> str:

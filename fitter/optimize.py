@@ -39,6 +39,7 @@ from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
+from fitter.distributed import DistContext
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes)
@@ -79,11 +80,13 @@ class CollectionFitter:
         template: the category template (mean-shape initialisation, symmetry, UV sphere).
         data: the instances' crops at the fitting resolution ``config.size``.
         config: all weights and schedules.
-        gt_ndc: optional (N, 4) ground-truth rotations in the crop frame, used for logging only.
+        gt_q: optional (N, 4) ground-truth rotations in the crop frame, used for logging only.
+        dist: this process's place in a distributed fit (:mod:`fitter.distributed`): ``data`` and ``gt_q`` are
+            then this rank's block of the collection. None: one process.
     """
 
     def __init__(self, template: Template, data: PreparedBatch, config: FitConfig, device: str | torch.device = "cpu",
-                 progress: bool = True, gt_q: torch.Tensor | None = None):
+                 progress: bool = True, gt_q: torch.Tensor | None = None, dist: DistContext | None = None):
         self.cfg = config
         self.device = torch.device(device)
         self.dtype = torch.float32
@@ -99,7 +102,12 @@ class CollectionFitter:
         self.data = data.to(self.device)
         self._sizes: dict[int, PreparedBatch] = {data.size: self.data}
         self.gt_q = None if gt_q is None else gt_q.to(self.device, self.dtype)
-        self.n = len(data.ids)
+        self.n = len(data.ids)                      # instances held here (this rank's block)
+        self.dist = dist if dist is not None and dist.world > 1 else None
+        if self.dist is not None:
+            self.dist.set_counts(self.n)
+        self.n_global = self.n if self.dist is None else self.dist.n_global   # instances of the whole fit
+        self.offset = 0 if self.dist is None else self.dist.offset           # global index of local row 0
 
     # ------------------------------------------------------------------------------------------------------------
     # data and shapes
@@ -125,7 +133,12 @@ class CollectionFitter:
         g = torch.Generator().manual_seed(cfg.seed)
         d = self.data
         m = d.masks[..., None]
-        mean_colour = (d.images.permute(0, 2, 3, 1) * m).sum(dim=(0, 1, 2)) / m.sum().clamp_min(1.0)
+        if self.dist is None:
+            mean_colour = (d.images.permute(0, 2, 3, 1) * m).sum(dim=(0, 1, 2)) / m.sum().clamp_min(1.0)
+        else:  # the collection's mean colour: per-rank sums, all-reduced
+            sums = torch.cat(((d.images.permute(0, 2, 3, 1) * m).sum(dim=(0, 1, 2)), m.sum().view(1)))
+            self.dist.all_reduce_(sums)
+            mean_colour = sums[:3] / sums[3].clamp_min(1.0)
         if model is None:
             basis = None
             if cfg.mode_amplitude > 0:
@@ -188,10 +201,21 @@ class CollectionFitter:
         kw = dict(dtype=self.dtype, device=self.device, requires_grad=True)
         return torch.zeros(B, K, 3, **kw), torch.zeros(B, K, 2, **kw), torch.zeros(B, K, **kw)
 
-    def _batches(self, n_per_batch: int, seed: int) -> list[torch.Tensor]:
+    def _batches(self, n_per_batch: int, seed: int) -> list[tuple[torch.Tensor, int]]:
+        """The mini-batches of one pass: ``(rows, B)`` with this process's rows (local indices) of each global batch
+        and the global batch's size B.
+
+        The permutation is of all N instances of the fit, drawn from ``seed`` alone, so every rank of a distributed
+        run cuts the same global batches and takes its own rows of each (possibly none): the schedule of shared
+        steps is the one-process schedule.
+        """
         g = torch.Generator().manual_seed(seed)
-        perm = torch.randperm(self.n, generator=g).to(self.device)
-        return list(perm.split(max(1, n_per_batch)))
+        perm = torch.randperm(self.n_global, generator=g).to(self.device)
+        batches = perm.split(max(1, n_per_batch))
+        if self.dist is None:
+            return [(rows, len(rows)) for rows in batches]
+        lo, hi = self.offset, self.offset + self.n
+        return [(rows[(rows >= lo) & (rows < hi)] - lo, len(rows)) for rows in batches]
 
     def initialise_multiplex(self, state: FitState) -> None:
         """Stage A: all hypotheses descend the mean shape's (initially the template's) silhouette loss, coarse to fine."""
@@ -203,7 +227,9 @@ class CollectionFitter:
         for size, steps in zip(cfg.init_sizes, cfg.init_steps):
             d = self.at_size(size)
             for step in _progress(range(steps), self.progress, desc=f"multiplex init {size}px", leave=False):
-                for rows in self._batches(per_batch, cfg.seed * 7919 + step + 1000 * size):
+                for rows, _ in self._batches(per_batch, cfg.seed * 7919 + step + 1000 * size):
+                    if len(rows) == 0:
+                        continue
                     d_rot, d_trans, d_scale = self.camera_offsets(len(rows), K)
                     s, t, q = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
                     alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), self.faces, s, t, q, size,
@@ -230,8 +256,11 @@ class CollectionFitter:
         use_tex = cfg.texture
         sums = {"mask": 0.0, "pixel": 0.0, "iou": 0.0}
         nA = model.n_active
-        for rows in self._batches(per_batch, pass_seed):
+        for rows, B_global in self._batches(per_batch, pass_seed):
             B = len(rows)
+            if B == 0:  # none of this global batch is here: the shared step still takes the other ranks' gradient
+                self._shared_step(model, shared_opt, B_global / self.n_global)
+                continue
             coef = inst.coef[rows].clone().requires_grad_(True)
             residual = inst.residual[rows].clone().requires_grad_(True)
             code = inst.tex_code[rows].clone().requires_grad_(True)
@@ -256,7 +285,7 @@ class CollectionFitter:
             lm, lp, alpha = self._hypothesis_losses(v_mix, s_cam, t_cam, q_cam, face_tex, d, rows, size, flip)
             lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
             reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
-            total = (lk.sum() + reg * B) / self.n
+            total = (lk.sum() + reg * B) / self.n_global
             total.backward()
             with torch.no_grad():
                 self._apply_camera_update(mp, rows, cam_opt["rot"].update(rows, d_rot.grad),
@@ -277,8 +306,10 @@ class CollectionFitter:
                 sums["mask"] += float(lm.detach()[i, best].sum())
                 sums["pixel"] += float(lp.detach()[i, best].sum())
                 sums["iou"] += float(soft_iou(alpha.detach()[i, best], d.masks[rows]).sum())
-            self._shared_step(model, shared_opt, B / self.n)
-        return {k: v / self.n for k, v in sums.items()}
+            self._shared_step(model, shared_opt, B_global / self.n_global)
+        if self.dist is not None:
+            sums = dict(zip(sums, self.dist.all_reduce_floats(list(sums.values()))))
+        return {k: v / self.n_global for k, v in sums.items()}
 
     def _shared_step(self, model: MorphableModel, shared_opt, fraction: float) -> None:
         """(c) the shared model: one step on a mini-batch's gradient plus ``fraction`` (its share) of the priors.
@@ -287,6 +318,8 @@ class CollectionFitter:
         which on the demo collection took the mean / median rotation error from 11.0 / 5.6 to 6.8 / 3.9 degrees.
         """
         cfg = self.cfg
+        if self.dist is not None:
+            self._all_reduce_grads(model)
         prior = cfg.w_mean_prior * (model.mean - self.template_free).pow(2).sum(-1).mean() \
             + 1e-3 * model.tex_basis.pow(2).mean()
         (fraction * prior).backward()
@@ -296,6 +329,25 @@ class CollectionFitter:
         if not cfg.freeze_shared:
             shared_opt.step()
         shared_opt.zero_grad(set_to_none=True)
+
+    def _all_reduce_grads(self, model: MorphableModel) -> None:
+        """SUM the shared tensors' mini-batch gradients over ranks, in one flat all-reduce.
+
+        A rank without rows in the batch has no gradient (None); it contributes zeros. A tensor no rank has a
+        gradient for stays None, as it would in one process (Adam then skips it), so a count per tensor travels
+        with the gradients.
+        """
+        xs = list(model.tensors().values())
+        flat = torch.cat([(x.grad if x.grad is not None else torch.zeros_like(x)).reshape(-1) for x in xs]
+                         + [torch.tensor([float(x.grad is not None) for x in xs], dtype=xs[0].dtype,
+                                         device=xs[0].device)])
+        self.dist.all_reduce_(flat)
+        have = flat[-len(xs):]
+        i = 0
+        for j, x in enumerate(xs):
+            g = flat[i:i + x.numel()].view_as(x)
+            i += x.numel()
+            x.grad = g.clone() if float(have[j]) > 0 else None
 
     def _hypothesis_losses(self, verts, s, t, q, face_tex, d: PreparedBatch, rows, size: int, flip: bool):
         """Per-hypothesis mask and pixel losses, (B, K) each, and the (B, K, S, S) silhouettes.
@@ -401,15 +453,17 @@ class CollectionFitter:
                                    shared_opt, weigh_pixels=r >= cfg.pixel_weights_round)
             info = dict(stats)
             if r >= 1 and r % cfg.grow_every == 0 and not cfg.freeze_shared:
-                info["basis_explained"] = grow_basis(state.model, state.instances)
+                info["basis_explained"] = self._grow_basis(state)
             if cfg.restarts and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
                 events = restart_hypotheses(self, state, size=min(cfg.restart_size, size), seed=cfg.seed * 31 + r)
                 for e in events:
                     e["round"] = r
-                state.restarts.extend(events)
+                state.restarts.extend(events)       # every rank's, in the global order (fitter.restarts)
                 info["restarts"] = len(events)
                 for e in events:
-                    cam_opt["rot"].reset(torch.tensor([e["instance"]]), torch.tensor([e["hypothesis"]]))
+                    n = e["instance"] - self.offset
+                    if 0 <= n < self.n:
+                        cam_opt["rot"].reset(torch.tensor([n]), torch.tensor([e["hypothesis"]]))
             state.round = r + 1
             state.optim = {"shared": shared_opt.state_dict(),
                            "cam": {k: o.state_dict() for k, o in cam_opt.items()},
@@ -419,24 +473,41 @@ class CollectionFitter:
                 on_round(state)
         for x in state.model.tensors().values():
             x.requires_grad_(False)
-        _mark_final_best(state)
+        best = state.multiplex.best()
+        _mark_final_best(state, best if self.dist is None else self.dist.gather_rows(best))
         return state
+
+    def _grow_basis(self, state: FitState) -> float:
+        """:func:`fitter.model.grow_basis` over the whole collection: a distributed run all-gathers the coefficients
+        and residuals, grows the basis on every rank from the same full matrices (the same SVD), keeps its own rows
+        and takes rank 0's new mode so that the shared model stays identical on every rank."""
+        if self.dist is None:
+            return grow_basis(state.model, state.instances)
+        inst = state.instances
+        full = InstanceState(coef=self.dist.gather_rows(inst.coef), residual=self.dist.gather_rows(inst.residual),
+                             tex_code=inst.tex_code)
+        explained = grow_basis(state.model, full)
+        self.dist.broadcast_(state.model.basis.data)
+        rows = slice(self.offset, self.offset + self.n)
+        inst.coef.copy_(full.coef[rows])
+        inst.residual.copy_(full.residual[rows])
+        return explained
 
     def _log_entry(self, state: FitState, r: int, size: int, info: dict, seconds: float) -> dict:
         mp = state.multiplex
         e = {"round": r, "size": size, "K": mp.k, "n_modes": state.model.n_active, "seconds": round(seconds, 2),
-             "best_weight": float(mp.weights.max(1).values.mean())}
+             "best_weight": float(self._all_rows(mp.weights.max(1).values).mean())}
         e.update({k: (round(v, 6) if isinstance(v, float) else v) for k, v in info.items()})
         if self.gt_q is not None:
             _, _, q = mp.best_cameras()
-            err = rotation_error_deg(q, self.gt_q)
+            err = self._all_rows(rotation_error_deg(q, self.gt_q))
             e["rot_err_mean"] = float(err.mean())
             e["rot_err_median"] = float(err.median())
-            allerr = rotation_error_deg(mp.q, self.gt_q[:, None])
-            e["rot_err_oracle"] = float(allerr.min(1).values.mean())
+            oracle = self._all_rows(rotation_error_deg(mp.q, self.gt_q[:, None]).min(1).values)
+            e["rot_err_oracle"] = float(oracle.mean())
             # per instance, for the failure analysis of bench/categories.py (right view never found, lost, beaten)
             e["rot_err_each"] = [round(float(v), 2) for v in err]
-            e["rot_err_oracle_each"] = [round(float(v), 2) for v in allerr.min(1).values]
+            e["rot_err_oracle_each"] = [round(float(v), 2) for v in oracle]
         log.info("round %s: %s", r, json.dumps({k: v for k, v in e.items() if not k.endswith("_each")}))
         return e
 
@@ -444,14 +515,22 @@ class CollectionFitter:
         """Per instance, the rotation error of the hypothesis nearest the ground truth (None without it)."""
         if self.gt_q is None:
             return None
-        err = rotation_error_deg(state.multiplex.q, self.gt_q[:, None])
-        return [round(float(v), 2) for v in err.min(1).values]
+        err = self._all_rows(rotation_error_deg(state.multiplex.q, self.gt_q[:, None]).min(1).values)
+        return [round(float(v), 2) for v in err]
+
+    def _all_rows(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, ...) per-instance values of the whole collection from this rank's (n, ...) rows (all-gathered)."""
+        return x if self.dist is None else self.dist.gather_rows(x)
 
 
 
-def _mark_final_best(state: FitState) -> None:
-    """Record on each instance's last restart of a hypothesis whether that hypothesis ended up the best."""
-    best = state.multiplex.best().tolist()
+def _mark_final_best(state: FitState, best: torch.Tensor) -> None:
+    """Record on each instance's last restart of a hypothesis whether that hypothesis ended up the best.
+
+    Args:
+        best: (N,) the best hypothesis of every instance of the fit (global indices, as the events').
+    """
+    best = best.tolist()
     last: dict[tuple[int, int], dict] = {}
     for e in state.restarts:
         e["final_best"] = False

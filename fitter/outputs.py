@@ -9,6 +9,8 @@
     RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, and notes
     RUN/config.json, RUN/log.jsonl (one line per round), RUN/restarts.json, RUN/skipped.json
     RUN/checkpoint.pt         resumable state (after every round; checksummed and fingerprinted, fitter.checkpoint)
+    RUN/checkpoint/           the same for a distributed fit: shared.pt (the shared part and the list of shards)
+                              and shard-r<round>-<rank>-of-<P>.pt (each rank's instances), see save_sharded_checkpoint
 
 Every file is written atomically (:mod:`deformable.atomic`), so a kill during :func:`write_run` leaves each file
 old or new, never torn, and a resume rewrites them all. No file holds a NaN: :func:`roll_back_non_finite` replaces
@@ -40,7 +42,8 @@ from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha
 from fitter.collection import read_cameras_json, write_cameras_json
 from fitter.model import instance_shapes, instance_textures
 
-__all__ = ["save_checkpoint", "load_checkpoint", "fit_fingerprint", "instance_meshes", "pixel_cameras", "write_run",
+__all__ = ["save_checkpoint", "load_checkpoint", "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state",
+           "gather_state", "fit_fingerprint", "instance_meshes", "pixel_cameras", "write_run",
            "load_run_model", "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file",
            "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json"]
 
@@ -102,6 +105,145 @@ def load_checkpoint(path: Path, config, ids: list[str], device="cpu", fingerprin
     torch.set_rng_state(d["rng"])
     return FitState(round=d["round"], model=model, instances=inst, multiplex=mp, history=d["history"],
                     restarts=d["restarts"], optim=d["optim"])
+
+
+def _rows(x, start: int, stop: int):
+    """Rows [start, stop) of every row tensor in a (nested) state dict; scalars (learning rates) unchanged."""
+    if isinstance(x, torch.Tensor):
+        return x[start:stop].clone()
+    if isinstance(x, dict):
+        return {k: _rows(v, start, stop) for k, v in x.items()}
+    return x
+
+
+def _cat_rows(parts: list):
+    """The row-wise concatenation of state dicts of the same structure (inverse of :func:`_rows`)."""
+    first = parts[0]
+    if isinstance(first, torch.Tensor):
+        return torch.cat(parts)
+    if isinstance(first, dict):
+        return {k: _cat_rows([p[k] for p in parts]) for k in first}
+    return first
+
+
+def slice_state(state, start: int, stop: int):
+    """The FitState of instances [start, stop) of ``state``: per-instance tensors and their optimiser moments
+    sliced, the shared part (model, shared Adam, history, restarts) kept. How a distributed run takes its block of
+    a checkpoint written by another number of processes."""
+    from fitter.model import InstanceState
+    from fitter.multiplex import Multiplex
+    from fitter.optimize import FitState
+    optim = dict(state.optim)
+    for part in ("cam", "inst"):
+        if part in optim:
+            optim[part] = _rows(optim[part], start, stop)
+    return FitState(round=state.round, model=state.model,
+                    instances=InstanceState(**_rows(state.instances.tensors(), start, stop)),
+                    multiplex=Multiplex(**_rows(state.multiplex.tensors(), start, stop)),
+                    history=state.history, restarts=state.restarts, optim=optim)
+
+
+def gather_state(state, dist):
+    """The FitState of the whole collection from every rank's block (all-gathered; a collective). The optimiser
+    moments are left out: what the RUN folder is written from."""
+    from fitter.model import InstanceState
+    from fitter.multiplex import Multiplex
+    from fitter.optimize import FitState
+    return FitState(round=state.round, model=state.model,
+                    instances=InstanceState(**{k: dist.gather_rows(x) for k, x in state.instances.tensors().items()}),
+                    multiplex=Multiplex(**{k: dist.gather_rows(x) for k, x in state.multiplex.tensors().items()}),
+                    history=state.history, restarts=state.restarts)
+
+
+SHARED_NAME = "shared.pt"
+
+
+def _shard_name(round_: int, rank: int, world: int) -> str:
+    return f"shard-r{round_:05d}-{rank:05d}-of-{world:05d}.pt"
+
+
+def save_sharded_checkpoint(folder: Path, state, config, ids: list[str], fingerprint: dict, dist) -> None:
+    """A distributed fit's checkpoint (a collective: every rank calls it after the same round).
+
+    Each rank writes its instances (rows [offset, offset + n) of the collection: instance state, multiplex, their
+    RowAdam moments) to ``shard-r<round>-<rank>-of-<P>.pt``; after a barrier rank 0 writes ``shared.pt`` (model,
+    shared Adam, history, restarts, RNG and the list of the round's shards with their rows) and then removes the
+    shards of earlier rounds. ``shared.pt`` is replaced atomically and only names complete shards, so a kill at any
+    moment (a rank dying mid-write) leaves a consistent checkpoint of the last or the previous round. The folder
+    must be on a file system every rank sees (multi-node runs: a shared RUN folder).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lo, hi = dist.offset, dist.offset + state.instances.coef.shape[0]
+    name = _shard_name(state.round, dist.rank, dist.world)
+    optim = {k: v for k, v in state.optim.items() if k in ("cam", "inst")}
+    shard = {"round": state.round, "start": lo, "stop": hi, "instances": state.instances.tensors(),
+             "multiplex": state.multiplex.tensors(), "optim": optim}
+    write_checkpoint(folder / name, shard, dict(fingerprint, shard=[lo, hi]), kind="fit-shard")
+    ranges = dist.gather_objects((name, lo, hi))
+    dist.barrier()  # every shard of the round is on disk before shared.pt names them
+    if dist.is_main:
+        shared = {"round": state.round, "config": config.to_json(), "ids": list(ids), "world": dist.world,
+                  "shards": ranges, "model": state.model.tensors(), "n_active": state.model.n_active,
+                  "history": state.history, "restarts": state.restarts,
+                  "optim": {"shared": state.optim.get("shared", {})}, "rng": torch.get_rng_state()}
+        write_checkpoint(folder / SHARED_NAME, shared, fingerprint, kind="fit-shared")
+        keep = {r[0] for r in ranges}
+        for old in folder.glob("shard-r*.pt"):
+            if old.name not in keep and old.name < _shard_name(state.round, 0, 0):  # earlier rounds only
+                old.unlink(missing_ok=True)
+
+
+def load_sharded_checkpoint(folder: Path, config, ids: list[str], start: int, stop: int, device="cpu",
+                            fingerprint: dict | None = None):
+    """Instances [start, stop) and the shared part of a checkpoint of :func:`save_sharded_checkpoint`, whatever
+    number of processes wrote it (the rows are read from the shards that hold them), as a FitState.
+
+    Raises:
+        fitter.checkpoint.CheckpointError naming the file as :func:`load_checkpoint` does, and when a shard that
+        ``shared.pt`` names is missing, of another round or holds other rows.
+    """
+    from fitter.model import InstanceState, MorphableModel
+    from fitter.multiplex import Multiplex
+    from fitter.optimize import FitState
+    folder = Path(folder)
+    if fingerprint is None:
+        fingerprint = fit_fingerprint(config, ids, None)
+    defaults = {f"setting {k}": v for k, v in type(config)().to_json().items()}
+    path = folder / SHARED_NAME
+    d, _ = read_checkpoint(path, "fit-shared", fingerprint, map_location=device, defaults=defaults)
+    if d["ids"] != list(ids):
+        raise CheckpointError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
+    if d["round"] > config.rounds:
+        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}; "
+                              f"resume with --rounds {d['round']} or more, or fit into another --out")
+    parts = []
+    for name, lo, hi in d["shards"]:
+        if hi <= start or lo >= stop:
+            continue
+        spath = folder / name
+        try:
+            sd, _ = read_checkpoint(spath, "fit-shard", dict(fingerprint, shard=[lo, hi]), map_location=device,
+                                    defaults=defaults)
+        except CheckpointError as e:
+            raise CheckpointError(f"{e} (a shard of {path}, round {d['round']})") from None
+        if sd["round"] != d["round"] or (sd["start"], sd["stop"]) != (lo, hi):
+            raise CheckpointError(f"{spath}: shard of round {sd['round']} rows {sd['start']}-{sd['stop']}, but "
+                                  f"{path} expects round {d['round']} rows {lo}-{hi}; remove the folder and fit again")
+        a, b = max(start, lo) - lo, min(stop, hi) - lo
+        parts.append({k: _rows(sd[k], a, b) for k in ("instances", "multiplex", "optim")})
+    covered = sum(p["instances"]["coef"].shape[0] for p in parts)
+    if covered != stop - start:
+        raise CheckpointError(f"{path}: its shards hold {covered} of instances {start}-{stop}; the checkpoint is "
+                              "incomplete; remove the folder and fit again")
+    rows = _cat_rows(parts)
+    m = d["model"]
+    model = MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"])
+    optim = dict(rows["optim"], shared=d["optim"]["shared"]) if rows["optim"] else {}
+    torch.set_rng_state(d["rng"])
+    return FitState(round=d["round"], model=model, instances=InstanceState(**rows["instances"]),
+                    multiplex=Multiplex(**rows["multiplex"]), history=d["history"], restarts=d["restarts"],
+                    optim=optim)
 
 
 @torch.no_grad()

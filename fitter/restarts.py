@@ -29,14 +29,19 @@ __all__ = ["restart_candidates", "restart_hypotheses"]
 
 @torch.no_grad()
 def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, use_texture: bool,
-                       max_restarts: int | None = None):
+                       max_restarts: int | None = None, dist=None, offset: int = 0):
     """Which hypothesis of each instance to re-seed, if any.
 
     Updates ``mp.poor_rounds``. At most one hypothesis per instance per check (the worst offender), and at most
     ``max_restarts`` in all (poor ones first, then collapsed ones, worst first), keep the search cost bounded.
 
+    Args:
+        dist: a :class:`fitter.distributed.DistContext` when ``mp`` is one rank's block of instances: the budget
+            is the whole collection's, so every rank's candidates are all-gathered (rank order is the global
+            instance order) and ranked together; every rank gets the same list.
+        offset: the global index of ``mp``'s first instance.
     Returns:
-        list of (instance, hypothesis, reason).
+        list of (global instance, hypothesis, reason).
     """
     r = normalised_losses(mp.mask_loss, mp.pixel_loss if use_texture else None)  # (N, K), 0 = best
     ang = mp.pairwise_angles()                                        # (N, K, K)
@@ -49,11 +54,14 @@ def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, us
     for n in range(mp.n):
         if collapsed[n].any():
             k = int(torch.where(collapsed[n], r[n], torch.full_like(r[n], -1)).argmax())
-            out.append((n, k, "collapsed"))
+            out.append((n + offset, k, "collapsed", float(r[n, k])))
         elif stale[n].any():
             k = int(torch.where(stale[n], r[n], torch.full_like(r[n], -1)).argmax())
-            out.append((n, k, "poor"))
-    out.sort(key=lambda c: (c[2] != "poor", -float(r[c[0], c[1]])))
+            out.append((n + offset, k, "poor", float(r[n, k])))
+    if dist is not None:
+        out = [c for part in dist.gather_objects(out) for c in part]
+    out.sort(key=lambda c: (c[2] != "poor", -c[3]))  # stable: ties keep the instance order
+    out = [c[:3] for c in out]
     return out if max_restarts is None else out[:max_restarts]
 
 
@@ -61,8 +69,9 @@ def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, us
 def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
     """Re-seed collapsed or poor hypotheses with an nlopt global search; returns one event per restart."""
     cfg, mp, model, inst = fitter.cfg, state.multiplex, state.model, state.instances
+    dist, offset = getattr(fitter, "dist", None), getattr(fitter, "offset", 0)
     todo = restart_candidates(mp, cfg.restart_collapse_deg, cfg.restart_poor_r, cfg.restart_patience, cfg.texture,
-                              cfg.restart_max_per_check)
+                              cfg.restart_max_per_check, dist=dist, offset=offset)
     if not todo:
         return []
     d = fitter.at_size(size)
@@ -70,7 +79,10 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
     qbase = base_quaternion(fitter.dtype, fitter.device)
     events = []
     nA = model.n_active
-    for n, k, reason in todo:
+    for pos, (n_global, k, reason) in enumerate(todo):
+        n = n_global - offset                                         # this rank's row; the search runs where
+        if not 0 <= n < mp.n:                                         # the instance lives
+            continue
         rows = torch.tensor([n], device=fitter.device)
         free = instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows])
         verts = fitter.full_verts(free)                                # (1, V, 3)
@@ -130,7 +142,7 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
                 best.update(f=f, val=val, q=q, s=s, t=t)
             return f
 
-        nlopt.srand(int(seed * 1009 + n * 17 + k))
+        nlopt.srand(int(seed * 1009 + n_global * 17 + k))  # the global index: the same search on any rank
         opt = nlopt.opt(nlopt.GN_DIRECT_L, 3)
         opt.set_lower_bounds([-math.pi, -math.pi / 2, -math.pi / 6])
         opt.set_upper_bounds([math.pi, math.pi / 2, math.pi / 6])
@@ -157,8 +169,12 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         if accepted:
             mp.q[n, k], mp.s[n, k], mp.t[n, k] = best["q"], best["s"], best["t"]
         mp.poor_rounds[n, k] = 0
-        events.append({"instance": n, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
+        events.append({"_pos": pos, "instance": n_global, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
                        "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),
                        "improved": bool(improved), "beats_best": bool(best["val"] < best_before),
                        "accepted": bool(accepted)})
+    if dist is not None:  # every rank records every rank's events, in the order one process makes them
+        events = sorted((e for part in dist.gather_objects(events) for e in part), key=lambda e: e["_pos"])
+    for e in events:
+        del e["_pos"]
     return events

@@ -1,7 +1,9 @@
 """``fit_collection``: collection folder in, RUN folder out (what ``scripts/fit_collection.py`` calls)."""
 from __future__ import annotations
 
+import copy
 import logging
+import shutil
 import time
 from pathlib import Path
 
@@ -14,10 +16,14 @@ from deformable.frame import frame_warning
 from deformable.rasterizer import backend as rasterizer_backend
 from deformable.io import load_mesh
 from deformable.template import load_template
+from fitter.checkpoint import CheckpointError
 from fitter.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.optimize import CollectionFitter
-from fitter.outputs import FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint, write_run
+from fitter.distributed import DistContext, shard_bounds
+from fitter.outputs import (SHARED_NAME, FiniteTracker, finite_json, fit_fingerprint, gather_state, load_checkpoint,
+                            load_sharded_checkpoint, roll_back_non_finite, save_checkpoint, save_sharded_checkpoint,
+                            slice_state, write_run)
 from fitter.preprocess import outline_outliers, prepare
 
 log = logging.getLogger(__name__)
@@ -44,8 +50,14 @@ def ground_truth_quats(col, ids: list[str], frame) -> torch.Tensor | None:
 def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitConfig | None = None,
                    template: str | Path | None = None, split: str | None = None, device: str = "cpu",
                    resume: bool = False, write_instances: bool = True, evaluate: bool = True, report: bool = True,
-                   progress: bool = True, keep_implausible: bool = False) -> dict:
+                   progress: bool = True, keep_implausible: bool = False, dist: DistContext | None = None) -> dict:
     """Fit a collection and write the RUN folder (see :mod:`fitter.outputs`).
+
+    With ``dist`` (:func:`fitter.distributed.init_from_env`, every rank calls this with the same arguments) the
+    instances are split into contiguous blocks, one per rank (:mod:`fitter.distributed`); checkpoints are
+    ``RUN/checkpoint/`` shards; rank 0 writes the RUN. ``resume`` continues a checkpoint written by any number
+    of processes (one process's ``checkpoint.pt`` or another world size's shards): the schedule is global, so
+    a resumed run follows the uninterrupted one whatever the process counts.
 
     Implausible masks (:func:`fitter.preprocess.implausible`) are skips unless ``keep_implausible``. A malformed
     cameras.json only costs the evaluation. ``resume`` refuses a checkpoint of another template, collection or
@@ -78,55 +90,145 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     hint = frame_warning(load_mesh(template_path)[0], frame)
     if hint:
         log.warning("template %s: %s", template_path, hint)
-    data, skipped = prepare(col, ids, size=config.size, padding=config.padding, progress=progress,
-                            plausibility="warn" if keep_implausible else "skip")
+    dist = dist if dist is not None and dist.world > 1 else None
+    main = dist is None or dist.is_main
+    try:
+        lo, hi = (0, len(ids)) if dist is None else shard_bounds(len(ids), dist.world, dist.rank)
+    except ValueError as e:  # more processes than instances
+        raise CollectionError(f"{col.root}: split '{split}': {e}") from None
+    try:
+        data, skipped = prepare(col, ids[lo:hi], size=config.size, padding=config.padding,
+                                progress=progress and main, plausibility="warn" if keep_implausible else "skip")
+        error = None
+    except CollectionError as e:  # e.g. every instance of a rank's block skipped
+        if dist is None:
+            raise
+        data, skipped, error = None, [], str(e)
+    if dist is not None:
+        errors = [e for e in dist.gather_objects(error) if e is not None]
+        if errors:  # every rank stops with the same message rather than the others waiting for the failed one
+            raise CollectionError(f"{errors[0]} (the block of instances of one of {dist.world} processes; fewer "
+                                  "processes, or fix the data)")
+        skipped = [x for part in dist.gather_objects(skipped) for x in part]
+        dist.set_counts(len(data.ids))
     for what, why in skipped:
-        log.warning("skipped %s: %s", what, why)
+        if main:
+            log.warning("skipped %s: %s", what, why)
     skipped = list(col.skipped) + skipped
     warnings_ = list(col.warnings)
-    for row, dice in outline_outliers(data.masks):
-        warnings_.append(f"mask of '{data.ids[row]}' is unlike every other outline of the collection (best dice "
+    all_ids = list(data.ids) if dist is None else [i for part in dist.gather_objects(list(data.ids)) for i in part]
+    # the outliers are relative to the whole collection: a distributed run compares all masks at 32 px on each rank
+    masks = data.masks if dist is None else _gather_masks(dist, data, 32)
+    for row, dice in outline_outliers(masks):
+        warnings_.append(f"mask of '{all_ids[row]}' is unlike every other outline of the collection (best dice "
                          f"{dice:.2f}): a mask of another object? fitted anyway")
-        log.warning(warnings_[-1])
+        if main:
+            log.warning(warnings_[-1])
     gt_q = ground_truth_quats(col, data.ids, frame)
+    if dist is not None and not all(dist.gather_objects(gt_q is not None)):
+        gt_q = None  # the logged errors need every instance's ground truth
     rasteriser = rasterizer_backend(device)
-    log.info("rasteriser: %s", rasteriser)
+    if main:
+        log.info("rasteriser: %s", rasteriser)
     torch.manual_seed(config.seed)
-    fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress, gt_q=gt_q)
-    ckpt = out / "checkpoint.pt"
-    fingerprint = fit_fingerprint(config, data.ids, template_path)
+    fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress and main, gt_q=gt_q, dist=dist)
+    ckpt, shards = out / "checkpoint.pt", out / "checkpoint"
+    fingerprint = fit_fingerprint(config, all_ids, template_path)
     state = None
-    if resume and (ckpt.exists() or ckpt.is_symlink()):
-        state = load_checkpoint(ckpt, config, data.ids, device=device, fingerprint=fingerprint)
-        log.info("resuming %s after round %d", ckpt, state.round)
-    elif resume:
-        log.warning("--resume: no checkpoint at %s, starting afresh", ckpt)
-    atomic.write_json(out / "config.json", config.to_json(), indent=2)
+    if resume:
+        try:
+            state, error = _resume(ckpt, shards, config, all_ids, fitter, device, fingerprint, dist), None
+        except CheckpointError as e:
+            if dist is None:
+                raise
+            error = e
+        if dist is not None:  # a shard only one rank reads may be the broken one: all ranks stop with its message
+            errors = [e for e in dist.gather_objects(None if error is None else str(error)) if e is not None]
+            if errors:
+                raise CheckpointError(errors[0])
+    if main:
+        atomic.write_json(out / "config.json", config.to_json(), indent=2)
     last_finite = FiniteTracker()
 
     def on_round(st):
         last_finite(st)
-        save_checkpoint(ckpt, st, config, data.ids, fingerprint)
+        if dist is None:
+            save_checkpoint(ckpt, st, config, all_ids, fingerprint)
+            if shards.exists():  # a distributed checkpoint this run resumed from is now the older one
+                shutil.rmtree(shards, ignore_errors=True)
+        else:
+            save_sharded_checkpoint(shards, st, config, all_ids, fingerprint, dist)
+            if main and (ckpt.exists() or ckpt.is_symlink()):
+                ckpt.unlink()
 
     state = fitter.fit(state, on_round=on_round)
-    rolled_back = write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances,
-                            last_finite=last_finite)
-    summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(data.ids), "skipped": len(skipped), "split": split,
+    if dist is None:
+        rolled_back = write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances,
+                                last_finite=last_finite)
+    else:
+        # each rank rolls back its own rows against its own tracker; rank 0 writes the gathered, finite state
+        local = roll_back_non_finite(state, fitter.template_free, list(data.ids), last_finite)
+        reports = dist.gather_objects(local)
+        rolled_back = {"model": reports[0]["model"], "instances": [i for r in reports for i in r["instances"]],
+                       "hypotheses": sum(r["hypotheses"] for r in reports)}
+        full = gather_state(state, dist)
+        crops = [c for part in dist.gather_objects(list(data.crops)) for c in part]
+        if main:
+            view = copy.copy(fitter)                      # the fitter as write_run reads it: all instances' crops
+            view.data = copy.copy(fitter.data)
+            view.data.crops = crops
+            write_run(out, view, full, all_ids, config, skipped, write_instances=write_instances)
+    summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(all_ids), "skipped": len(skipped), "split": split,
                "seconds": round(time.time() - t_start, 1), "rounds": state.round,
                "restarts": len(state.restarts),
                "restarts_improved": int(sum(e["improved"] for e in state.restarts)),
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
                "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
                "rolled_back": rolled_back, "rasteriser": rasteriser}
+    if dist is not None:
+        summary["processes"] = dist.world
     if warnings_:
         summary["warnings"] = warnings_
-    if evaluate and col.cameras:
-        from fitter.metrics import evaluate_run
-        metrics = evaluate_run(out, collection_dir, split)
-        atomic.write_json(out / "metrics.json", finite_json(metrics), indent=2)
-        summary["metrics"] = metrics
-    atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
-    if report:
-        from fitter.report import write_report
-        write_report(out, collection_dir, split)
+    if main:
+        if evaluate and col.cameras:
+            from fitter.metrics import evaluate_run
+            metrics = evaluate_run(out, collection_dir, split)
+            atomic.write_json(out / "metrics.json", finite_json(metrics), indent=2)
+            summary["metrics"] = metrics
+        atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
+        if report:
+            from fitter.report import write_report
+            write_report(out, collection_dir, split)
+    if dist is not None:
+        dist.barrier()  # the RUN is complete when any rank returns
     return summary
+
+
+def _gather_masks(dist: DistContext, data, size: int) -> torch.Tensor:
+    """(N, size, size) every rank's prepared masks, resampled to ``size`` px (all-gathered)."""
+    return dist.gather_rows(data.at_size(size).masks if data.size != size else data.masks)
+
+
+def _resume(ckpt: Path, shards: Path, config, ids: list[str], fitter, device, fingerprint, dist):
+    """The state to resume from, or None (no checkpoint: a fresh start). A distributed run prefers its sharded
+    checkpoint and one process its ``checkpoint.pt``; either reads the other's (``checkpoint.pt`` is one shard),
+    so a run resumes on any number of processes."""
+    lo, hi = fitter.offset, fitter.offset + fitter.n
+    have_full = ckpt.exists() or ckpt.is_symlink()
+    have_shards = (shards / SHARED_NAME).exists()
+    main = dist is None or dist.is_main
+    if have_shards and (dist is not None or not have_full):
+        state = load_sharded_checkpoint(shards, config, ids, lo, hi, device=device, fingerprint=fingerprint)
+        where = shards / SHARED_NAME
+    elif have_full:
+        state = load_checkpoint(ckpt, config, ids, device=device, fingerprint=fingerprint)
+        if dist is not None:
+            state = slice_state(state, lo, hi)
+        where = ckpt
+    else:
+        if main:
+            log.warning("--resume: no checkpoint at %s or %s, starting afresh", ckpt, shards / SHARED_NAME)
+        return None
+    if main:
+        log.info("resuming %s after round %d", where, state.round)
+    return state

@@ -1,5 +1,9 @@
 #!/usr/bin/env python
-"""Fit shape, texture and camera-multiplexes to a whole collection: ``fit_collection.py COLLECTION [--out RUN]``."""
+"""Fit shape, texture and camera-multiplexes to a whole collection: ``fit_collection.py COLLECTION [--out RUN]``.
+
+Under ``torchrun --nproc_per_node=P`` (and ``--nnodes``/``--rdzv-endpoint`` across machines) the instances are
+sharded over the P processes (gloo on CPU, nccl with ``--device cuda``); see README "Scaling out".
+"""
 from __future__ import annotations
 
 import argparse
@@ -12,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from deformable.frame import AXES  # noqa: E402
 from fitter import cli  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
+from fitter.distributed import init_from_env  # noqa: E402
 from fitter.run import fit_collection  # noqa: E402
 
 
@@ -58,7 +63,8 @@ def main(argv=None) -> int:
     cli.add_common(p)
     a = p.parse_args(argv)
 
-    cli.setup_logging(a.debug)
+    dist = init_from_env(a.device)
+    cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)  # rank 0 speaks for the run
     for name in ("rounds", "size", "prune"):
         v = getattr(a, name)
         if v is not None and v < 1:  # 0 would silently mean "no pruning" / "no rounds"
@@ -87,11 +93,18 @@ def main(argv=None) -> int:
     if a.no_restarts:
         cfg.restarts = False
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")
-    summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split, device=a.device,
-                             resume=a.resume, write_instances=not a.no_instances, report=not a.no_report,
-                             progress=not a.quiet, keep_implausible=a.keep_implausible)
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {out}")
+    try:
+        summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split,
+                                 device=a.device if dist is None else str(dist.device), resume=a.resume,
+                                 write_instances=not a.no_instances, report=not a.no_report, progress=not a.quiet,
+                                 keep_implausible=a.keep_implausible, dist=dist)
+    finally:
+        if dist is not None:
+            import torch.distributed
+            torch.distributed.destroy_process_group()
+    if dist is None or dist.is_main:
+        print(json.dumps(summary, indent=2))
+        print(f"wrote {out}")
     return 0
 
 
