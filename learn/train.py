@@ -384,8 +384,14 @@ def recalibrate_batchnorm(net: AmortizedNet, bank: CropBank, aug: Augmentation, 
 
 def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = None, out_dir: str | Path | None = None,
                     config: TrainConfig | None = None, device: str = "cpu", resume: bool = False,
-                    progress: bool = True, val_split: str | None = None) -> dict:
+                    progress: bool = True, val_split: str | None = None, dist=None) -> dict:
     """Train f and g on a fit RUN and write ``out_dir`` (default ``RUN/amortized``; module docstring).
+
+    With ``dist`` (a :class:`fitter.distributed.DistContext`; ``scripts/amortize.py`` under torchrun) the network
+    trains with DistributedDataParallel: every rank draws the same shuffled batches and takes its share of each
+    (rows ``rank::P``; a DistributedSampler's split, per batch so that every rank takes the same number of
+    steps), DDP averages the gradients, and rank 0 writes the outputs. BatchNorm statistics stay per rank (each
+    rank's batch share); the final recalibration runs on rank 0 over the whole bank.
 
     Args:
         run_dir: a finished fit RUN (:mod:`fitter.outputs`).
@@ -451,8 +457,18 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             coef_k, donors = sample_model_shapes(inst.coef, cfg.novel_shapes, gen)
             samples = (coef_k, inst.residual[donors])
             novel = join_views([novel, render(*samples, generator=gen, texture_rows=donors)], [0, len(targets.ids)])
+    dist = dist if dist is not None and dist.world > 1 else None
+    main = dist is None or dist.is_main
+    if dist is not None and cfg.batch_size < 2 * dist.world:
+        raise ValueError(f"batch size {cfg.batch_size} for {dist.world} processes: each needs at least 2 samples of "
+                         f"a batch (BatchNorm); use --batch-size {2 * dist.world} or more")
     torch.manual_seed(cfg.seed)
     net = AmortizedNet(net_cfg).to(dev)
+    ddp = net
+    if dist is not None:
+        # same initial weights on every rank (the seed), which DDP also broadcasts from rank 0
+        ddp = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev] if dev.type == "cuda" else None,
+                                                        find_unused_parameters=True)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     objective = _Objective(cfg, dec, targets, dev, samples)
     history: list[dict] = []
@@ -481,14 +497,17 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         log.warning("--resume: no checkpoint at %s, starting afresh", ckpt)
 
     def checkpoint(epoch: int, bn_recalibrated: bool) -> None:
+        if not main:
+            return
         write_checkpoint(ckpt, {"train_config": cfg.to_json(), "ids": targets.ids, "state_dict": net.state_dict(),
                                 "optim": opt.state_dict(), "history": history, "epoch": epoch,
                                 "bn_recalibrated": bn_recalibrated, "rng": torch.get_rng_state()},
                          fingerprint, kind="amortize")
 
-    atomic.write_json(out / "config.json", {"train": cfg.to_json(), "net": net_cfg.to_json(), "run": str(run),
-                                            "collection": str(collection_dir), "fit_padding": fit_cfg.padding},
-                      indent=2)
+    if main:
+        atomic.write_json(out / "config.json", {"train": cfg.to_json(), "net": net_cfg.to_json(), "run": str(run),
+                                                "collection": str(collection_dir), "fit_padding": fit_cfg.padding},
+                          indent=2)
     from tqdm.auto import tqdm
 
     t_start = time.time()
@@ -501,14 +520,20 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         sums: dict[str, float] = {}
         count = 0
         batches = _batches(len(bank), cfg.batch_size, gen)
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, disable=not progress)
+        n_views = cfg.novel_batch
+        if dist is not None:
+            # each rank its share of every global batch, and its own augmentations (another generator per rank)
+            batches = [rows[dist.rank::dist.world] for rows in batches]
+            gen = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch + 7919 * (dist.rank + 1))
+            n_views = -(-cfg.novel_batch // dist.world)
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, disable=not (progress and main))
         for rows in bar:
             batch, views, view_cameras = sample_photos_and_views(bank, rows, aug, cfg.mask_input, novel,
-                                                                 cfg.novel_batch, gen, dev)
+                                                                 n_views, gen, dev)
             cameras = objective.target_cameras(batch)
             if views is not None:
                 batch, cameras = concat_batches(batch, views), tuple(torch.cat(x) for x in zip(cameras, view_cameras))
-            loss, terms = objective(net, batch, cameras)
+            loss, terms = objective(ddp, batch, cameras)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
@@ -523,16 +548,27 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                 sums["rot_err_novel"] = sums.get("rot_err_novel", 0.0) + float(terms["rot_err"][B:].mean()) * B
             if progress:
                 bar.set_postfix(loss=f"{float(loss):.4f}", rot=f"{float(terms['rot_err'].mean()):.1f}")
+        if dist is not None:  # the epoch's means over every rank's samples
+            keys = sorted(sums)
+            total = dist.all_reduce_floats([sums[k] for k in keys] + [float(count)])
+            sums, count = dict(zip(keys, total[:-1])), int(total[-1])
         entry = {"epoch": epoch, "lr": opt.param_groups[0]["lr"], "seconds": round(time.time() - t0, 2)}
         entry.update({k: round(v / max(count, 1), 6) for k, v in sums.items()})
-        if val_bank is not None:
+        if val_bank is not None and main:
             entry["val"] = _evaluate_split(net, val_bank, col.cameras, dev, cfg.mask_input > 0)
         history.append(entry)
         log.info("epoch %d: %s", epoch, json.dumps(entry))
-        _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(), "state_dict": net.state_dict(),
-                      "epoch": epoch + 1, "run": str(run)}, out / "weights.pt")
+        if main:
+            _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(),
+                          "state_dict": net.state_dict(), "epoch": epoch + 1, "run": str(run)}, out / "weights.pt")
         checkpoint(epoch + 1, False)
-        _write_log(out / "log.jsonl", history)
+        if main:
+            _write_log(out / "log.jsonl", history)
+    if dist is not None:
+        # the other ranks are done: rank 0 alone recalibrates and writes (no collective below)
+        dist.barrier()
+        if not main:
+            return {"out": str(out), "epochs": cfg.epochs, "instances": len(bank), "rank": dist.rank}
     if cfg.bn_recalibrate > 0 and cfg.epochs > 0 and not recalibrated:
         recalibrate_batchnorm(net, bank, aug, cfg.mask_input, dev, passes=cfg.bn_recalibrate, seed=cfg.seed,
                               novel=novel, views_per_photo=cfg.novel_batch / cfg.batch_size)

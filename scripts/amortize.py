@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Train the amortised f (shape, texture) and g (camera) on a fit RUN: ``amortize.py RUN [--epochs N]``.
 
-Writes RUN/amortized/ (weights.pt, config.json, log.jsonl, checkpoint.pt); see learn/train.py.
+Writes RUN/amortized/ (weights.pt, config.json, log.jsonl, checkpoint.pt); see learn/train.py. Under
+``torchrun --nproc_per_node=P`` it trains with DistributedDataParallel (rank 0 writes; gloo on CPU, nccl on GPUs).
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fitter import cli  # noqa: E402
+from fitter.distributed import init_from_env  # noqa: E402
 from learn.train import TrainConfig, train_amortized  # noqa: E402
 
 
@@ -43,7 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     cli.add_common(p)
     a = p.parse_args(argv)
-    cli.setup_logging(a.debug)
+    dist = init_from_env(a.device)
+    cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)
     cfg = cli.config_from_file(a.config, TrainConfig.from_json) if a.config else TrainConfig()
     for name in ("epochs", "batch_size", "lr", "size", "width", "render_size", "render_samples", "weights", "seed", "rotation",
                  "novel_views"):
@@ -52,9 +55,15 @@ def main(argv=None) -> int:
             setattr(cfg, name, v)
     if a.uv_residual:
         cfg.uv_residual = True
-    summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device, resume=a.resume,
-                              progress=not a.quiet, val_split=a.val_split)
-    print(json.dumps(summary, indent=2))
+    try:
+        summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device if dist is None else str(dist.device),
+                                  resume=a.resume, progress=not a.quiet, val_split=a.val_split, dist=dist)
+    finally:
+        if dist is not None:
+            import torch.distributed
+            torch.distributed.destroy_process_group()
+    if dist is None or dist.is_main:
+        print(json.dumps(summary, indent=2))
     return 0
 
 

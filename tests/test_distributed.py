@@ -4,9 +4,8 @@ Tolerance: the 2-process run takes the same global mini-batches, restarts and pr
 float reduction order of the shared gradient differs (each rank sums its rows of a batch, then gloo sums the
 ranks; one process sums the batch in one go), and smaller per-rank renders may vectorise differently. Those
 rounding differences of ~1e-7 grow through the alternation; after the few rounds here every camera hypothesis
-stays within a degree of the 1-process one (measured: 0.007 degrees at most here, 0.13 on 20 instances
-over 5 rounds) and the same hypotheses survive
-pruning and restarts.
+stays within a degree of the 1-process one (measured: 0.007 degrees at most here, 0.13 on 20 instances over
+5 rounds) and the same hypotheses survive pruning and restarts.
 """
 import json
 import shutil
@@ -150,3 +149,24 @@ def test_slice_and_concatenate_a_state_round_trip():
     back = _cat_rows([p.optim["cam"] for p in parts])
     assert torch.equal(back["rot"]["m"], opt.m) and back["rot"]["lr"] == 0.1
     assert torch.equal(_cat_rows([p.multiplex.tensors() for p in parts])["q"], mp.q)
+
+
+def ddp_train(run, collection, out, dist=None):
+    from learn.train import TrainConfig, train_amortized
+    cfg = TrainConfig(epochs=2, batch_size=4, lr=3e-3, size=32, width=8, render_size=16, render_samples=1,
+                      novel_views=0, bn_recalibrate=1)
+    return train_amortized(run, collection, out, cfg, progress=False, dist=dist)
+
+
+def test_amortize_trains_with_distributed_data_parallel(runs):
+    """2 ranks, DDP: every rank takes the same number of steps (rank 0 writes) and the log covers all photos."""
+    root, _ = runs
+    out = root / "ddp"
+    summaries = launch_local(2, ddp_train, root / "two", root / "collection", out)
+    assert summaries[0]["instances"] == 12 and summaries[1] == {"out": str(out), "epochs": 2, "instances": 12,
+                                                                 "rank": 1}
+    log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in log if "loss" in e] == [0, 1] and log[-1].get("bn_recalibrated")
+    assert all(np.isfinite(e["loss"]) for e in log if "loss" in e)
+    w = torch.load(out / "weights.pt", weights_only=False)
+    assert not any(k.startswith("module.") for k in w["state_dict"])  # the bare network, loadable without DDP
