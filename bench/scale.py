@@ -1,0 +1,145 @@
+"""Scaling benchmark of the distributed fit (not a test): wall time per round and per instance, peak memory.
+
+Fits synthetic collections of N instances (the first N of one generated collection, as splits ``nN``) with 1 and
+P processes (gloo over loopback, ``fitter.distributed.launch_local``, one torch thread each) under the default
+schedule's phases, shortened to ``--rounds`` rounds with the pruning after the first (so each phase is timed):
+
+    init    the multiplex initialisation: K = 40 grid hypotheses, mask loss at 32 and 64 px (round -1 of the log)
+    coarse  one coarse round: K = 12, 64 px, texture (round 0)
+    fine    one fine round after pruning: K = 4, 128 px, texture and flip loss, plus a restart check (round 1)
+
+and reports each phase's wall seconds (rank 0's, which includes waiting for the other ranks), the seconds per
+instance of a whole default fit estimated from them (init + prune_round coarse + (rounds - prune_round) fine
+rounds of the default FitConfig), and every process's peak resident memory (ru_maxrss). The machine is shared:
+the load is recorded with the figures.
+
+Each run appends a dated block (date, commit, command, machine, load, figures) to bench/results/scale.md.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/scale.py --sizes 50 100 200 400 --procs 1 2
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from fitter.config import FitConfig  # noqa: E402
+from fitter.distributed import launch_local  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "scale.md"
+PHASES = {-1: "init", 0: "coarse", 1: "fine"}
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _load() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
+def bench_config(rounds: int) -> FitConfig:
+    """The default schedule's phases: pruning after round 0, a restart check in round 1."""
+    return FitConfig(rounds=rounds, prune_round=1, restart_every=1)
+
+
+def measure(collection: str, out: str, split: str, rounds: int, dist=None) -> dict:
+    """One fit (run in each rank by launch_local): rank 0's seconds per logged round and this process's peak RSS."""
+    from fitter.run import fit_collection
+    t0 = time.time()
+    fit_collection(collection, out, bench_config(rounds), split=split, progress=False, report=False, evaluate=False,
+                   write_instances=False, dist=dist)
+    wall = time.time() - t0
+    history = [json.loads(x) for x in (Path(out) / "log.jsonl").read_text().splitlines()]
+    return {"wall": wall, "rounds": {e["round"]: e["seconds"] for e in history},
+            "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def make_bench_collection(root: Path, n: int, sizes: list[int]) -> Path:
+    """A synthetic collection of ``n`` instances with splits ``nN`` (its first N ids) for every N of ``sizes``."""
+    from fitter.synthetic import SyntheticConfig, make_collection
+    col = root / f"collection{n}"
+    if not (col / "splits.json").exists() or "ready" not in json.loads((col / "splits.json").read_text()):
+        make_collection(col, SyntheticConfig(n=n, n_test=0, seed=0), sheet=False)
+        ids = sorted(p.stem for p in (col / "images").iterdir())
+        splits = {f"n{m}": ids[:m] for m in sizes}
+        splits["ready"] = ids
+        (col / "splits.json").write_text(json.dumps(splits))
+    return col
+
+
+def full_fit_per_instance(phases: dict[str, float], n: int) -> float:
+    """Seconds per instance of a whole default fit from the measured phases of one round each."""
+    d = FitConfig()
+    return (phases["init"] + d.prune_round * phases["coarse"] + (d.rounds - d.prune_round) * phases["fine"]) / n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 100, 200, 400], help="collection sizes N")
+    ap.add_argument("--procs", type=int, nargs="+", default=[1, 2], help="process counts P (1 thread each)")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds fitted (2: one coarse, one fine)")
+    ap.add_argument("--work", default=None, help="folder for the collection and RUNs (default: a temporary one)")
+    ap.add_argument("--no-save", action="store_true", help="print only; do not append to bench/results/scale.md")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    lines = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(a.work) if a.work else Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        t = time.time()
+        col = make_bench_collection(root, max(a.sizes), a.sizes)
+        print(f"collection of {max(a.sizes)} in {time.time() - t:.0f} s", flush=True)
+        for n in a.sizes:
+            for p in a.procs:
+                if p > n:
+                    continue
+                res = launch_local(p, measure, str(col), str(root / f"run_n{n}_p{p}"), f"n{n}", a.rounds, threads=1)
+                phases = {PHASES[r]: s for r, s in res[0]["rounds"].items() if r in PHASES}
+                rss = ", ".join(f"{r['maxrss_mb']:.0f}" for r in res)
+                per_round = " ".join(f"{k} {v:.1f} s" for k, v in phases.items())
+                per_inst = " ".join(f"{k} {1000 * v / n:.0f} ms" for k, v in phases.items())
+                line = (f"N={n} P={p}: per round {per_round}; per instance {per_inst}; whole default fit "
+                        f"{full_fit_per_instance(phases, n):.2f} s/instance; wall {res[0]['wall']:.0f} s; "
+                        f"peak RSS per process {rss} MB; load {_load()}")
+                print(line, flush=True)
+                lines.append(line)
+    if not a.no_save:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+        cmd = " ".join(shlex.quote(x) for x in ["OMP_NUM_THREADS=1", ".venv/bin/python", "bench/scale.py", *sys.argv[1:]])
+        head = (f"- {stamp}, commit {_git_commit()}, `{cmd}`, {os.cpu_count()} cores shared with other jobs, no GPU "
+                f"({platform.processor() or platform.machine()}), torch {torch.__version__}, 1 thread per process, "
+                f"load {_load()} at the end; wall seconds of rank 0")
+        with open(RESULTS, "a") as f:
+            if f.tell() == 0:
+                f.write("# bench/scale.py results\n\nAppended by bench/scale.py; one block per run. Phases: init "
+                        "(K=40, 32+64 px), coarse (one round, K=12, 64 px), fine (one round, K=4, 128 px, flip, "
+                        "restart check); 'whole default fit' = init + 4 coarse + 28 fine rounds (FitConfig "
+                        "defaults) per instance.\n\n")
+            f.write(head + "\n" + "".join(f"  - {line}\n" for line in lines))
+        print(f"appended to {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
