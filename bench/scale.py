@@ -70,9 +70,11 @@ def measure(collection: str, out: str, split: str, rounds: int, dist=None) -> di
     fit_collection(collection, out, bench_config(rounds), split=split, progress=False, report=False, evaluate=False,
                    write_instances=False, dist=dist)
     wall = time.time() - t0
-    history = [json.loads(x) for x in (Path(out) / "log.jsonl").read_text().splitlines()]
-    return {"wall": wall, "rounds": {e["round"]: e["seconds"] for e in history},
-            "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    rounds = None
+    if dist is None or dist.is_main:  # rank 0 wrote the RUN's log (the others return without waiting for it)
+        history = [json.loads(x) for x in (Path(out) / "log.jsonl").read_text().splitlines()]
+        rounds = {e["round"]: e["seconds"] for e in history}
+    return {"wall": wall, "rounds": rounds, "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
 def make_bench_collection(root: Path, n: int, sizes: list[int]) -> Path:

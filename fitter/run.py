@@ -199,8 +199,7 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         if report:
             from fitter.report import write_report
             write_report(out, collection_dir, split)
-    if dist is not None:
-        dist.barrier()  # the RUN is complete when any rank returns
+    # (no barrier: the other ranks are done once the state is gathered; rank 0 alone writes and evaluates)
     return summary
 
 
