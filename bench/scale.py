@@ -10,8 +10,9 @@ schedule's phases, shortened to ``--rounds`` rounds with the pruning after the f
 
 and reports each phase's wall seconds (rank 0's, which includes waiting for the other ranks), the seconds per
 instance of a whole default fit estimated from them (init + prune_round coarse + (rounds - prune_round) fine
-rounds of the default FitConfig), and every process's peak resident memory (ru_maxrss). The machine is shared:
-the load is recorded with the figures.
+rounds of the default FitConfig), every process's CPU seconds for the whole fit (on a loaded machine the wall
+time of 2 processes may not fall: they share cores with other jobs; the CPU time is the work each did) and peak
+resident memory (ru_maxrss). The machine is shared: the load is recorded with the figures.
 
 Each run appends a dated block (date, commit, command, machine, load, figures) to bench/results/scale.md.
 
@@ -74,7 +75,8 @@ def measure(collection: str, out: str, split: str, rounds: int, dist=None) -> di
     if dist is None or dist.is_main:  # rank 0 wrote the RUN's log (the others return without waiting for it)
         history = [json.loads(x) for x in (Path(out) / "log.jsonl").read_text().splitlines()]
         rounds = {e["round"]: e["seconds"] for e in history}
-    return {"wall": wall, "rounds": rounds, "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"wall": wall, "rounds": rounds, "maxrss_mb": ru.ru_maxrss / 1024.0, "cpu": ru.ru_utime + ru.ru_stime}
 
 
 def make_bench_collection(root: Path, n: int, sizes: list[int]) -> Path:
@@ -119,11 +121,12 @@ def main() -> None:
                 res = launch_local(p, measure, str(col), str(root / f"run_n{n}_p{p}"), f"n{n}", a.rounds, threads=1)
                 phases = {PHASES[r]: s for r, s in res[0]["rounds"].items() if r in PHASES}
                 rss = ", ".join(f"{r['maxrss_mb']:.0f}" for r in res)
+                cpu = ", ".join(f"{r['cpu']:.0f}" for r in res)
                 per_round = " ".join(f"{k} {v:.1f} s" for k, v in phases.items())
                 per_inst = " ".join(f"{k} {1000 * v / n:.0f} ms" for k, v in phases.items())
                 line = (f"N={n} P={p}: per round {per_round}; per instance {per_inst}; whole default fit "
-                        f"{full_fit_per_instance(phases, n):.2f} s/instance; wall {res[0]['wall']:.0f} s; "
-                        f"peak RSS per process {rss} MB; load {_load()}")
+                        f"{full_fit_per_instance(phases, n):.2f} s/instance; wall {res[0]['wall']:.0f} s, CPU per process "
+                        f"{cpu} s; peak RSS per process {rss} MB; load {_load()}")
                 print(line, flush=True)
                 lines.append(line)
     if not a.no_save:
