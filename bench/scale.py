@@ -14,6 +14,9 @@ rounds of the default FitConfig), every process's CPU seconds for the whole fit 
 time of 2 processes may not fall: they share cores with other jobs; the CPU time is the work each did) and peak
 resident memory (ru_maxrss). The machine is shared: the load is recorded with the figures.
 
+It also computes (no fitting) how evenly the global mini-batches of a 6,000-instance collection split over P
+ranks for both ``batch_order`` settings: every rank waits for the fullest at each shared step.
+
 Each run appends a dated block (date, commit, command, machine, load, figures) to bench/results/scale.md.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/scale.py --sizes 50 100 200 400 --procs 1 2
@@ -98,12 +101,35 @@ def full_fit_per_instance(phases: dict[str, float], n: int) -> float:
     return (phases["init"] + d.prune_round * phases["coarse"] + (d.rounds - d.prune_round) * phases["fine"]) / n
 
 
+def balance(n: int, batch: int, world: int, order: str, passes: int = 4) -> float:
+    """Efficiency of the per-batch split: mean share / fullest rank's share of each global batch, over passes.
+
+    Every rank waits for the fullest at each shared step, so this bounds the speed-up (rendering time taken as
+    proportional to the rows rendered)."""
+    from fitter.distributed import shard_bounds
+    from fitter.optimize import stratified_batches
+    edges = torch.tensor([shard_bounds(n, world, r)[1] for r in range(world)])
+    work = full = 0.0
+    for p in range(passes):
+        g = torch.Generator().manual_seed(p)
+        batches = stratified_batches(n, batch, g) if order == "stratified" else torch.randperm(n, generator=g).split(batch)
+        for rows in batches:
+            shares = torch.bincount(torch.bucketize(rows, edges, right=True), minlength=world)
+            work += len(rows) / world
+            full += float(shares.max())
+    return work / full
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 100, 200, 400], help="collection sizes N")
+    ap.add_argument("--sizes", type=int, nargs="*", default=[50, 100, 200, 400],
+                    help="collection sizes N (none: only the load-balance lines)")
     ap.add_argument("--procs", type=int, nargs="+", default=[1, 2], help="process counts P (1 thread each)")
     ap.add_argument("--rounds", type=int, default=2, help="rounds fitted (2: one coarse, one fine)")
     ap.add_argument("--work", default=None, help="folder for the collection and RUNs (default: a temporary one)")
+    ap.add_argument("--balance", type=int, nargs="*", default=[2, 4, 8, 16],
+                    help="process counts for which the per-batch load balance of a 6,000-instance collection is "
+                         "computed (no fitting)")
     ap.add_argument("--no-save", action="store_true", help="print only; do not append to bench/results/scale.md")
     a = ap.parse_args()
     torch.set_num_threads(1)
@@ -111,9 +137,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(a.work) if a.work else Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        t = time.time()
-        col = make_bench_collection(root, max(a.sizes), a.sizes)
-        print(f"collection of {max(a.sizes)} in {time.time() - t:.0f} s", flush=True)
+        if a.sizes:
+            t = time.time()
+            col = make_bench_collection(root, max(a.sizes), a.sizes)
+            print(f"collection of {max(a.sizes)} in {time.time() - t:.0f} s", flush=True)
         for n in a.sizes:
             for p in a.procs:
                 if p > n:
@@ -129,6 +156,16 @@ def main() -> None:
                         f"{cpu} s; peak RSS per process {rss} MB; load {_load()}")
                 print(line, flush=True)
                 lines.append(line)
+    for order in ("random", "stratified"):
+        if not a.balance:
+            break
+        cells = []
+        for batch, what in ((24, "init"), (10, "coarse"), (15, "fine")):
+            effs = ", ".join(f"P={p} {balance(6000, batch, p, order):.2f}" for p in a.balance)
+            cells.append(f"{what} ({batch} instances/batch) {effs}")
+        line = f"load balance of the per-batch split, N=6000, batch_order {order}: " + "; ".join(cells)
+        print(line, flush=True)
+        lines.append(line)
     if not a.no_save:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -77,6 +77,12 @@ class FitConfig:
     # mini-batch, so smaller batches give it more steps a round: one step per pass (960) left the demo at 11.0 /
     # 5.6 degrees mean / median, 240 gave 7.5 / 4.6, 120 gave 6.6 / 4.1, 60 gave 8.7 / 4.5 (fitter closing note).
     batch_renders: int = 120
+    # How a pass cuts the collection into mini-batches. "random": a uniform permutation (the reference's).
+    # "stratified": the instance order is cut into strata of nearly equal size, one per batch slot, and every
+    # batch takes one (random) instance of each stratum. Both are the same for any number of processes; with
+    # "random" a distributed run's ranks get uneven shares of each batch (2 ranks: ~80 % efficiency, 8: ~45 %,
+    # since every rank waits for the fullest at the shared step), with "stratified" each rank gets B/P +- 1.
+    batch_order: str = "random"
     init_batch_renders: int = 960    # the same for the multiplex initialisation (no shared step there)
     sigma: float = 3e-5              # soft rasteriser blur (NDC^2) at 128 px, scaled to stay the same in pixels
     gamma: float = 1e-2

@@ -50,7 +50,7 @@ from fitter.row_adam import RowAdam
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FitState", "CollectionFitter"]
+__all__ = ["FitState", "CollectionFitter", "stratified_batches"]
 
 
 def _progress(iterable, enabled: bool, **kw):
@@ -102,6 +102,8 @@ class CollectionFitter:
         self.data = data.to(self.device)
         self._sizes: dict[int, PreparedBatch] = {data.size: self.data}
         self.gt_q = None if gt_q is None else gt_q.to(self.device, self.dtype)
+        if config.batch_order not in ("random", "stratified"):
+            raise ValueError(f"batch_order must be 'random' or 'stratified', got {config.batch_order!r}")
         self.n = len(data.ids)                      # instances held here (this rank's block)
         self.dist = dist if dist is not None and dist.world > 1 else None
         if self.dist is not None:
@@ -210,8 +212,12 @@ class CollectionFitter:
         steps is the one-process schedule.
         """
         g = torch.Generator().manual_seed(seed)
-        perm = torch.randperm(self.n_global, generator=g).to(self.device)
-        batches = perm.split(max(1, n_per_batch))
+        if self.cfg.batch_order == "stratified":
+            batches = stratified_batches(self.n_global, max(1, n_per_batch), g)
+            batches = [rows.to(self.device) for rows in batches]
+        else:
+            perm = torch.randperm(self.n_global, generator=g).to(self.device)
+            batches = perm.split(max(1, n_per_batch))
         if self.dist is None:
             return [(rows, len(rows)) for rows in batches]
         lo, hi = self.offset, self.offset + self.n
@@ -522,6 +528,32 @@ class CollectionFitter:
         """(N, ...) per-instance values of the whole collection from this rank's (n, ...) rows (all-gathered)."""
         return x if self.dist is None else self.dist.gather_rows(x)
 
+
+
+def stratified_batches(n: int, size: int, generator: torch.Generator) -> list[torch.Tensor]:
+    """A pass over ``n`` instances in mini-batches of at most ``size``, one instance of each stratum per batch.
+
+    The instance order is cut into ``min(size, n)`` contiguous strata of nearly equal size; each stratum is
+    shuffled and its k-th member goes to batch k; the batches come in random order. Every batch then spans the
+    whole collection, so any contiguous block of it (a distributed rank's instances) holds its proportional share
+    of every batch, +- 1.
+
+    Returns:
+        ceil(n / size) (about) (B,) long tensors that partition ``range(n)``.
+    """
+    strata = min(size, n)
+    s = torch.arange(n) * strata // n                                  # stratum of each instance
+    key = torch.rand(n, generator=generator, dtype=torch.float64)
+    order = torch.argsort(s.double() * 2.0 + key)                       # by stratum, shuffled within
+    counts = torch.bincount(s, minlength=strata)
+    starts = torch.cumsum(counts, 0) - counts
+    member = torch.empty(n, dtype=torch.long)
+    member[order] = torch.arange(n) - starts[s[order]]                 # rank within its stratum = batch index
+    n_batches = int(counts.max())
+    by_batch = torch.argsort(member * strata + s)                       # batch-major, strata in order
+    sizes = torch.bincount(member, minlength=n_batches).tolist()
+    batches = list(by_batch.split(sizes))
+    return [batches[j] for j in torch.randperm(n_batches, generator=generator).tolist()]
 
 
 def _mark_final_best(state: FitState, best: torch.Tensor) -> None:

@@ -117,13 +117,12 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     skipped = list(col.skipped) + skipped
     warnings_ = list(col.warnings)
     all_ids = list(data.ids) if dist is None else [i for part in dist.gather_objects(list(data.ids)) for i in part]
-    # the outliers are relative to the whole collection: a distributed run compares all masks at 32 px on each rank
+    # the outliers are relative to the whole collection: a distributed run compares all masks at 32 px on rank 0
     masks = data.masks if dist is None else _gather_masks(dist, data, 32)
-    for row, dice in outline_outliers(masks):
+    for row, dice in (outline_outliers(masks) if main else []):  # rank 0 alone reports them (summary.json)
         warnings_.append(f"mask of '{all_ids[row]}' is unlike every other outline of the collection (best dice "
                          f"{dice:.2f}): a mask of another object? fitted anyway")
-        if main:
-            log.warning(warnings_[-1])
+        log.warning(warnings_[-1])
     gt_q = ground_truth_quats(col, data.ids, frame)
     if dist is not None and not all(dist.gather_objects(gt_q is not None)):
         gt_q = None  # the logged errors need every instance's ground truth

@@ -47,6 +47,9 @@ def main(argv=None) -> int:
     p.add_argument("--prune", type=int, default=None, help="hypotheses kept after pruning (default 4; at least 1)")
     p.add_argument("--size", type=int, default=None, help="final fitting resolution in pixels (default 128)")
     p.add_argument("--rounds", type=int, default=None, help="alternation rounds")
+    p.add_argument("--batch-order", choices=("random", "stratified"), default=None,
+                   help="mini-batches from a uniform permutation (default) or one instance of each stratum of the "
+                        "collection per batch: even shares for the processes of a distributed run")
     p.add_argument("--split", default=None, help="train|test|all (default: train if splits.json exists, else all)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--seed", type=int, default=None)
@@ -80,6 +83,8 @@ def main(argv=None) -> int:
     for name in ("elevation", "size", "rounds", "seed", "up", "forward"):
         if getattr(a, name) is not None:
             setattr(cfg, name, getattr(a, name))
+    if a.batch_order is not None:
+        cfg.batch_order = a.batch_order
     if a.prune is not None:
         cfg.prune_to = a.prune
     try:

@@ -170,3 +170,41 @@ def test_amortize_trains_with_distributed_data_parallel(runs):
     assert all(np.isfinite(e["loss"]) for e in log if "loss" in e)
     w = torch.load(out / "weights.pt", weights_only=False)
     assert not any(k.startswith("module.") for k in w["state_dict"])  # the bare network, loadable without DDP
+
+
+def _batch_view(n_global: int, world: int, rank: int, order: str):
+    """What CollectionFitter._batches reads, for rank ``rank`` of ``world`` (no process group needed)."""
+    from types import SimpleNamespace
+    from fitter.distributed import DistContext
+    lo, hi = shard_bounds(n_global, world, rank)
+    dist = None if world == 1 else DistContext(rank=rank, world=world, device=torch.device("cpu"), offset=lo)
+    return SimpleNamespace(cfg=FitConfig(batch_order=order), n_global=n_global, n=hi - lo, offset=lo, dist=dist,
+                           device=torch.device("cpu"))
+
+
+@pytest.mark.parametrize("order", ["random", "stratified"])
+def test_every_rank_takes_its_rows_of_the_same_global_batches(order):
+    from fitter.optimize import CollectionFitter
+    n, world = 103, 4
+    one = CollectionFitter._batches(_batch_view(n, 1, 0, order), 15, seed=5)
+    parts = [CollectionFitter._batches(_batch_view(n, world, r, order), 15, seed=5) for r in range(world)]
+    assert sorted(torch.cat([rows for rows, _ in one]).tolist()) == list(range(n))   # a partition
+    for j, (rows, B) in enumerate(one):
+        assert B == len(rows) and all(p[j][1] == B for p in parts)
+        got = torch.cat([p[j][0] + shard_bounds(n, world, r)[0] for r, p in enumerate(parts)])
+        assert sorted(got.tolist()) == sorted(rows.tolist())
+    if order == "stratified":  # every rank holds its share of every batch, +- 1 (random: binomial shares)
+        for j, (rows, B) in enumerate(one):
+            shares = [len(p[j][0]) for p in parts]
+            assert max(shares) - min(shares) <= 2, shares
+        assert [len(r) for r, _ in one].count(15) == 6
+
+
+def test_stratified_batches_are_random_but_reproducible():
+    from fitter.optimize import stratified_batches
+    a = stratified_batches(50, 7, torch.Generator().manual_seed(1))
+    b = stratified_batches(50, 7, torch.Generator().manual_seed(1))
+    c = stratified_batches(50, 7, torch.Generator().manual_seed(2))
+    assert all(torch.equal(x, y) for x, y in zip(a, b)) and not all(torch.equal(x, y) for x, y in zip(a, c))
+    assert len(a) == 8 and max(len(x) for x in a) == 7
+    assert stratified_batches(3, 10, torch.Generator().manual_seed(0))[0].sort().values.tolist() == [0, 1, 2]
