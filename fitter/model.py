@@ -7,8 +7,9 @@ shape and instance is exactly bilaterally symmetric by construction.
     instance shape   V_i = mirror( V_mean + sum_m coef_im B_m + residual_i )
     instance texture T_i = sigmoid( T_mean + sum_m code_im T_m )      (UV image, logit space)
 
-Shared state (:class:`MorphableModel`) is what a distributed run would all-reduce; per-instance state
-(:class:`InstanceState`) is indexed by instance and only ever touched a mini-batch at a time.
+Shared state (:class:`MorphableModel`) steps on gradients a distributed run all-reduces; per-instance state
+(:class:`InstanceState`) is indexed by instance, only ever touched a mini-batch at a time, and sharded over the
+ranks (:mod:`fitter.distributed`).
 """
 from __future__ import annotations
 

@@ -22,8 +22,8 @@ Stages (SPEC 2, paper 3; a classical optimiser in the style of Cashman & Fitzgib
    flip-camera texture loss (SPEC 1.6).
 
 Per-instance state is only touched a mini-batch at a time, so memory does not grow with the collection beyond
-that state, and the shared gradients are plain sums over a mini-batch's instances (what a sharded run would
-all-reduce before each shared step).
+that state, and the shared gradients are plain sums over a mini-batch's instances, which a distributed run
+(:mod:`fitter.distributed`) all-reduces over its ranks before each shared step.
 """
 from __future__ import annotations
 
