@@ -39,12 +39,14 @@ SUPPRESS = argparse.SUPPRESS
 # cmfit-fit (scripts/fit_collection.py)
 # ----------------------------------------------------------------------------------------------------------------
 FIT_DOC = ("Fit shape, texture and camera-multiplexes to a whole collection: "
-           "``fit_collection.py COLLECTION [--out RUN]``.")
+           "``fit_collection.py COLLECTION [--out RUN]``. Under ``torchrun --nproc_per_node=P`` (and "
+           "``--nnodes``/``--rdzv-endpoint`` across machines) the instances are sharded over the P processes "
+           "(gloo on CPU, nccl with ``--device cuda``); see the README's Scaling out.")
 
 # command-line destination -> FitConfig field, for the options that are plain config fields
 _FIT_FIELDS = {"up": "up", "forward": "forward", "grid": "grid", "elevation": "elevation", "size": "size",
                "rounds": "rounds", "seed": "seed", "prune": "prune_to", "texture": "texture",
-               "free_texture": "free_texture", "restarts": "restarts"}
+               "free_texture": "free_texture", "restarts": "restarts", "batch_order": "batch_order"}
 
 
 def parse_grid(text: str) -> tuple[int, int]:
@@ -79,6 +81,9 @@ def fit_parser() -> argparse.ArgumentParser:
                    help=f"hypotheses kept after pruning (default {d.prune_to}; at least 1)")
     p.add_argument("--size", type=int, default=SUPPRESS, help=f"final fitting resolution in pixels (default {d.size})")
     p.add_argument("--rounds", type=int, default=SUPPRESS, help=f"alternation rounds (default {d.rounds})")
+    p.add_argument("--batch-order", choices=("random", "stratified"), default=SUPPRESS,
+                   help=f"mini-batches from a uniform permutation or one instance of each stratum of the collection "
+                        f"per batch: even shares for the processes of a distributed run (default {d.batch_order})")
     p.add_argument("--split", default=None, help="train|test|all (default: train if splits.json exists, else all)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--seed", type=int, default=SUPPRESS, help=f"default {d.seed}")
@@ -142,17 +147,26 @@ def fit_main(argv: list[str] | None = None) -> int:
     """``cmfit-fit`` / ``scripts/fit_collection.py``."""
     from fitter.run import fit_collection
 
+    from fitter.distributed import init_from_env
+
     p = fit_parser()
     a = p.parse_args(argv)
-    cli.setup_logging(a.debug)
     cfg = fit_config(a, p)
+    dist = init_from_env(a.device)                      # a process group when launched by torchrun, else None
+    cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)  # rank 0 speaks for the run
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")
-    summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split, device=a.device,
-                             resume=a.resume, write_instances=not a.no_instances, report=not a.no_report,
-                             progress=not a.quiet, keep_implausible=a.keep_implausible,
-                             file_meshes=a.file_meshes)
-    print(json.dumps(summary, indent=2))
-    print(f"wrote {out}")
+    try:
+        summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split,
+                                 device=a.device if dist is None else str(dist.device), resume=a.resume,
+                                 write_instances=not a.no_instances, report=not a.no_report, progress=not a.quiet,
+                                 keep_implausible=a.keep_implausible, file_meshes=a.file_meshes, dist=dist)
+    finally:
+        if dist is not None:
+            import torch.distributed
+            torch.distributed.destroy_process_group()
+    if dist is None or dist.is_main:
+        print(json.dumps(summary, indent=2))
+        print(f"wrote {out}")
     return 0
 
 

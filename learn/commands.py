@@ -33,7 +33,8 @@ SUPPRESS = argparse.SUPPRESS
 # ----------------------------------------------------------------------------------------------------------------
 AMORTIZE_DOC = """Train the amortised f (shape, texture) and g (camera) on a fit RUN: ``amortize.py RUN [--epochs N]``.
 
-Writes RUN/amortized/ (weights.pt, config.json, log.jsonl, checkpoint.pt); see learn/train.py.
+Writes RUN/amortized/ (weights.pt, config.json, log.jsonl, checkpoint.pt); see learn/train.py. Under
+``torchrun --nproc_per_node=P`` it trains with DistributedDataParallel (rank 0 writes; gloo on CPU, nccl on GPUs).
 """
 
 # command-line destinations that are TrainConfig fields of the same name
@@ -98,12 +99,21 @@ def amortize_main(argv: list[str] | None = None) -> int:
     """``cmfit-amortize`` / ``scripts/amortize.py``."""
     from learn.train import train_amortized
 
+    from fitter.distributed import init_from_env
+
     a = amortize_parser().parse_args(argv)
-    cli.setup_logging(a.debug)
     cfg = amortize_config(a)
-    summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device, resume=a.resume,
-                              progress=not a.quiet, val_split=a.val_split)
-    print(json.dumps(summary, indent=2))
+    dist = init_from_env(a.device)           # DistributedDataParallel when launched by torchrun, else None
+    cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)
+    try:
+        summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device if dist is None else str(dist.device),
+                                  resume=a.resume, progress=not a.quiet, val_split=a.val_split, dist=dist)
+    finally:
+        if dist is not None:
+            import torch.distributed
+            torch.distributed.destroy_process_group()
+    if dist is None or dist.is_main:
+        print(json.dumps(summary, indent=2))
     return 0
 
 

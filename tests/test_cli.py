@@ -109,7 +109,8 @@ def test_fit_main_passes_its_arguments(monkeypatch, tmp_path, capsys):
                         "--quiet", "--keep-implausible", "--file-meshes", "--template", "t.obj"]) == 0
     assert seen.pop("out") == tmp_path / "birds_run" and seen.pop("cfg") == FitConfig(rounds=3)
     assert seen == dict(collection=str(col), template="t.obj", split="test", device="cpu", resume=True,
-                        write_instances=False, report=False, progress=False, keep_implausible=True, file_meshes=True)
+                        write_instances=False, report=False, progress=False, keep_implausible=True, file_meshes=True,
+                        dist=None)
     assert f"wrote {tmp_path / 'birds_run'}" in capsys.readouterr().out
 
 
@@ -152,7 +153,7 @@ def test_amortize_main_passes_its_arguments(monkeypatch, capsys):
     assert lc.amortize_main(["r", "--collection", "c", "--out", "o", "--epochs", "2", "--val-split", "test",
                              "--resume", "--quiet"]) == 0
     assert seen == dict(run="r", collection="c", out="o", cfg=TrainConfig(epochs=2), device="cpu", resume=True,
-                        progress=False, val_split="test")
+                        progress=False, val_split="test", dist=None)
     assert json.loads(capsys.readouterr().out) == {"epochs": 2}
 
 
