@@ -1,6 +1,6 @@
 """The category suite (not a test): one synthetic collection per real template, fitted with the defaults.
 
-Each category differs only in its template file and the file's declared frame (``fitter.category_suite``). Prints
+Each category differs only in its template file and the file's declared frame (``fitter.synthetic.category_suite``). Prints
 and writes a table: rotation error mean / median, the fraction beyond 45 degrees, the oracle (the best of the
 kept hypotheses), azimuth / elevation Wasserstein, soft mask IoU, shape error (and the undeformed template's),
 seconds; and for every instance off by more than 45 degrees the reason (``failure classes``):
@@ -36,13 +36,13 @@ sys.path.insert(0, str(ROOT))
 
 from bench import provenance  # noqa: E402
 
-from fitter.category_suite import FULL, QUICK, SUITE, find_data_dir, make_category_collection  # noqa: E402
+from fitter.synthetic.category_suite import FULL, QUICK, SUITE, find_data_dir, make_category_collection  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 
 
 def _rotation_errors(pred: dict, gt: dict, ids: list[str]) -> np.ndarray:
-    from fitter.metrics import rotation_errors
+    from fitter.results.metrics import rotation_errors
 
     return rotation_errors(np.stack([pred[i].R for i in ids]), np.stack([gt[i].R for i in ids]))
 
@@ -70,7 +70,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
 
     torch.set_num_threads(threads)
     from deformable.cameras import PixelCamera
-    from fitter.collection import read_cameras_json
+    from fitter.inputs.collection import read_cameras_json
     from fitter.config import FitConfig
     from fitter.run import fit_collection
 

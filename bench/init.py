@@ -30,10 +30,10 @@ def run_init(collection: str, overrides: dict, up: str | None, forward: str | No
     import torch
 
     from deformable.template import load_template
-    from fitter.collection import load_collection
+    from fitter.inputs.collection import load_collection
     from fitter.config import FitConfig
     from fitter.optimize import CollectionFitter
-    from fitter.preprocess import prepare
+    from fitter.inputs.preprocess import prepare
     from fitter.run import default_split, ground_truth_quats
 
     cfg = FitConfig.from_json({**overrides, **({"up": up} if up else {}), **({"forward": forward} if forward else {})})

@@ -32,9 +32,9 @@ GROUPS = [
     ("rasteriser (other)", lambda f, n: "deformable/rasterizer" in f),
     ("losses", lambda f, n: "fitter/losses.py" in f),
     ("nlopt restarts", lambda f, n: "fitter/restarts.py" in f or "nlopt" in f),
-    ("preparing the collection", lambda f, n: "fitter/preprocess.py" in f or "fitter/collection.py" in f
+    ("preparing the collection", lambda f, n: "fitter/inputs/preprocess.py" in f or "fitter/inputs/collection.py" in f
      or "cv2" in f),
-    ("writing the RUN", lambda f, n: "fitter/outputs.py" in f or "deformable/io.py" in f or "atomic.py" in f),
+    ("writing the RUN", lambda f, n: "fitter/results/outputs.py" in f or "deformable/io.py" in f or "atomic.py" in f),
 ]
 
 

@@ -45,7 +45,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fitter.config import FitConfig  # noqa: E402
-from fitter.thirdparty import (  # noqa: E402
+from fitter.inputs.thirdparty import (  # noqa: E402
     align_rotations,
     frame_rotation,
     link_folder_collection,
@@ -63,7 +63,7 @@ DEFAULT_DATA = ROOT / ".." / "shared" / "data"
 COLLECTIONS = ("shoes10", "ners_car", "softras_car", "cub_synthetic")
 FAST = dict(init_sizes=(32,), init_steps=(15,), coarse_size=32, size=64, rounds=6, prune_round=2)
 
-# Template frames: (left-right, back, up) axes of each file (see fitter.thirdparty.frame_rotation)
+# Template frames: (left-right, back, up) axes of each file (see fitter.inputs.thirdparty.frame_rotation)
 BOOT_AXES = ("z", "-x", "y")   # boot_genus12: length x (toe +x, heel -x), up y, width z
 CAR_AXES = ("x", "-z", "y")    # car_ners_642 (NeRS's frame): width x, up y, length z with the front at +z
 SHAPENET_AXES = ("x", "z", "y")  # SoftRas's ShapeNet airplane: wingspan x, up y, tail towards +z
@@ -171,7 +171,7 @@ def _multiplex_rotations(run: Path, ids: list[str]) -> list[np.ndarray]:
 
 
 def _azel(R: np.ndarray) -> np.ndarray:
-    from fitter.metrics import azel_from_rotations
+    from fitter.results.metrics import azel_from_rotations
 
     return azel_from_rotations(R)
 
@@ -221,7 +221,7 @@ def compare_rotations(R_fit: np.ndarray, R_ref: np.ndarray, hyps: list[np.ndarra
 
 
 def analyse_ners_car(prep: Prepared, run: Path) -> dict:
-    from fitter.collection import load_collection
+    from fitter.inputs.collection import load_collection
 
     col = load_collection(prep.collection)
     ids = col.ids
@@ -250,7 +250,7 @@ def analyse_ners_car(prep: Prepared, run: Path) -> dict:
 
 
 def analyse_softras_car(prep: Prepared, run: Path) -> dict:
-    from fitter.collection import load_collection
+    from fitter.inputs.collection import load_collection
 
     col = load_collection(prep.collection)
     ids = col.ids
@@ -298,7 +298,7 @@ def _git_state() -> str:
 
 
 def run_one(name: str, data: Path, out_root: Path, args) -> dict:
-    from fitter.evaluate import evaluate_run
+    from fitter.results.evaluate import evaluate_run
     from fitter.run import fit_collection
 
     out = out_root / name

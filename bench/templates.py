@@ -18,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.template import load_template  # noqa: E402
-from fitter.category_suite import find_data_dir  # noqa: E402
+from fitter.synthetic.category_suite import find_data_dir  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

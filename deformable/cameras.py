@@ -326,7 +326,7 @@ def geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 def rotation_error_deg(q_pred: torch.Tensor, q_gt: torch.Tensor) -> torch.Tensor:
     """Geodesic angle between rotations given as quaternions, handling the q / -q double cover (docs/conventions.md#metrics); for
-    matrices, :func:`geodesic_deg` (or ``fitter.metrics.rotation_errors``, through this function).
+    matrices, :func:`geodesic_deg` (or ``fitter.results.metrics.rotation_errors``, through this function).
 
     Args:
         q_pred, q_gt: (..., 4)

@@ -31,8 +31,8 @@ def _named_errors() -> tuple[type, ...]:
     from deformable.io import MeshFileError
     from deformable.template import TemplateError
     from fitter.checkpoint import CheckpointError
-    from fitter.collection import CollectionError
-    from fitter.evaluate import EvaluationError
+    from fitter.inputs.collection import CollectionError
+    from fitter.results.evaluate import EvaluationError
     return UsageError, CollectionError, TemplateError, MeshFileError, CheckpointError, EvaluationError
 
 

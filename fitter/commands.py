@@ -165,7 +165,7 @@ EVALUATE_DOC = """Evaluate a fitted run against a collection's ground truth (doc
 
 Reads RUN/cameras.json and RUN/instances/<id>.obj, the collection's cameras.json (or CUB SfM), masks,
 keypoints (keypoints.json or CUB parts: keypoint-transfer PCK) and gt/<id>.obj; prints a summary and
-optionally writes every number as JSON. See fitter/evaluate.py.
+optionally writes every number as JSON. See fitter/results/evaluate.py.
 """
 
 
@@ -191,8 +191,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
 def evaluate_main(argv: list[str] | None = None) -> int:
     """``cmfit-evaluate`` / ``scripts/evaluate.py``."""
     from deformable import atomic
-    from fitter.evaluate import evaluate_run, format_report
-    from fitter.outputs import finite_json
+    from fitter.results.evaluate import evaluate_run, format_report
+    from fitter.results.outputs import finite_json
 
     args = evaluate_parser().parse_args(argv)
     result = evaluate_run(args.run, args.collection, args.split, render_size=args.render_size,
@@ -266,8 +266,8 @@ def masks_main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from deformable import atomic
-    from fitter.collection import IMAGE_EXTENSIONS, CollectionError, read_image
-    from fitter.masks import grabcut_mask, white_background_mask
+    from fitter.inputs.collection import IMAGE_EXTENSIONS, CollectionError, read_image
+    from fitter.inputs.masks import grabcut_mask, white_background_mask
 
     args = masks_parser().parse_args(argv)
     img_dir, out = masks_folders(args.source, args.out)
@@ -369,8 +369,8 @@ def synthetic_camera(args: argparse.Namespace, parser: argparse.ArgumentParser):
 def synthetic_main(argv: list[str] | None = None) -> int:
     """``cmfit-synthetic`` / ``scripts/make_synthetic.py``."""
     from fitter import synthetic
-    from fitter.category_suite import write_in_frame
-    from fitter.thirdparty import write_reoriented_mesh
+    from fitter.synthetic.category_suite import write_in_frame
+    from fitter.inputs.thirdparty import write_reoriented_mesh
 
     p = synthetic_parser()
     a = p.parse_args(argv)

@@ -162,7 +162,7 @@ class FitConfig:
         # assume the template frame x = left-right, z = up, so other templates must be rotated into it.
         if d.pop("symmetry_axis", 0) != 0:
             raise ValueError("symmetry_axis other than 0 is not supported: rotate the template into the frame "
-                             "x = left-right, z = up first (fitter.thirdparty.write_reoriented_mesh; README)")
+                             "x = left-right, z = up first (fitter.inputs.thirdparty.write_reoriented_mesh; README)")
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")

@@ -14,6 +14,7 @@ import torch
 
 from deformable.cameras import flip_camera, multiplex_grid, project, quat_from_azelcr, quat_mul, rotation_error_deg
 from deformable.rasterizer import soft_rasterize
+from fitter.inputs.preprocess import image_moments, moment_frame_samples
 
 __all__ = [
     "Multiplex",
@@ -24,8 +25,6 @@ __all__ = [
     "render_hypotheses",
     "moment_matched_scale_translation",
     "silhouette_matched_cameras",
-    "moment_frame_samples",
-    "image_moments",
 ]
 
 
@@ -263,39 +262,6 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
     s = s0 * ratio
     t = cen_m[:, None, :] - ratio[..., None] * cen_k[None]
     return s, t
-
-
-def image_moments(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Area (N,) in NDC^2 and centroid (N, 2) in NDC of (N, S, S) soft images."""
-    S = img.shape[-1]
-    c = (2 * torch.arange(S, dtype=img.dtype, device=img.device) + 1 - S) / S
-    m0 = img.sum(dim=(-2, -1))
-    cx = (img.sum(dim=-2) * c).sum(-1) / m0.clamp_min(1e-8)
-    cy = (img.sum(dim=-1) * c).sum(-1) / m0.clamp_min(1e-8)
-    return m0 * (2.0 / S) ** 2, torch.stack((cx, cy), dim=-1)
-
-
-def moment_frame_samples(img: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor, rot: torch.Tensor | None,
-                        grid: int, reach: float) -> torch.Tensor:
-    """Soft images resampled in their own moment frame: centred on the centroid, in units of sqrt(area).
-
-    Args:
-        img: (B, S, S); centre: (B, 2) NDC centroids; radius: (B,) sqrt of the areas (NDC);
-        rot: (B, 2, 2) in-plane rotations applied to the sampling offsets, or None; grid: G; reach: half-width
-        of the sampled window in units of sqrt(area).
-    Returns:
-        (B, G, G)
-    """
-    u = torch.linspace(-reach, reach, grid, dtype=img.dtype, device=img.device)
-    uy, ux = torch.meshgrid(u, u, indexing="ij")
-    off = torch.stack((ux, uy), -1).reshape(1, -1, 2)                       # (1, G*G, 2)
-    if rot is not None:
-        off = off @ rot.transpose(1, 2)
-    pts = centre[:, None, :] + radius[:, None, None] * off                  # (B, G*G, 2) NDC = grid_sample coords
-    # align_corners=False puts pixel centres at (2j + 1 - S) / S, the rasteriser's NDC
-    out = torch.nn.functional.grid_sample(img[:, None], pts[:, None], mode="bilinear", padding_mode="zeros",
-                                          align_corners=False)
-    return out.reshape(img.shape[0], grid, grid)
 
 
 @torch.no_grad()

@@ -45,7 +45,7 @@ from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_sh
                           smooth_modes)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
                               silhouette_matched_cameras, softmin_weights)
-from fitter.preprocess import PreparedBatch
+from fitter.inputs.preprocess import PreparedBatch
 from fitter.row_adam import RowAdam
 
 log = logging.getLogger(__name__)

@@ -14,12 +14,12 @@ from deformable.frame import frame_warning
 from deformable.rasterizer import backend as rasterizer_backend
 from deformable.io import load_mesh
 from deformable.template import load_template
-from fitter.collection import CollectionError, load_collection
+from fitter.inputs.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.optimize import CollectionFitter
-from fitter.outputs import (FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint,
+from fitter.results.outputs import (FiniteTracker, finite_json, fit_fingerprint, load_checkpoint, save_checkpoint,
                             write_file_meshes, write_run)
-from fitter.preprocess import outline_outliers, prepare
+from fitter.inputs.preprocess import outline_outliers, prepare
 
 log = logging.getLogger(__name__)
 
@@ -46,16 +46,16 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                    template: str | Path | None = None, split: str | None = None, device: str = "cpu",
                    resume: bool = False, write_instances: bool = True, evaluate: bool = True, report: bool = True,
                    progress: bool = True, keep_implausible: bool = False, file_meshes: bool = False) -> dict:
-    """Fit a collection and write the RUN folder (see :mod:`fitter.outputs`).
+    """Fit a collection and write the RUN folder (see :mod:`fitter.results.outputs`).
 
-    Implausible masks (:func:`fitter.preprocess.implausible`) are skips unless ``keep_implausible``. A malformed
+    Implausible masks (:func:`fitter.inputs.preprocess.implausible`) are skips unless ``keep_implausible``. A malformed
     cameras.json only costs the evaluation. ``file_meshes`` also writes the template file's own mesh carried by
-    each fit when the fit worked on its shrink-wrap (:func:`fitter.outputs.write_file_meshes`). ``resume`` refuses a checkpoint of another template, collection or
+    each fit when the fit worked on its shrink-wrap (:func:`fitter.results.outputs.write_file_meshes`). ``resume`` refuses a checkpoint of another template, collection or
     settings (its fingerprint) and one further along than ``config.rounds``.
 
     Returns:
         A summary: instances fitted, seconds, the metrics when ground truth exists, and ``rolled_back``: the
-        non-finite state replaced before writing (:func:`fitter.outputs.roll_back_non_finite`).
+        non-finite state replaced before writing (:func:`fitter.results.outputs.roll_back_non_finite`).
     """
     config = config or FitConfig()
     out = Path(out_dir)
@@ -126,12 +126,12 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     if warnings_:
         summary["warnings"] = warnings_
     if evaluate and col.cameras:
-        from fitter.evaluate import evaluate_run
+        from fitter.results.evaluate import evaluate_run
         metrics = evaluate_run(out, collection_dir, split)
         atomic.write_json(out / "metrics.json", finite_json(metrics), indent=2)
         summary["metrics"] = metrics
     atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
     if report:
-        from fitter.report import write_report
+        from fitter.results.report import write_report
         write_report(out, collection_dir, split)
     return summary

@@ -14,7 +14,7 @@ On a split the RUN never fitted (default ``test``):
 Output (``RUN/compare/`` by default)::
 
     <method>/cameras.json, <method>/instances/<id>.obj   laid out like a fit RUN (original-image pixel cameras)
-    compare.json    per method: the fitter.evaluate.evaluate_run metrics and seconds per image
+    compare.json    per method: the fitter.results.evaluate.evaluate_run metrics and seconds per image
     compare.md      the table
     compare.png     rotation error and mask IoU against seconds per image
 
@@ -34,11 +34,11 @@ import torch
 
 from deformable import atomic
 from deformable.io import save_obj
-from fitter.collection import load_collection, write_cameras_json
+from fitter.inputs.collection import load_collection, write_cameras_json
 from fitter.model import InstanceState, MorphableModel
 from fitter.optimize import CollectionFitter
-from fitter.outputs import camera_to_file, finite_json, write_run
-from fitter.preprocess import prepare
+from fitter.results.outputs import camera_to_file, finite_json, write_run
+from fitter.inputs.preprocess import prepare
 from fitter.run import ground_truth_quats
 
 from .inference import Predictor
@@ -140,7 +140,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     Returns:
         The ``compare.json`` content.
     """
-    from fitter.evaluate import evaluate_run
+    from fitter.results.evaluate import evaluate_run
 
     cfg = config or CompareConfig()
     unknown = [m for m in cfg.methods if m not in METHODS]

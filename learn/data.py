@@ -1,12 +1,12 @@
 """Training samples for f and g: the fitted instances of a RUN, their crops, and augmentation with exact cameras.
 
-Targets (distillation) come from a fit RUN through its documented outputs (:mod:`fitter.outputs`): the best
+Targets (distillation) come from a fit RUN through its documented outputs (:mod:`fitter.results.outputs`): the best
 camera of every instance (``cameras.json``, original-image pixels) and its shape coefficients, residual and texture
 codes (``model/model.npz``).
 
 Augmentation
 ----------------------------
-Each instance is cropped once, around its mask as :func:`fitter.preprocess.square_crop` does, into a *base crop*
+Each instance is cropped once, around its mask as :func:`fitter.inputs.preprocess.square_crop` does, into a *base crop*
 that is ``1 + margin`` times larger than the nominal window, at the same pixel size. A sample's window is the
 nominal one scaled by ``a ~ exp(U(-log(1 + scale), log(1 + scale)))`` and shifted by ``U(-jitter, jitter)`` times its
 side, a :class:`~deformable.cameras.CropTransform` of the original image, resampled bilinearly from the base crop.
@@ -32,9 +32,9 @@ import torch
 import torch.nn.functional as F
 
 from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_from_axis_angle, quat_mul
-from fitter.collection import Collection, CollectionError
+from fitter.inputs.collection import Collection, CollectionError
 from fitter.model import InstanceState, MorphableModel
-from fitter.preprocess import crop_image, square_crop
+from fitter.inputs.preprocess import crop_image, square_crop
 
 __all__ = ["Augmentation", "RunTargets", "load_targets", "mirrored_code_map", "CropBank", "SampleBatch",
            "sample_framing", "reframe_ndc", "mirror_cameras", "sample_windows", "target_cameras", "on_white"]
@@ -91,7 +91,7 @@ def load_targets(run_dir: str | Path, device="cpu") -> tuple[MorphableModel, Run
     Raises:
         ValueError naming the file when the RUN lacks ``model/model.npz`` or ``cameras.json`` or they disagree.
     """
-    from fitter.outputs import load_run_model, read_run_cameras
+    from fitter.results.outputs import load_run_model, read_run_cameras
 
     run = Path(run_dir)
     for need in (run / "model" / "model.npz", run / "cameras.json"):
@@ -268,10 +268,10 @@ class CropBank:
     """Base crops of instances, held in memory as 8-bit, from which augmented samples are resampled.
 
     Args:
-        collection: the :class:`~fitter.collection.Collection`.
+        collection: the :class:`~fitter.inputs.collection.Collection`.
         ids: instances to hold.
         size: sample resolution S.
-        padding: nominal crop padding (as :func:`fitter.preprocess.square_crop`).
+        padding: nominal crop padding (as :func:`fitter.inputs.preprocess.square_crop`).
         margin: base crops are ``1 + margin`` times the nominal side (must exceed ``2 * aug.reach - 1``).
         progress: tqdm bar while cropping.
     Raises:

@@ -1,6 +1,6 @@
 """The shared image encoder of f and g: ResNet-18 in plain torch, then a conv to a 4 x 4 x 256 latent.
 
-The layout follows docs/conventions.md#networks. Input images are **RGB** in [0, 1] (what :mod:`fitter.collection`
+The layout follows docs/conventions.md#networks. Input images are **RGB** in [0, 1] (what :mod:`fitter.inputs.collection`
 decodes; the reference fed BGR images to RGB statistics, a channel swap a pretrained network would not expect) and are
 normalised inside the encoder with the ImageNet RGB statistics ``mean = (0.485, 0.456, 0.406)``,
 ``std = (0.229, 0.224, 0.225)``, so a user's local torchvision ResNet-18 weights file sees the input it was trained on.

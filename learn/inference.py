@@ -4,7 +4,7 @@
 template. From one photo it predicts the shape, the UV texture and a camera in the **original image's pixels**
 (:class:`deformable.cameras.PixelCamera`, the ``cameras.json`` convention):
 
-* with a mask, the crop is :func:`fitter.preprocess.square_crop` of the mask (the training framing);
+* with a mask, the crop is :func:`fitter.inputs.preprocess.square_crop` of the mask (the training framing);
 * without one, the first crop is the whole image (a centred square of side ``max(H, W)``) or a given box; the
   predicted silhouette is then rendered, its box gives a second, object-centred crop (``recrop``), and the
   silhouette of the final prediction is reported as the object's mask.
@@ -27,8 +27,8 @@ from deformable import atomic
 from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_normalize
 from fitter.config import FitConfig
 from fitter.model import InstanceState
-from fitter.outputs import load_run_model, load_run_template
-from fitter.preprocess import crop_image, mask_bbox, square_crop
+from fitter.results.outputs import load_run_model, load_run_template
+from fitter.inputs.preprocess import crop_image, mask_bbox, square_crop
 
 from .data import mirrored_code_map, on_white
 from .decoder import MeshDecoder
@@ -200,7 +200,7 @@ class Predictor:
         """Predict one instance.
 
         Args:
-            image: (H, W, 3) RGB in [0, 1] (e.g. :func:`fitter.collection.read_image`).
+            image: (H, W, 3) RGB in [0, 1] (e.g. :func:`fitter.inputs.collection.read_image`).
             mask: (H, W) object mask in {0, 1}, or None.
             box: (x1, y1, x2, y2) object box in pixels when there is no mask (default: the whole image).
             recrop: without a mask, how many times to re-crop around the last prediction's silhouette and predict
@@ -210,7 +210,7 @@ class Predictor:
         Returns:
             :class:`ImagePrediction`
         """
-        from fitter.evaluate import render_silhouette
+        from fitter.results.evaluate import render_silhouette
 
         image = np.asarray(image, dtype=np.float32)
         if image.ndim != 3 or image.shape[2] != 3:
@@ -256,7 +256,7 @@ class Predictor:
                                seconds=time.perf_counter() - t0, refined_steps=steps)
 
     def _refine(self, image, mask, camera, pred, steps, hypotheses, progress):
-        from fitter.preprocess import PreparedBatch, prepare_sample
+        from fitter.inputs.preprocess import PreparedBatch, prepare_sample
 
         from .warmstart import refine_instances
 
@@ -268,7 +268,7 @@ class Predictor:
         fitter, state = refine_instances(self.decoder.template, self.decoder.model, data, cfg, [camera], inst,
                                          rounds=int(steps), hypotheses=hypotheses, passes=1, device=self.device,
                                          progress=progress)
-        from fitter.outputs import instance_meshes, pixel_cameras
+        from fitter.results.outputs import instance_meshes, pixel_cameras
 
         best = int(state.multiplex.best()[0])
         cam = pixel_cameras(state, fitter.data.crops)[0][best]
@@ -316,11 +316,11 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     (the network was trained on object-centred crops; the whole image is the fallback).
 
     Raises:
-        ValueError / fitter.collection.CollectionError naming the file for unreadable inputs or a missing model.
+        ValueError / fitter.inputs.collection.CollectionError naming the file for unreadable inputs or a missing model.
     """
     from deformable.io import save_obj
-    from fitter.collection import read_image, read_mask
-    from fitter.outputs import camera_to_file
+    from fitter.inputs.collection import read_image, read_mask
+    from fitter.results.outputs import camera_to_file
 
     from .views import render_prediction_views, save_png
 
@@ -339,7 +339,7 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     predictor = Predictor.load(run_dir, weights=weights, device=device)
     p = predictor.predict(image, mask, box=box, refine_steps=refine_steps)
     tmpl = predictor.decoder.template
-    # written in the template file's frame, as a fit RUN's outputs (fitter.outputs)
+    # written in the template file's frame, as a fit RUN's outputs (fitter.results.outputs)
     frame = predictor.fit_config.template_frame
     camera = camera_to_file(p.camera, frame).to_json()
     save_obj(out / "mesh.obj", frame.points_to_file(p.verts), p.faces, texture=p.uv, sphere=tmpl.sphere)

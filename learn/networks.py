@@ -242,7 +242,7 @@ class AmortizedNet(nn.Module):
         """Predict instances from crops.
 
         Args:
-            images: (B, 3, S, S) RGB in [0, 1], S = ``config.size`` (square crops as :mod:`fitter.preprocess`).
+            images: (B, 3, S, S) RGB in [0, 1], S = ``config.size`` (square crops as :mod:`fitter.inputs.preprocess`).
         Returns:
             :class:`Prediction`
         """

@@ -11,7 +11,7 @@ object's up axis and tilted about the camera's x axis,
     R = R_x(tilt) R_j R_z(turn),      turn ~ U(-turn_deg, turn_deg),  tilt ~ U(-tilt_deg, tilt_deg),
 
 so the views follow the collection's own viewpoint distribution (as the fit estimated it) and fill in around it.
-Scale and translation frame the projected mesh the way :func:`fitter.preprocess.square_crop` frames a mask
+Scale and translation frame the projected mesh the way :func:`fitter.inputs.preprocess.square_crop` frames a mask
 (square window of side ``max(w, h) (1 + 2 padding)`` around its box), then move by the crop augmentation's
 scale and jitter, so a view looks like a crop of a photo. Views are rendered on white (as a masked input is
 shown to the networks) at twice the sample resolution and area-averaged, which anti-aliases the edge.
@@ -48,7 +48,7 @@ from deformable.cameras import project, quat_from_axis_angle, quat_mul, quat_to_
 from deformable.rasterizer import soft_rasterize
 from deformable.texels import texel_barycentrics
 from deformable.uv import sample_face_textures
-from fitter.preprocess import frame_camera
+from fitter.inputs.preprocess import frame_camera
 
 from .data import Augmentation, SampleBatch, mirror_cameras, reframe_ndc, sample_framing
 from .decoder import MeshDecoder

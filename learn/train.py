@@ -47,11 +47,11 @@ import torch.nn.functional as F
 from deformable import atomic
 from deformable.cameras import rotation_error_deg
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
-from fitter.collection import CollectionError, load_collection
+from fitter.inputs.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.losses import mask_loss, pixel_l1_loss
-from fitter.outputs import load_run_template
-from fitter.preprocess import mask_distance_transform
+from fitter.results.outputs import load_run_template
+from fitter.inputs.preprocess import mask_distance_transform
 
 from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_targets, mirrored_code_map, on_white,
                    target_cameras)
@@ -183,7 +183,7 @@ def _run_fingerprint(run: Path, ids: list[str], cfg: TrainConfig) -> dict:
 
 
 def _write_log(path: Path, history: list[dict]) -> None:
-    from fitter.outputs import finite_json
+    from fitter.results.outputs import finite_json
     atomic.write_text(path, "".join(json.dumps(finite_json(e)) + "\n" for e in history))
 
 
@@ -380,7 +380,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
     """Train f and g on a fit RUN and write ``out_dir`` (default ``RUN/amortized``; module docstring).
 
     Args:
-        run_dir: a finished fit RUN (:mod:`fitter.outputs`).
+        run_dir: a finished fit RUN (:mod:`fitter.results.outputs`).
         collection_dir: the collection it was fitted on (default: the one the RUN records, see :func:`find_collection`).
         config: :class:`TrainConfig`.
         resume: continue from ``out_dir/checkpoint.pt`` (refused when the config differs other than ``epochs``).
@@ -542,7 +542,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                       "epoch": 0, "run": str(run)}, out / "weights.pt")
     summary = {"out": str(out), "epochs": cfg.epochs, "instances": len(bank), "seconds": round(time.time() - t_start, 1),
                "last": history[-1] if history else None}
-    from fitter.outputs import finite_json
+    from fitter.results.outputs import finite_json
     atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
     return summary
 

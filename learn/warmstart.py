@@ -146,7 +146,7 @@ def refine_instances(template, model: MorphableModel, data, base_config: FitConf
 
     Args:
         template: the RUN's template; model: its learned model (copied, never modified).
-        data: :class:`fitter.preprocess.PreparedBatch` of the instances at ``base_config.size``.
+        data: :class:`fitter.inputs.preprocess.PreparedBatch` of the instances at ``base_config.size``.
         base_config: the RUN's :class:`FitConfig`.
         cameras: one predicted pixel camera per instance.
         instances: predicted codes (coef (N, M), residual (N, P+L, 3), tex_code (N, Mt)).

@@ -5,7 +5,7 @@ from typing import Callable
 import pytest
 import torch
 
-from fitter.category_suite import find_data_dir
+from fitter.synthetic.category_suite import find_data_dir
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,7 @@ def one_thread():
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The third-party data folder (``../shared/data`` beside the checkout, or ``$CMFIT_SHARED_DATA``:
-    :func:`fitter.category_suite.find_data_dir`); a test that asks for it is skipped where it is absent (it is
+    :func:`fitter.synthetic.category_suite.find_data_dir`); a test that asks for it is skipped where it is absent (it is
     not part of a clone)."""
     data = find_data_dir()
     if data is None:

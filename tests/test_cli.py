@@ -187,7 +187,7 @@ def test_predict_main_passes_its_arguments(monkeypatch, capsys):
 
 
 def test_evaluate_main_passes_its_arguments(monkeypatch, tmp_path, capsys):
-    import fitter.evaluate
+    import fitter.results.evaluate
 
     seen = {}
 
@@ -195,8 +195,8 @@ def test_evaluate_main_passes_its_arguments(monkeypatch, tmp_path, capsys):
         seen.update(run=run, collection=collection, split=split, **kw)
         return {"n": 1}
 
-    monkeypatch.setattr(fitter.evaluate, "evaluate_run", fake)
-    monkeypatch.setattr(fitter.evaluate, "format_report", lambda r: "REPORT")
+    monkeypatch.setattr(fitter.results.evaluate, "evaluate_run", fake)
+    monkeypatch.setattr(fitter.results.evaluate, "format_report", lambda r: "REPORT")
     out = tmp_path / "m.json"
     assert fc.evaluate_main(["r", "c", "--split", "test", "--render-size", "48", "--samples", "10",
                              "--pck-alpha", "0.2", "--quiet", "--out", str(out)]) == 0
@@ -221,7 +221,7 @@ def test_masks_folders(tmp_path):
 
 
 def test_masks_main_passes_grabcut_options(monkeypatch, tmp_path):
-    import fitter.masks
+    import fitter.inputs.masks
 
     (tmp_path / "images").mkdir()
     cv2.imwrite(str(tmp_path / "images" / "a.png"), np.full((20, 30, 3), 128, np.uint8))
@@ -231,7 +231,7 @@ def test_masks_main_passes_grabcut_options(monkeypatch, tmp_path):
         seen.update(shape=image.shape, box=box, iters=iters, margin=margin)
         return np.ones(image.shape[:2], bool)
 
-    monkeypatch.setattr(fitter.masks, "grabcut_mask", fake)
+    monkeypatch.setattr(fitter.inputs.masks, "grabcut_mask", fake)
     assert fc.masks_main([str(tmp_path), "--mode", "grabcut", "--box", "1,2,20,15", "--iters", "3",
                           "--margin", "0.1"]) == 0
     assert seen == dict(shape=(20, 30, 3), box=(1, 2, 20, 15), iters=3, margin=0.1)

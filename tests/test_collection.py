@@ -12,7 +12,7 @@ import pytest
 import scipy.io
 
 from deformable.cameras import PixelCamera
-from fitter.collection import (
+from fitter.inputs.collection import (
     CollectionError,
     binarize_mask,
     load_collection,
@@ -84,7 +84,7 @@ GOOD = ["a_rgb", "b_jpg", "c_gray", "d_rgba", "e_16bit"]
 @pytest.mark.parametrize("full_check", [True, False])
 def test_folder_layout_converts_and_skips_with_reasons(tmp_path, caplog, full_check):
     exp = _make_folder(tmp_path)
-    with caplog.at_level(logging.WARNING, logger="fitter.collection"):
+    with caplog.at_level(logging.WARNING, logger="fitter.inputs.collection"):
         col = load_collection(tmp_path, full_check=full_check)
     assert col.layout == "folder"
     assert col.template_path == tmp_path / "template.obj"

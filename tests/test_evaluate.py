@@ -13,7 +13,7 @@ import torch
 import trimesh
 
 from deformable.cameras import PixelCamera, quat_from_axis_angle, quat_to_matrix, random_rotation_quats
-from fitter import evaluate as E
+from fitter.results import evaluate as E
 
 pytest.importorskip("deformable.rasterizer", reason="deformable/rasterizer.py (soft_rasterize) is not available")
 
@@ -144,7 +144,7 @@ def test_perturbed_run_and_missing_instance(tiny):
     # b2 has a GT mesh but no camera, so no fitted mesh is scored for it; the baseline covers the same b0, b1.
     assert s["n"] == 2 and s["template_n"] == 2 and s["template_mean"] > 0
     assert s["mean"] == pytest.approx(s["template_mean"], rel=1e-6)  # the fitted meshes are the template
-    from fitter.metrics import shape_error
+    from fitter.results.metrics import shape_error
     expected = [shape_error(*tiny["template"], *tiny["meshes"][i], n_samples=1000, extent=s["extent"]) for i in ("b0", "b1")]
     assert s["mean"] == pytest.approx(np.mean(expected), rel=1e-6)  # OBJ text rounding
 
@@ -190,10 +190,10 @@ def test_collection_without_ground_truth(tiny, tmp_path):
 
 
 def test_metrics_does_not_import_evaluate():
-    """fitter.evaluate builds on fitter.metrics, never the other way round (no import circle)."""
+    """fitter.results.evaluate builds on fitter.results.metrics, never the other way round (no import circle)."""
     import subprocess
     import sys
 
-    code = "import sys, fitter.metrics; print('fitter.evaluate' in sys.modules)"
+    code = "import sys, fitter.results.metrics; print('fitter.results.evaluate' in sys.modules)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from deformable.cameras import rotation_error_deg
-from fitter.collection import read_cameras_json
+from fitter.inputs.collection import read_cameras_json
 from fitter.config import FitConfig
 from fitter.run import fit_collection
 from fitter.synthetic import CameraDistribution, SyntheticConfig, make_collection
@@ -99,9 +99,9 @@ def test_shared_model_steps_once_per_mini_batch(collection, tmp_path):
 
 def test_restarts_move_collapsed_hypotheses_and_the_local_stage_lowers_their_loss(collection):
     from deformable.template import load_template
-    from fitter.collection import load_collection
+    from fitter.inputs.collection import load_collection
     from fitter.optimize import CollectionFitter
-    from fitter.preprocess import prepare
+    from fitter.inputs.preprocess import prepare
     from fitter.restarts import restart_hypotheses
 
     col = load_collection(collection)
@@ -147,11 +147,11 @@ def test_hypotheses_are_weighed_by_the_category_texture_when_asked(collection, c
     """``category_texture_weights``: the pixel loss in the softmin renders the mean texture (codes zero)."""
     from deformable.template import load_template
     from deformable.uv import sample_face_textures
-    from fitter.collection import load_collection
+    from fitter.inputs.collection import load_collection
     from fitter.model import instance_textures
     from fitter.multiplex import softmin_weights
     from fitter.optimize import CollectionFitter
-    from fitter.preprocess import prepare
+    from fitter.inputs.preprocess import prepare
 
     col = load_collection(collection)
     cfg = small_config(grid=(4, 2), category_texture_weights=category, freeze_shared=True, flip_texture=False)

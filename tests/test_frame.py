@@ -16,9 +16,9 @@ from deformable.cameras import PixelCamera, quat_to_matrix, random_rotation_quat
 from deformable.frame import AXES, TemplateFrame, frame_rotation  # noqa: E402
 from deformable.io import save_obj  # noqa: E402
 from deformable.template import load_template  # noqa: E402
-from fitter.category_suite import SUITE, SuiteSettings, make_category_collection, write_in_frame  # noqa: E402
-from fitter.collection import read_cameras_json  # noqa: E402
-from fitter.metrics import rotation_errors  # noqa: E402
+from fitter.synthetic.category_suite import SUITE, SuiteSettings, make_category_collection, write_in_frame  # noqa: E402
+from fitter.inputs.collection import read_cameras_json  # noqa: E402
+from fitter.results.metrics import rotation_errors  # noqa: E402
 
 
 def test_default_frame_is_identity_and_every_pair_is_a_proper_rotation():

@@ -17,10 +17,10 @@ import trimesh
 import test_collection as TC  # the CMR .mat struct writer
 import test_evaluate as TE  # small-run helpers (OBJ writer, rotations, the evaluate script)
 from deformable.cameras import PixelCamera, quat_from_axis_angle, quat_to_matrix
-from fitter import evaluate as E
+from fitter.results import evaluate as E
 from fitter import synthetic as syn
-from fitter.collection import load_collection
-from fitter.keypoints import (
+from fitter.inputs.collection import load_collection
+from fitter.inputs.keypoints import (
     cub_parts_to_keypoints,
     front_surface_points,
     keypoint_transfer_pck,

@@ -2,7 +2,7 @@
 
 Everything runs on a tiny synthetic category built here with the soft rasteriser (an x-symmetric, front/back
 asymmetric blob, 8 instances of 96 x 128 px with known cameras), and a RUN written from its ground truth through
-``fitter.outputs.write_run``, so the tests do not need the fitter to converge.
+``fitter.results.outputs.write_run``, so the tests do not need the fitter to converge.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from deformable.io import load_mesh, save_obj
 from deformable.rasterizer import soft_rasterize
 from deformable.template import icosphere, load_template
 from deformable.uv import face_texel_uv, sample_face_textures, uv_grid_sphere_points
-from fitter.collection import load_collection, write_cameras_json
+from fitter.inputs.collection import load_collection, write_cameras_json
 from fitter.config import FitConfig
 from fitter.model import InstanceState, MorphableModel
 from learn.data import NO_AUGMENTATION, Augmentation, CropBank, mirrored_code_map, target_cameras
@@ -91,8 +91,8 @@ def _toy_model(tmpl) -> MorphableModel:
 def toy(tmp_path_factory):
     """A collection with ground truth, and a RUN holding the ground truth as its 'fit'."""
     from fitter.optimize import CollectionFitter
-    from fitter.outputs import write_run
-    from fitter.preprocess import prepare
+    from fitter.results.outputs import write_run
+    from fitter.inputs.preprocess import prepare
     from learn.warmstart import fit_state_from_cameras
 
     root = tmp_path_factory.mktemp("learn")
@@ -287,7 +287,7 @@ def test_augmented_target_camera_projects_the_mesh_onto_the_augmented_mask(toy, 
 
 
 def test_unaugmented_samples_are_the_nominal_crops(toy):
-    from fitter.preprocess import prepare
+    from fitter.inputs.preprocess import prepare
     col = load_collection(toy["coll"])
     ids = toy["ids"][:3]
     bank = CropBank(col, ids, 64, padding=0.05)
@@ -302,7 +302,7 @@ def test_unaugmented_samples_are_the_nominal_crops(toy):
 
 @pytest.mark.parametrize("mirror", [0.0, 1.0])
 def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_crop(toy, mirror):
-    from fitter.preprocess import mask_bbox
+    from fitter.inputs.preprocess import mask_bbox
     from learn.novel_views import render_novel_views
 
     dec = _decoder(toy["model"], toy["tmpl"])
@@ -471,7 +471,7 @@ def test_model_sample_views_show_the_drawn_shape_and_train_f_towards_it(toy):
 # Glue to the fitter
 # ----------------------------------------------------------------------------------------------------------------
 def test_fit_state_from_cameras_round_trips_pixel_cameras(toy):
-    from fitter.outputs import pixel_cameras
+    from fitter.results.outputs import pixel_cameras
     from learn.warmstart import hypotheses_around
 
     cams = pixel_cameras(toy["state"], toy["fitter"].data.crops)
@@ -632,7 +632,7 @@ def test_inference_matches_batch_and_its_timing_keeps_the_thread_count(toy, trai
 
 @pytest.mark.parametrize("codes", ["mean", "predicted"])
 def test_refined_method_starts_from_the_mean_or_fs_codes(toy, trained, tmp_path, codes):
-    from fitter.outputs import load_run_model
+    from fitter.results.outputs import load_run_model
     from learn.compare import CompareConfig, compare
 
     cfg = CompareConfig(methods=("refined",), refine_rounds=0, hypotheses=2, refine_codes=codes, render_size=64)
@@ -647,7 +647,7 @@ def test_refined_method_starts_from_the_mean_or_fs_codes(toy, trained, tmp_path,
 
 @pytest.mark.slow
 def test_compare_writes_runs_of_all_three_methods(toy, trained, tmp_path):
-    from fitter.evaluate import evaluate_run
+    from fitter.results.evaluate import evaluate_run
     from learn.compare import CompareConfig, compare
 
     cfg = CompareConfig(refine_rounds=1, refine_passes=1, hypotheses=2, render_size=64,

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from fitter.collection import load_collection, read_image, read_mask
-from fitter.masks import default_box, grabcut_mask, binary_iou, white_background_mask
+from fitter.inputs.collection import load_collection, read_image, read_mask
+from fitter.inputs.masks import default_box, grabcut_mask, binary_iou, white_background_mask
 
 ROOT = Path(__file__).parents[1]
 

@@ -12,7 +12,7 @@ import trimesh
 from deformable.cameras import (PixelCamera, multiplex_grid, quat_from_axis_angle, quat_to_matrix,
                                 random_rotation_quats, rotation_error_deg)
 from deformable.template import closest_points_on_triangles
-from fitter import metrics as M
+from fitter.results import metrics as M
 
 
 def _rot(axis, deg) -> np.ndarray:

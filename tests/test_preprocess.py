@@ -11,8 +11,8 @@ import torch
 import torch.nn.functional as F
 
 from deformable.cameras import CropTransform, PixelCamera
-from fitter.collection import CollectionError, load_collection
-from fitter.preprocess import (
+from fitter.inputs.collection import CollectionError, load_collection
+from fitter.inputs.preprocess import (
     PreparedBatch,
     crop_image,
     crop_image_reference,

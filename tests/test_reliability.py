@@ -24,9 +24,9 @@ from deformable.io import save_obj
 from deformable.template import TemplateError, icosphere, load_template
 from fitter import cli
 from fitter.checkpoint import CheckpointError, read_checkpoint, write_checkpoint
-from fitter.collection import CollectionError, load_collection, write_cameras_json
+from fitter.inputs.collection import CollectionError, load_collection, write_cameras_json
 from fitter.config import FitConfig
-from fitter.preprocess import implausible, prepare
+from fitter.inputs.preprocess import implausible, prepare
 from fitter.run import fit_collection
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -517,7 +517,7 @@ def test_fuzz_template_loader(tmp_path_factory, content, suffix):
 def test_an_outline_unlike_every_other_is_flagged_and_views_of_one_shape_are_not():
     """The issue's 'outline far from the collection's typical shape': 12 views of one elongated shape at
     different rolls, sizes and positions, and one cross-shaped mask (of another object)."""
-    from fitter.preprocess import outline_outliers
+    from fitter.inputs.preprocess import outline_outliers
 
     S = 64
     yy, xx = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64),
@@ -568,7 +568,7 @@ def test_a_dense_template_is_fitted_at_the_working_resolution_and_carried_back_t
     assert any("642 vertices > max_verts=200" in n for n in info["notes"])
     assert info["file_meshes"]["vertices"] == 642 and info["file_meshes"]["max_offset"] < 0.2
     from deformable.io import load_mesh
-    from fitter.metrics import point_mesh_distance
+    from fitter.results.metrics import point_mesh_distance
     for name, working in (("model/mean_file.obj", "model/mean.obj"), ("instances_file/i0.obj", "instances/i0.obj")):
         fv, ff = load_mesh(run / name)
         assert fv.shape == (642, 3) and np.array_equal(ff, f) and np.isfinite(fv).all()

@@ -1,4 +1,4 @@
-"""fitter/report.py on a tiny fake RUN folder written here in the layout of fitter/outputs.py."""
+"""fitter/results/report.py on a tiny fake RUN folder written here in the layout of fitter/results/outputs.py."""
 from __future__ import annotations
 
 import json
@@ -17,9 +17,9 @@ from deformable.cameras import PixelCamera, multiplex_grid, quat_to_matrix, rand
 from deformable.io import save_obj
 from deformable.symmetry import find_symmetry
 from deformable.template import icosphere
-from fitter import report as rep
-from fitter.collection import write_cameras_json
-from fitter.preprocess import prepare_sample
+from fitter.results import report as rep
+from fitter.inputs.collection import write_cameras_json
+from fitter.inputs.preprocess import prepare_sample
 
 
 def _has_rasterizer() -> bool:
@@ -34,7 +34,7 @@ needs_rasterizer = pytest.mark.skipif(not _has_rasterizer(), reason="deformable/
 
 
 def make_fake_run(root: Path, n: int = 3, K: int = 4, seed: int = 0, subdivisions: int = 2) -> dict:
-    """A RUN folder (fitter/outputs.py layout) of stretched icospheres and the collection they were 'fitted' to."""
+    """A RUN folder (fitter/results/outputs.py layout) of stretched icospheres and the collection they were 'fitted' to."""
     rng = np.random.default_rng(seed)
     run, coll = root / "run", root / "coll"
     (run / "model").mkdir(parents=True)

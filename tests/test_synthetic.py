@@ -203,7 +203,7 @@ def _ids(root: Path) -> list[str]:
 
 def test_collection_files_exist_and_parse(collection):
     from deformable.io import load_mesh
-    from fitter.collection import load_collection, read_cameras_json
+    from fitter.inputs.collection import load_collection, read_cameras_json
 
     root = collection
     ids = _ids(root)

@@ -16,7 +16,7 @@ from deformable.template import (
     mesh_stats,
     shrink_wrap,
 )
-from fitter.category_suite import find_data_dir
+from fitter.synthetic.category_suite import find_data_dir
 
 
 def _symmetric_blob(k=2):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from deformable.cameras import geodesic_deg
-from fitter.collection import load_collection
-from fitter.thirdparty import (
+from fitter.inputs.collection import load_collection
+from fitter.inputs.thirdparty import (
     P3D_TO_CMFIT,
     align_rotations,
     frame_rotation,

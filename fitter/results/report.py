@@ -39,7 +39,7 @@ from deformable import atomic
 from deformable.cameras import PixelCamera, base_quaternion, quat_from_axis_angle, quat_from_azelcr, quat_mul, quat_to_matrix
 from deformable.frame import TemplateFrame
 from fitter.model import instance_textures
-from fitter.outputs import camera_from_file, load_run_frame
+from fitter.results.outputs import camera_from_file, load_run_frame
 
 __all__ = [
     "RunFiles",
@@ -113,7 +113,7 @@ def _read_json(path: Path, notes: list[str], kind: type | tuple = (dict, list)) 
 
 def read_run_files(run_dir: str | Path) -> RunFiles:
     """Read the JSON files of a RUN folder without failing on missing or malformed ones."""
-    from fitter.collection import CollectionError, read_cameras_json
+    from fitter.inputs.collection import CollectionError, read_cameras_json
 
     run = Path(run_dir)
     rf = RunFiles(run_dir=run)
@@ -196,14 +196,14 @@ class FittedShapes:
 
 
 def read_fitted_shapes(run_dir: str | Path) -> FittedShapes:
-    """Rebuild every instance's full vertices from ``model/model.npz`` (:func:`fitter.outputs.load_run_model` and
-    :func:`fitter.outputs.load_run_template`).
+    """Rebuild every instance's full vertices from ``model/model.npz`` (:func:`fitter.results.outputs.load_run_model` and
+    :func:`fitter.results.outputs.load_run_template`).
 
     Raises:
         FileNotFoundError / KeyError / ValueError naming the file when it is missing, lacks a key or disagrees.
     """
     from fitter.model import instance_shapes
-    from fitter.outputs import load_run_model, load_run_template
+    from fitter.results.outputs import load_run_model, load_run_template
 
     model, ids, inst = load_run_model(run_dir)
     tmpl = load_run_template(run_dir)
@@ -225,7 +225,7 @@ def multiplex_azel(multiplex: dict[str, list[dict]], ids: Sequence[str] | None =
     Returns:
         azel (H, 2) degrees (azimuth, elevation) and weights (H,) over all H hypotheses of the instances.
     """
-    from fitter.metrics import azel_from_rotations
+    from fitter.results.metrics import azel_from_rotations
 
     ids = list(multiplex) if ids is None else [i for i in ids if i in multiplex]
     Rs = [h["R"] for i in ids for h in multiplex[i]]
@@ -573,7 +573,7 @@ def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
     if collection_dir is None:
         notes.append("no collection given: no inputs and no ground truth")
         return gt
-    from fitter.collection import CollectionError, load_collection
+    from fitter.inputs.collection import CollectionError, load_collection
     try:
         # only CUB benefits from loading one split (fewer .mat files); a folder collection loads lazily anyway
         hint = None if split in (None, "all") or not (Path(collection_dir) / "cachedir").is_dir() else split
@@ -593,7 +593,7 @@ def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
 
 
 def _section_viewpoints(out: Path, rf: RunFiles, ids: list[str], gt: _GroundTruth) -> str | None:
-    from fitter.metrics import azel_from_rotations, rotation_errors
+    from fitter.results.metrics import azel_from_rotations, rotation_errors
 
     hyp = multiplex_azel(rf.multiplex, ids) if rf.multiplex else None
     if hyp is not None and len(hyp[1]) == 0:
@@ -614,8 +614,8 @@ def _section_viewpoints(out: Path, rf: RunFiles, ids: list[str], gt: _GroundTrut
 
 def _input_crop(gt: _GroundTruth, id: str, size: int, padding: float):
     """(image (S, S, 3), mask (S, S), crop) of one instance, or None when the collection cannot give it."""
-    from fitter.collection import CollectionError
-    from fitter.preprocess import prepare_sample
+    from fitter.inputs.collection import CollectionError
+    from fitter.inputs.preprocess import prepare_sample
 
     if gt.collection is None or id not in gt.collection.image_paths:
         return None
@@ -630,8 +630,8 @@ def _input_crop(gt: _GroundTruth, id: str, size: int, padding: float):
 
 def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt: _GroundTruth,
                        n_show: int, size: int, notes: list[str]) -> str | None:
-    from fitter.metrics import rotation_errors
-    from fitter.preprocess import frame_camera
+    from fitter.results.metrics import rotation_errors
+    from fitter.inputs.preprocess import frame_camera
 
     if shapes is None:
         return None
@@ -789,7 +789,7 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
     """Write ``RUN/report.html`` and its pictures in ``RUN/report/`` (module docstring).
 
     Args:
-        run_dir: the RUN folder (:mod:`fitter.outputs`).
+        run_dir: the RUN folder (:mod:`fitter.results.outputs`).
         collection_dir: the fitted collection, for the input images and ground-truth cameras; None: without them.
         split: the fitted split (restricts which instances are shown and compared); None or "all": every fitted one.
         max_instances: rows of the input / render grid.

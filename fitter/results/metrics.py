@@ -2,7 +2,7 @@
 (docs/conventions.md#metrics).
 
 Everything here is a pure function over arrays (numpy, or torch where the input is torch); loading a run,
-rendering and aggregating over a collection live in :mod:`fitter.evaluate`.
+rendering and aggregating over a collection live in :mod:`fitter.results.evaluate`.
 
 Viewpoint-distribution binning (recorded explicitly: results depend on it)
 ---------------------------------------------------------------------

@@ -32,9 +32,14 @@ import numpy as np
 from deformable.cameras import PixelCamera
 from deformable.frame import TemplateFrame
 from deformable.io import load_mesh, save_obj
-from fitter.collection import write_cameras_json
-from fitter.synthetic import (CameraDistribution, fit_camera_to_image, random_background, read_sfm_rotations,
-                              sample_rotations)
+from fitter.inputs.collection import write_cameras_json
+from fitter.synthetic import (
+    CameraDistribution,
+    fit_camera_to_image,
+    random_background,
+    read_sfm_rotations,
+    sample_rotations,
+)
 
 __all__ = ["Category", "SUITE", "SuiteSettings", "QUICK", "FULL", "find_data_dir", "make_category_collection",
            "deform", "AppearancePlan", "appearance_plan", "region_albedo", "paint", "render_hard", "write_in_frame"]
@@ -97,7 +102,7 @@ def find_data_dir(start: str | Path | None = None) -> Path | None:
     env = os.environ.get("CMFIT_SHARED_DATA")
     if env:
         return Path(env) if Path(env).is_dir() else None
-    root = Path(start) if start is not None else Path(__file__).resolve().parents[1]
+    root = Path(start) if start is not None else Path(__file__).resolve().parents[2]  # the project root
     for cand in (root.parent / "shared" / "data", root / "shared" / "data"):
         if (cand / "templates").is_dir():
             return cand
@@ -439,7 +444,7 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
                      "azelcr_deg": None if np.isnan(ang[0, 0]) else ang[0].tolist()})
     write_cameras_json(out / "cameras.json", cams)
     (out / "meta.json").write_text(json.dumps({
-        "generator": "fitter.category_suite", "category": asdict(category), "settings": asdict(settings),
+        "generator": "fitter.synthetic.category_suite", "category": asdict(category), "settings": asdict(settings),
         "frame": frame.to_json(), "rotations": "CUB SfM" if sfm is not None else "grid angles",
         "instances": meta}, indent=1))
     return out
@@ -452,7 +457,7 @@ def write_in_frame(folder: str | Path, frame: TemplateFrame) -> None:
     The rotation is a signed permutation, so the rewrite loses nothing; ``meta.json`` records the frame.
     """
     from deformable.io import load_mesh_with_sphere
-    from fitter.collection import read_cameras_json
+    from fitter.inputs.collection import read_cameras_json
 
     folder = Path(folder)
     if frame.is_default:

@@ -13,7 +13,7 @@ Sources
 * CUB / CMR: the ``parts`` field of ``data/{split}_cub_cleaned.mat``, 3 x 15 ``(x, y, visible)`` in 1-based
   MATLAB pixels (:func:`cub_parts_to_keypoints`). MATLAB pixel ``i`` is centred at ``i - 0.5`` in our
   coordinates, so ``(x, y) -> (x - 0.5, y - 0.5)``: the same shift as the SfM translations
-  (fitter/collection.py), so the SfM cameras project CMR's 3-D keypoints onto these points.
+  (fitter/inputs/collection.py), so the SfM cameras project CMR's 3-D keypoints onto these points.
 
 Transfer (:func:`keypoint_transfer_pck`)
 ----------------------------------------

@@ -9,13 +9,13 @@ Folder layout (the one users make)::
     root/template.obj|ply|off|glb    optional category template
     root/cameras.json                optional ground truth, {id: {"R": 3x3, "s": float, "t": [col, row]}}
     root/splits.json                 optional {"train": [ids], "test": [ids]}
-    root/keypoints.json              optional {id: [[x, y, visible], ...]} in original-image pixels (fitter/keypoints.py)
+    root/keypoints.json              optional {id: [[x, y, visible], ...]} in original-image pixels (fitter/inputs/keypoints.py)
 
 CUB-200-2011 with the CMR / U-CMR annotations (docs/conventions.md#cub-layout)::
 
     root/images/<rel_path>                              the CUB images
     root/cachedir/cub/data/{split}_cub_cleaned.mat      struct array ``images``: rel_path, bbox, full-image mask,
-                                                        optional parts (3 x 15 keypoints, fitter/keypoints.py)
+                                                        optional parts (3 x 15 keypoints, fitter/inputs/keypoints.py)
     root/cachedir/cub/sfm/anno_{split}.mat              struct array ``sfm_anno``: rot, scale, trans (SfM cameras)
 
 Cameras are :class:`deformable.cameras.PixelCamera` in continuous pixel coordinates of the original image (see
@@ -25,7 +25,7 @@ pixel ``i`` (1-based) has its centre at ``i``; in our coordinates that centre is
 Bad instances (an unreadable image, a missing or empty mask, a mask whose size differs from its image) are
 skipped with a reason naming the file; the rest loads. Validation happens once at load time (full decoding
 for small collections, header checks for big ones); anything that only shows up when the pixels are decoded
-raises :class:`CollectionError` from :meth:`Collection.load`, which :func:`fitter.preprocess.prepare` reports
+raises :class:`CollectionError` from :meth:`Collection.load`, which :func:`fitter.inputs.preprocess.prepare` reports
 as a skip.
 """
 from __future__ import annotations
@@ -40,7 +40,7 @@ import numpy as np
 
 from deformable import atomic
 from deformable.cameras import PixelCamera
-from fitter.keypoints import cub_parts_to_keypoints, read_keypoints_json
+from fitter.inputs.keypoints import cub_parts_to_keypoints, read_keypoints_json
 
 __all__ = [
     "Sample",
@@ -612,7 +612,7 @@ def _cub_bbox(rec: object) -> np.ndarray | None:
 
 
 def _cub_parts(rec: object, where: str) -> np.ndarray | None:
-    """A record's ``parts`` as (P, 3) keypoints (fitter/keypoints.py), or None (absent or malformed: warned)."""
+    """A record's ``parts`` as (P, 3) keypoints (fitter/inputs/keypoints.py), or None (absent or malformed: warned)."""
     parts = getattr(rec, "parts", None)
     if parts is None:
         return None

@@ -41,7 +41,7 @@ from deformable.frame import TemplateFrame
 from deformable.io import load_mesh, save_obj
 from deformable.transfer import bind_to_surface, interpolate, transfer
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
-from fitter.collection import read_cameras_json, write_cameras_json
+from fitter.inputs.collection import read_cameras_json, write_cameras_json
 from fitter.model import instance_shapes, instance_textures
 
 __all__ = ["save_checkpoint", "load_checkpoint", "fit_fingerprint", "instance_meshes", "pixel_cameras", "write_run",
@@ -413,7 +413,7 @@ def read_run_cameras(run_dir: str | Path, frame: str = "model") -> dict[str, Pix
     (``"file"``: the template file's frame).
 
     Raises:
-        fitter.collection.CollectionError naming the file when it is missing or malformed.
+        fitter.inputs.collection.CollectionError naming the file when it is missing or malformed.
     """
     if frame not in ("model", "file"):
         raise ValueError(f"frame must be 'model' or 'file', got {frame!r}")

@@ -338,7 +338,7 @@ def implausible(mask: np.ndarray, size: int, grey_fraction: float = 0.0) -> str 
 
     Args:
         mask: (H, W), object where > 0.5.
-        grey_fraction: the mask file's :func:`fitter.collection.mask_grey_fraction` (0 when not a file).
+        grey_fraction: the mask file's :func:`fitter.inputs.collection.mask_grey_fraction` (0 when not a file).
     """
     m = np.asarray(mask) > 0.5
     H, W = m.shape
@@ -386,7 +386,6 @@ def outline_outliers(masks: torch.Tensor, min_instances: int = 8, spread: float 
     Returns:
         (row, best dice) of each outlier, worst first; none for fewer than ``min_instances`` masks.
     """
-    from fitter.multiplex import image_moments, moment_frame_samples
 
     n = masks.shape[0]
     if n < min_instances:
@@ -480,3 +479,39 @@ def prepare(
         crops=crops,
     )
     return batch, skipped
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Moments of soft images (masks and silhouettes)
+# ----------------------------------------------------------------------------------------------------------------
+def image_moments(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area (N,) in NDC^2 and centroid (N, 2) in NDC of (N, S, S) soft images."""
+    S = img.shape[-1]
+    c = (2 * torch.arange(S, dtype=img.dtype, device=img.device) + 1 - S) / S
+    m0 = img.sum(dim=(-2, -1))
+    cx = (img.sum(dim=-2) * c).sum(-1) / m0.clamp_min(1e-8)
+    cy = (img.sum(dim=-1) * c).sum(-1) / m0.clamp_min(1e-8)
+    return m0 * (2.0 / S) ** 2, torch.stack((cx, cy), dim=-1)
+
+
+def moment_frame_samples(img: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor, rot: torch.Tensor | None,
+                        grid: int, reach: float) -> torch.Tensor:
+    """Soft images resampled in their own moment frame: centred on the centroid, in units of sqrt(area).
+
+    Args:
+        img: (B, S, S); centre: (B, 2) NDC centroids; radius: (B,) sqrt of the areas (NDC);
+        rot: (B, 2, 2) in-plane rotations applied to the sampling offsets, or None; grid: G; reach: half-width
+        of the sampled window in units of sqrt(area).
+    Returns:
+        (B, G, G)
+    """
+    u = torch.linspace(-reach, reach, grid, dtype=img.dtype, device=img.device)
+    uy, ux = torch.meshgrid(u, u, indexing="ij")
+    off = torch.stack((ux, uy), -1).reshape(1, -1, 2)                       # (1, G*G, 2)
+    if rot is not None:
+        off = off @ rot.transpose(1, 2)
+    pts = centre[:, None, :] + radius[:, None, None] * off                  # (B, G*G, 2) NDC = grid_sample coords
+    # align_corners=False puts pixel centres at (2j + 1 - S) / S, the rasteriser's NDC
+    out = torch.nn.functional.grid_sample(img[:, None], pts[:, None], mode="bilinear", padding_mode="zeros",
+                                          align_corners=False)
+    return out.reshape(img.shape[0], grid, grid)

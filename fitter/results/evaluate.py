@@ -1,9 +1,9 @@
 """Evaluating a fitted run against a collection's ground truth (docs/conventions.md#metrics;
-the wiring around :mod:`fitter.metrics`).
+the wiring around :mod:`fitter.results.metrics`).
 
 A run folder holds ``cameras.json`` (id -> :class:`deformable.cameras.PixelCamera` of the original image, the
 collection schema) and optionally ``instances/<id>.obj`` (fitted meshes in the template frame). The collection
-supplies ground-truth cameras (``cameras.json`` or CUB's SfM, via :func:`fitter.collection.load_collection`),
+supplies ground-truth cameras (``cameras.json`` or CUB's SfM, via :func:`fitter.inputs.collection.load_collection`),
 masks, and for synthetic collections ``gt/<id>.obj`` and ``template.*``.
 
 Silhouettes for the mask IoU
@@ -23,7 +23,7 @@ Keypoint transfer
 -----------------
 When the collection has keypoints (``keypoints.json`` or CUB's ``parts``) and the run has instance meshes,
 ``pck@<alpha>`` (default PCK@0.1) is the CSM keypoint-transfer accuracy over every ordered pair of the split's
-instances that have a fitted mesh (:func:`fitter.keypoints.keypoint_transfer_pck`): each keypoint is lifted
+instances that have a fitted mesh (:func:`fitter.inputs.keypoints.keypoint_transfer_pck`): each keypoint is lifted
 onto the source's fitted surface at its pixel, carried by (face, barycentric) to the target's fitted mesh and
 projected with the target's fitted camera; correct within ``alpha * max(w, h)`` of the target's box (CUB's
 annotated box, else the mask's bounding box). Every mesh must share the first one's faces (the fitter's
@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from deformable.cameras import PixelCamera
-from fitter import metrics
+from fitter.results import metrics
 
 __all__ = ["EvaluationError", "load_evaluated_mesh", "render_silhouette", "resample_mask",
            "evaluate_run", "format_report"]
@@ -145,7 +145,7 @@ def resample_mask(mask: np.ndarray, render_size: int | None = None) -> np.ndarra
 
 def _read_gt_mask(coll, id: str) -> np.ndarray:
     """(H, W) GT mask of the original image; folder collections read only the mask file, not the photo."""
-    from fitter.collection import read_mask
+    from fitter.inputs.collection import read_mask
 
     path = getattr(coll, "mask_paths", {}).get(id)
     if getattr(coll, "layout", None) == "folder" and path is not None:
@@ -189,18 +189,18 @@ def evaluate_run(
         pck_alpha: keypoint-transfer threshold as a fraction of the target's box size.
     Returns:
         JSON-serialisable dict: ``split``, ``n_split`` (instances in the split), ``n_fitted`` (of them with a
-        fitted camera), ``cameras`` (:func:`fitter.metrics.evaluate_cameras`, or None without GT cameras),
+        fitted camera), ``cameras`` (:func:`fitter.results.metrics.evaluate_cameras`, or None without GT cameras),
         ``masks`` (soft / hard mean IoU, ``n``, ``missing_mesh``, ``failed``; None without instance meshes),
         ``shape`` (``mean``, ``median``, ``n``; ``template_mean`` the undeformed template's error over the same
         instances (over every GT mesh when none was fitted), ``template_n``, ``extent``, ``extent_from``; None
-        without ``gt/`` meshes), ``keypoints`` (:func:`fitter.keypoints.keypoint_transfer_pck`'s dict; None
+        without ``gt/`` meshes), ``keypoints`` (:func:`fitter.inputs.keypoints.keypoint_transfer_pck`'s dict; None
         without collection keypoints or instance meshes) with its PCK also as ``pck@<alpha>`` (e.g. ``pck@0.1``),
         ``n_run_outside_split``, ``skipped`` (id -> reason for instances a metric could not use).
     Raises:
-        EvaluationError / fitter.collection.CollectionError naming the file for a missing or malformed run
+        EvaluationError / fitter.inputs.collection.CollectionError naming the file for a missing or malformed run
         cameras.json or an unreadable collection.
     """
-    from fitter.collection import CollectionError, load_collection, read_cameras_json
+    from fitter.inputs.collection import CollectionError, load_collection, read_cameras_json
 
     run_dir, collection_dir = Path(run_dir), Path(collection_dir)
     read_mesh = load_mesh_fn or load_evaluated_mesh
@@ -216,7 +216,7 @@ def evaluate_run(
 
     # Cameras
     gt_cams = {i: coll.cameras[i] for i in ids if i in coll.cameras}
-    from fitter.outputs import load_run_frame
+    from fitter.results.outputs import load_run_frame
     frame = load_run_frame(run_dir)
     out["cameras"] = (metrics.evaluate_cameras({i: pred[i] for i in ids if i in pred}, gt_cams, frame=frame)
                       if gt_cams else None)
@@ -293,7 +293,7 @@ def evaluate_run(
 
 def _box_size(coll, id: str, mask: np.ndarray) -> float:
     """max(w, h) of the PCK box: the annotated box where the collection has one (CUB), else the mask's."""
-    from fitter.keypoints import mask_box_size
+    from fitter.inputs.keypoints import mask_box_size
 
     bb = getattr(coll, "bboxes", {}).get(id)
     if bb is not None:
@@ -304,7 +304,7 @@ def _box_size(coll, id: str, mask: np.ndarray) -> float:
 def _keypoint_pck(coll, ids: list[str], meshes: dict, cams: dict, box_sizes: dict, alpha: float,
                   skipped: dict) -> dict | None:
     """PCK over the ids with keypoints and a fitted mesh of the shared topology (module docstring), or None."""
-    from fitter.keypoints import keypoint_transfer_pck
+    from fitter.inputs.keypoints import keypoint_transfer_pck
 
     kps = getattr(coll, "keypoints", {}) or {}
     use = [i for i in ids if i in kps and i in meshes]
