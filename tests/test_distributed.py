@@ -135,7 +135,7 @@ def test_slice_and_concatenate_a_state_round_trip():
     from fitter.model import InstanceState
     from fitter.multiplex import Multiplex
     from fitter.optimize import FitState
-    from fitter.outputs import _cat_rows, slice_state
+    from fitter.results.outputs import _cat_rows, slice_state
     from fitter.row_adam import RowAdam
     n, K = 5, 3
     mp = Multiplex.from_cameras(torch.rand(n, K), torch.rand(n, K, 2), torch.rand(n, K, 4))

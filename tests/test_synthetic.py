@@ -1,4 +1,4 @@
-"""Tests of the built-in synthetic category (fitter/synthetic.py, scripts/make_synthetic.py)."""
+"""Tests of the built-in synthetic category (fitter/synthetic/, scripts/make_synthetic.py)."""
 from __future__ import annotations
 
 import math
@@ -203,7 +203,7 @@ def _ids(root: Path) -> list[str]:
 
 def test_collection_files_exist_and_parse(collection):
     from deformable.io import load_mesh
-    from fitter.collection import load_collection, read_cameras_json
+    from fitter.inputs.collection import load_collection, read_cameras_json
 
     root = collection
     ids = _ids(root)
