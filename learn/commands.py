@@ -73,6 +73,9 @@ def amortize_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=SUPPRESS, help=f"default {d.seed}")
     p.add_argument("--device", default="cpu")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
+                   help="write weights.pt and checkpoint.pt after an epoch once this long has passed since the last "
+                        "write, and after the last epoch (0: every epoch)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     cli.add_common(p)
     return p
@@ -107,7 +110,8 @@ def amortize_main(argv: list[str] | None = None) -> int:
     cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)
     try:
         summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device if dist is None else str(dist.device),
-                                  resume=a.resume, progress=not a.quiet, val_split=a.val_split, dist=dist)
+                                  resume=a.resume, progress=not a.quiet, val_split=a.val_split, dist=dist,
+                                  checkpoint_seconds=a.checkpoint_every)
     finally:
         if dist is not None:
             import torch.distributed

@@ -376,7 +376,8 @@ def recalibrate_batchnorm(net: AmortizedNet, bank: CropBank, aug: Augmentation, 
 
 def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = None, out_dir: str | Path | None = None,
                     config: TrainConfig | None = None, device: str = "cpu", resume: bool = False,
-                    progress: bool = True, val_split: str | None = None, dist=None) -> dict:
+                    progress: bool = True, val_split: str | None = None, dist=None,
+                    checkpoint_seconds: float = 60.0) -> dict:
     """Train f and g on a fit RUN and write ``out_dir`` (default ``RUN/amortized``; module docstring).
 
     With ``dist`` (a :class:`fitter.distributed.DistContext`; ``scripts/amortize.py`` under torchrun) the network
@@ -392,6 +393,8 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
         resume: continue from ``out_dir/checkpoint.pt`` (refused when the config differs other than ``epochs``).
         val_split: a split of the collection with ground-truth cameras to report g's rotation error on each epoch
             (logged only; never trained on).
+        checkpoint_seconds: write ``weights.pt`` and ``checkpoint.pt`` after an epoch when this long has passed
+            since the last write (and always after the last epoch); 0 writes them after every epoch.
     Returns:
         Summary dict: epochs, seconds, the last epoch's log entry.
     """
@@ -502,7 +505,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                           indent=2)
     from tqdm.auto import tqdm
 
-    t_start = time.time()
+    t_start = last_save = time.time()
     net.train()
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.time()
@@ -550,10 +553,15 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             entry["val"] = _evaluate_split(net, val_bank, col.cameras, dev, cfg.mask_input > 0)
         history.append(entry)
         log.info("epoch %d: %s", epoch, json.dumps(entry))
-        if main:
-            _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(),
-                          "state_dict": net.state_dict(), "epoch": epoch + 1, "run": str(run)}, out / "weights.pt")
-        checkpoint(epoch + 1, False)
+        # weights.pt and the checkpoint (about 3x the weights, with Adam's moments) take seconds to write, as
+        # long as an epoch on a small collection: write them every checkpoint_seconds and after the last epoch.
+        # A resume repeats the epochs since (each epoch's batches and augmentations come from its own seed).
+        if epoch + 1 == cfg.epochs or time.time() - last_save >= checkpoint_seconds:
+            if main:
+                _atomic_save({"net_config": net_cfg.to_json(), "train_config": cfg.to_json(),
+                              "state_dict": net.state_dict(), "epoch": epoch + 1, "run": str(run)}, out / "weights.pt")
+            checkpoint(epoch + 1, False)
+            last_save = time.time()
         if main:
             _write_log(out / "log.jsonl", history)
     if dist is not None:

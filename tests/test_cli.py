@@ -153,7 +153,7 @@ def test_amortize_main_passes_its_arguments(monkeypatch, capsys):
     assert lc.amortize_main(["r", "--collection", "c", "--out", "o", "--epochs", "2", "--val-split", "test",
                              "--resume", "--quiet"]) == 0
     assert seen == dict(run="r", collection="c", out="o", cfg=TrainConfig(epochs=2), device="cpu", resume=True,
-                        progress=False, val_split="test", dist=None)
+                        progress=False, val_split="test", dist=None, checkpoint_seconds=60.0)
     assert json.loads(capsys.readouterr().out) == {"epochs": 2}
 
 

@@ -667,3 +667,37 @@ def test_compare_writes_runs_of_all_three_methods(toy, trained, tmp_path):
     md = (tmp_path / "cmp" / "compare.md").read_text()
     assert "| amortized |" in md and "| refined |" in md
     assert (tmp_path / "cmp" / "compare.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("every", [0.0, float("inf")])
+def test_training_killed_mid_run_resumes_to_the_uninterrupted_weights(toy, trained, tmp_path, monkeypatch, every):
+    """Checkpoints every epoch (0 s) or only after the last (inf): a kill in epoch 3 of 4 resumes (from epoch 2,
+    or afresh) to the same weights as an uninterrupted run."""
+    import dataclasses
+
+    import learn.train as T
+
+    cfg = dataclasses.replace(trained[0], epochs=4)
+    ref = tmp_path / "ref"
+    T.train_amortized(toy["run"], toy["coll"], ref, cfg, progress=False, checkpoint_seconds=every)
+    writes = []
+    orig_write, orig_lr = T.write_checkpoint, T._lr_at
+    monkeypatch.setattr(T, "write_checkpoint", lambda *a, **k: (writes.append(a[1]["epoch"]), orig_write(*a, **k)))
+
+    def lr_or_kill(c, epoch):
+        if epoch == 2 and not resumed:
+            raise KeyboardInterrupt
+        return orig_lr(c, epoch)
+
+    monkeypatch.setattr(T, "_lr_at", lr_or_kill)
+    out, resumed = tmp_path / "killed", False
+    with pytest.raises(KeyboardInterrupt):
+        T.train_amortized(toy["run"], toy["coll"], out, cfg, progress=False, checkpoint_seconds=every)
+    assert writes == ([1, 2] if every == 0 else [])
+    resumed = True
+    T.train_amortized(toy["run"], toy["coll"], out, cfg, resume=True, progress=False, checkpoint_seconds=every)
+    assert writes[-2:] == [4, 4] and (every == 0 or writes == [4, 4])     # after epoch 4, then recalibrated
+    a = torch.load(ref / "weights.pt", weights_only=False)["state_dict"]
+    b = torch.load(out / "weights.pt", weights_only=False)["state_dict"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
