@@ -1,7 +1,6 @@
 """``fit_collection``: collection folder in, RUN folder out (what ``scripts/fit_collection.py`` calls)."""
 from __future__ import annotations
 
-import copy
 import logging
 import shutil
 import time
@@ -166,10 +165,10 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
 
     state = fitter.fit(state, on_round=on_round)
     if dist is None:
-        rolled_back = write_run(out, fitter, state, data.ids, config, skipped, write_instances=write_instances,
-                                last_finite=last_finite)
+        rolled_back = write_run(out, tmpl, data.crops, state, data.ids, config, skipped,
+                                write_instances=write_instances, last_finite=last_finite)
         if file_meshes:
-            write_file_meshes(out, fitter, state, data.ids, config, write_instances=write_instances)
+            write_file_meshes(out, tmpl, state, data.ids, config, write_instances=write_instances)
     else:
         # each rank rolls back its own rows against its own tracker; rank 0 writes the gathered, finite state
         local = roll_back_non_finite(state, fitter.template_free, list(data.ids), last_finite)
@@ -179,12 +178,9 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         full = gather_state(state, dist)
         crops = [c for part in dist.gather_objects(list(data.crops)) for c in part]
         if main:
-            view = copy.copy(fitter)                      # the fitter as write_run reads it: all instances' crops
-            view.data = copy.copy(fitter.data)
-            view.data.crops = crops
-            write_run(out, view, full, all_ids, config, skipped, write_instances=write_instances)
+            write_run(out, tmpl, crops, full, all_ids, config, skipped, write_instances=write_instances)
             if file_meshes:
-                write_file_meshes(out, view, full, all_ids, config, write_instances=write_instances)
+                write_file_meshes(out, tmpl, full, all_ids, config, write_instances=write_instances)
     summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(all_ids), "skipped": len(skipped), "split": split,
                "seconds": round(time.time() - t_start, 1), "rounds": state.round,
                "restarts": len(state.restarts),

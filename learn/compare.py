@@ -180,7 +180,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         t0 = time.perf_counter()
         state = fitter.fit(state)
         seconds["optimized"] = (time.perf_counter() - t0) / n
-        write_run(out / "optimized", fitter, state, ids, tcfg, skipped)
+        write_run(out / "optimized", fitter.template, fitter.data.crops, state, ids, tcfg, skipped)
     if "refined" in cfg.methods:
         inst = InstanceState(coef=preds.coef.cpu(), residual=preds.residual.cpu(), tex_code=preds.tex_code.cpu())
         if cfg.refine_codes == "mean":
@@ -192,7 +192,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
                                          passes=cfg.refine_passes, spread=cfg.spread, predicted=cfg.predicted,
                                          device=device, progress=progress, gt_q=gt_q)
         seconds["refined"] = (time.perf_counter() - t0) / n + t_amortized / n
-        write_run(out / "refined", fitter, state, ids, fitter.cfg, skipped)
+        write_run(out / "refined", fitter.template, fitter.data.crops, state, ids, fitter.cfg, skipped)
 
     result = {"collection": str(collection_dir), "run": str(run), "split": cfg.split, "n": n,
               "skipped": [{"id": a, "reason": b} for a, b in skipped], "config": asdict(cfg), "methods": {}}

@@ -272,7 +272,7 @@ class Predictor:
 
         best = int(state.multiplex.best()[0])
         cam = pixel_cameras(state, fitter.data.crops)[0][best]
-        verts, uv = instance_meshes(fitter, state)
+        verts, uv = instance_meshes(fitter.template, state)
         return cam, verts[0].cpu().numpy(), uv[0].permute(1, 2, 0).cpu().numpy()
 
     # ------------------------------------------------------------------------------------------------------------

@@ -138,7 +138,7 @@ def toy(tmp_path_factory):
     rows = [ids.index(i) for i in train]
     tr = InstanceState(coef=inst.coef[rows], residual=inst.residual[rows], tex_code=inst.tex_code[rows])
     state = fit_state_from_cameras(fitter, model, [[cams[i]] for i in train], tr)
-    write_run(run, fitter, state, train, cfg, skipped)
+    write_run(run, tmpl, data.crops, state, train, cfg, skipped)
     return {"coll": coll, "run": run, "tmpl": tmpl, "model": model, "cams": cams, "verts": dict(zip(ids, verts)),
             "ids": ids, "train": train, "test": col.subset("test"), "fitter": fitter, "state": state}
 

@@ -251,8 +251,12 @@ def load_sharded_checkpoint(folder: Path, config, ids: list[str], start: int, st
 
 
 @torch.no_grad()
-def instance_meshes(fitter, state, rows: torch.Tensor | None = None):
-    """Full vertices (B, V, 3) and UV textures (B, 3, H, W) of instances."""
+def instance_meshes(template, state, rows: torch.Tensor | None = None):
+    """Full vertices (B, V, 3) and UV textures (B, 3, H, W) of instances (all, or ``rows``).
+
+    Args:
+        template: the fitted :class:`~deformable.template.Template` (its symmetry completes the free vertices).
+    """
     model, inst = state.model, state.instances
     if rows is None:
         rows = torch.arange(inst.coef.shape[0], device=inst.coef.device)
@@ -260,7 +264,7 @@ def instance_meshes(fitter, state, rows: torch.Tensor | None = None):
     free = instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows])
     tex_free = None if inst.tex_free is None else inst.tex_free[rows]
     uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
-    return fitter.full_verts(free), uv
+    return template.symmetry.to_full(free), uv
 
 
 def pixel_cameras(state, crops) -> list[list]:
@@ -338,6 +342,12 @@ class FiniteTracker:
 
 
 @torch.no_grad()
+def template_free_tensor(template, state) -> torch.Tensor:
+    """The template's free vertices (the mean shape's rest value) as a tensor like the state's mean shape."""
+    mean = state.model.mean
+    return torch.as_tensor(template.free_verts(), dtype=mean.dtype, device=mean.device)
+
+
 def roll_back_non_finite(state, template_free: torch.Tensor, ids: list[str], last: FiniteTracker | None = None) -> dict:
     """Make ``state`` finite in place before anything is written, and say what was replaced.
 
@@ -420,19 +430,23 @@ def roll_back_non_finite(state, template_free: torch.Tensor, ids: list[str], las
     return report
 
 
-def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_instances: bool = True,
-              last_finite: FiniteTracker | None = None) -> dict:
+def write_run(out: Path, template, crops: list, state, ids: list[str], config, skipped,
+              write_instances: bool = True, last_finite: FiniteTracker | None = None) -> dict:
     """Write the RUN folder described in the module docstring.
 
+    Args:
+        template: the fitted :class:`~deformable.template.Template`.
+        crops: each instance's crop of its original image (``PreparedBatch.crops``), in the order of ``ids``.
+        state: the :class:`~fitter.optimize.FitState` of those instances.
     Returns:
         What :func:`roll_back_non_finite` replaced (``last_finite``: the fit's :class:`FiniteTracker`).
     """
     out = Path(out)
     (out / "model").mkdir(parents=True, exist_ok=True)
-    rolled_back = roll_back_non_finite(state, fitter.template_free, ids, last_finite)
+    rolled_back = roll_back_non_finite(state, template_free_tensor(template, state), ids, last_finite)
     mp, model = state.multiplex, state.model
     frame = config.template_frame
-    cams = [[camera_to_file(c, frame) for c in row] for row in pixel_cameras(state, fitter.data.crops)]
+    cams = [[camera_to_file(c, frame) for c in row] for row in pixel_cameras(state, crops)]
     to_file = frame.points_to_file
     best = mp.best().cpu().numpy()
     write_cameras_json(out / "cameras.json", {i: cams[n][best[n]] for n, i in enumerate(ids)})
@@ -442,25 +456,26 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
         for n, i in enumerate(ids)
     }
     atomic.write_json(out / "multiplex.json", multiplex)
-    faces = fitter.template.faces
-    sphere = fitter.template.sphere
+    faces = template.faces
+    sphere = template.sphere
     # Everything in RUN is in the normalised template frame (centred, scaled, symmetrised): model/template.obj
-    save_obj(out / "model" / "template.obj", to_file(fitter.template.verts), faces, sphere=sphere)
-    mean_full = fitter.full_verts(model.mean.detach()[None])[0].cpu().numpy()
+    save_obj(out / "model" / "template.obj", to_file(template.verts), faces, sphere=sphere)
+    mean_full = template.symmetry.to_full(model.mean.detach()[None])[0].cpu().numpy()
     save_obj(out / "model" / "mean.obj", to_file(mean_full), faces,
              texture=_mean_texture(model), sphere=sphere)
     inst = state.instances
+    sym = template.symmetry
     arrays = dict(
-        ids=np.array(ids), faces=faces, template_verts=fitter.template.verts, sphere=sphere,
-        template_scale=fitter.template.scale, template_centre=getattr(fitter.template, "centre", np.zeros(3)),
-        sym_plane=fitter.sym.plane, sym_left=fitter.sym.left, sym_right=fitter.sym.right, sym_axis=fitter.sym.axis,
+        ids=np.array(ids), faces=faces, template_verts=template.verts, sphere=sphere,
+        template_scale=template.scale, template_centre=getattr(template, "centre", np.zeros(3)),
+        sym_plane=sym.plane, sym_left=sym.left, sym_right=sym.right, sym_axis=sym.axis,
         mean=model.mean.detach().cpu().numpy(), basis=model.basis[:model.n_active].detach().cpu().numpy(),
         coef=inst.coef[:, :model.n_active].cpu().numpy(), residual=inst.residual.cpu().numpy(),
         tex_mean=model.tex_mean.detach().cpu().numpy(), tex_basis=model.tex_basis.detach().cpu().numpy(),
         tex_code=inst.tex_code.cpu().numpy(), frame_rotation=frame.rotation,
     )
     atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
-    tmpl = fitter.template
+    tmpl = template
     wrap = tmpl.shrinkwrap
     atomic.write_json(out / "template.json", {
         "source": tmpl.source, "frame": frame.to_json(), "homogenised": bool(tmpl.homogenised),
@@ -476,7 +491,7 @@ def write_run(out: Path, fitter, state, ids: list[str], config, skipped, write_i
         (out / "instances").mkdir(exist_ok=True)
         for start in range(0, len(ids), 64):
             rows = torch.arange(start, min(start + 64, len(ids)), device=inst.coef.device)
-            verts, uv = instance_meshes(fitter, state, rows)
+            verts, uv = instance_meshes(template, state, rows)
             for j, r in enumerate(rows.tolist()):
                 save_obj(out / "instances" / f"{ids[r]}.obj", to_file(verts[j].cpu().numpy()), faces,
                          texture=uv[j].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
@@ -566,7 +581,7 @@ def read_run_cameras(run_dir: str | Path, frame: str = "model") -> dict[str, Pix
     return {i: camera_from_file(c, tf) for i, c in cams.items()}
 
 
-def write_file_meshes(out: Path, fitter, state, ids: list[str], config, write_instances: bool = True) -> dict | None:
+def write_file_meshes(out: Path, template, state, ids: list[str], config, write_instances: bool = True) -> dict | None:
     """The template file's own mesh, deformed as each fit: ``model/mean_file.obj`` and ``instances_file/<id>.obj``.
 
     The fit works on a mesh of bounded size (a dense or open file is replaced by its shrink-wrap,
@@ -580,7 +595,7 @@ def write_file_meshes(out: Path, fitter, state, ids: list[str], config, write_in
         template units), or None when the template is the file's mesh itself (nothing to carry).
     """
     out = Path(out)
-    tmpl = fitter.template
+    tmpl = template
     if not tmpl.homogenised:
         log.info("file meshes: the template is the file's mesh itself; model/mean.obj and instances/ are it")
         return None
@@ -593,13 +608,13 @@ def write_file_meshes(out: Path, fitter, state, ids: list[str], config, write_in
     sphere /= np.maximum(np.linalg.norm(sphere, axis=1, keepdims=True), 1e-12)
     to_file = frame.points_to_file
     model = state.model
-    mean_full = fitter.full_verts(model.mean.detach()[None])[0].cpu().double().numpy()
+    mean_full = tmpl.symmetry.to_full(model.mean.detach()[None])[0].cpu().double().numpy()
     save_obj(out / "model" / "mean_file.obj", to_file(transfer(binding, mean_full, faces)), f_file,
              texture=_mean_texture(model), sphere=sphere)
     if write_instances:
         for start in range(0, len(ids), 64):
             rows = torch.arange(start, min(start + 64, len(ids)), device=state.instances.coef.device)
-            verts, uv = instance_meshes(fitter, state, rows)
+            verts, uv = instance_meshes(tmpl, state, rows)
             carried = transfer(binding, verts.detach().cpu().double().numpy(), faces)
             for j, r in enumerate(rows.tolist()):
                 save_obj(out / "instances_file" / f"{ids[r]}.obj", to_file(carried[j]), f_file,
