@@ -118,6 +118,11 @@ class Template:
     def n_faces(self) -> int:
         return int(self.faces.shape[0])
 
+    def points_from_file(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) points in the template file's coordinates -> (..., 3) in this template's (rotated into cmfit's
+        frame, centred and scaled as the file's mesh was: ``scale * (P @ x - centre)``)."""
+        return self.scale * (self.frame.points_from_file(points) - self.centre)
+
     def free_verts(self) -> np.ndarray:
         """(P+L, 3) float64: the template's free vertices ``[plane; left]`` (see :class:`Symmetry`)."""
         return self.symmetry.to_free(torch.from_numpy(self.verts)).numpy()

@@ -304,3 +304,13 @@ def test_a_homogenised_template_holds_its_coarser_icosphere_levels(tmp_path):
         assert st["watertight"] and st["consistent"] and st["euler"] == 2
         assert _signed_volume(t.verts[:n_v], c) > 0
     assert coarse_faces(t.faces, 3) is None and coarse_faces(icosphere(2)[1][1:], 1) is None
+
+
+def test_points_from_file_is_the_loaders_similarity(tmp_path):
+    from deformable.frame import TemplateFrame
+
+    v, f = _symmetric_blob(2)                       # closed, symmetric: kept, so its vertices map exactly
+    save_obj(tmp_path / "blob.obj", v[:, [0, 2, 1]], f)   # written y-up
+    t = load_template(tmp_path / "blob.obj", frame=TemplateFrame("y", "z"))
+    assert not t.homogenised
+    np.testing.assert_allclose(t.points_from_file(v[:, [0, 2, 1]]), t.verts, atol=1e-9)

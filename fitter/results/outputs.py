@@ -601,7 +601,7 @@ def write_file_meshes(out: Path, template, state, ids: list[str], config, write_
         return None
     frame = config.template_frame
     v_file, f_file = load_mesh(tmpl.source)
-    points = (frame.points_from_file(v_file) - tmpl.centre) * tmpl.scale
+    points = tmpl.points_from_file(v_file)
     faces = tmpl.faces
     binding = bind_to_surface(points, tmpl.verts, faces)
     sphere = interpolate(binding, tmpl.sphere, faces)

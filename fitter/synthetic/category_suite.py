@@ -359,7 +359,7 @@ def _normalised_template(path: Path, frame: TemplateFrame) -> tuple[np.ndarray, 
 
     verts, faces = load_mesh(path)
     tmpl = load_template(path, frame=frame)
-    return tmpl.scale * (frame.points_from_file(verts) - tmpl.centre), faces
+    return tmpl.points_from_file(verts), faces
 
 
 def _photos(data_dir: Path) -> list[np.ndarray]:
