@@ -39,7 +39,7 @@ from deformable.cameras import multiplex_grid, quat_normalize, rotation_error_de
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template, coarse_faces, icosphere_level
 from deformable.uv import face_texel_uv, sample_face_textures
-from fitter.config import FitConfig
+from fitter.config import FitConfig, blur_sigma
 from fitter.distributed import DistContext
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
@@ -123,8 +123,6 @@ class CollectionFitter:
 
     def sigma(self, size: int) -> float:
         """The blur is fixed in pixels, so it scales with the NDC size of a pixel."""
-        from fitter.config import blur_sigma
-
         return blur_sigma(self.cfg.sigma, size)
 
     def full_verts(self, free: torch.Tensor) -> torch.Tensor:

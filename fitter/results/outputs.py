@@ -44,10 +44,12 @@ from deformable.io import load_mesh, save_obj
 from deformable.transfer import bind_to_surface, interpolate, transfer
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
 from fitter.inputs.collection import read_cameras_json, write_cameras_json
-from fitter.model import instance_shapes, instance_textures
+from fitter.model import InstanceState, MorphableModel, instance_shapes, instance_textures
+from fitter.multiplex import Multiplex
+from fitter.optimize import FitState
 
 __all__ = ["save_checkpoint", "load_checkpoint", "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state",
-           "gather_state", "fit_fingerprint", "instance_meshes", "pixel_cameras", "write_run",
+           "gather_state", "fit_fingerprint", "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run",
            "load_run_model", "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file",
            "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes"]
 
@@ -82,6 +84,32 @@ def save_checkpoint(path: Path, state, config, ids: list[str], fingerprint: dict
     write_checkpoint(path, payload, fingerprint, kind="fit")
 
 
+def _setting_defaults(config) -> dict:
+    """Every setting's default, as a checkpoint fingerprint names it: a setting added after a checkpoint was written
+    counts as its default (fitter.checkpoint.read_checkpoint)."""
+    return {f"setting {k}": v for k, v in type(config)().to_json().items()}
+
+
+def _read_resumable(path: Path, kind: str, config, ids: list[str], device, fingerprint: dict | None):
+    """A fit checkpoint's payload (``kind`` "fit" or "fit-shared") and the fingerprint it was checked against,
+    refused as :func:`load_checkpoint` documents."""
+    if fingerprint is None:
+        fingerprint = fit_fingerprint(config, ids, None)
+    d, _ = read_checkpoint(path, kind, fingerprint, map_location=device, defaults=_setting_defaults(config))
+    if d["ids"] != list(ids):  # the fingerprint's hash already differs; this names the instances
+        raise CheckpointError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
+    if d["round"] > config.rounds:
+        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}; "
+                              f"resume with --rounds {d['round']} or more, or fit into another --out")
+    return d, fingerprint
+
+
+def _model_of(d: dict) -> MorphableModel:
+    """The morphable model saved in a checkpoint payload."""
+    m = d["model"]
+    return MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"])
+
+
 def load_checkpoint(path: Path, config, ids: list[str], device="cpu", fingerprint: dict | None = None):
     """The FitState saved by :func:`save_checkpoint`.
 
@@ -90,20 +118,8 @@ def load_checkpoint(path: Path, config, ids: list[str], device="cpu", fingerprin
         or settings (``fingerprint``, default: :func:`fit_fingerprint` without a template; the entries that
         differ are named), or further along than ``config.rounds`` (a resume never goes back).
     """
-    from fitter.model import InstanceState, MorphableModel
-    from fitter.multiplex import Multiplex
-    from fitter.optimize import FitState
-    if fingerprint is None:
-        fingerprint = fit_fingerprint(config, ids, None)
-    defaults = {f"setting {k}": v for k, v in type(config)().to_json().items()}
-    d, _ = read_checkpoint(path, "fit", fingerprint, map_location=device, defaults=defaults)
-    if d["ids"] != list(ids):  # the fingerprint's hash already differs; this names the instances
-        raise CheckpointError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
-    if d["round"] > config.rounds:
-        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}; "
-                              f"resume with --rounds {d['round']} or more, or fit into another --out")
-    m = d["model"]
-    model = MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"])
+    d, _ = _read_resumable(path, "fit", config, ids, device, fingerprint)
+    model = _model_of(d)
     inst = InstanceState(**d["instances"])
     mp = Multiplex(**d["multiplex"])
     torch.set_rng_state(d["rng"])
@@ -134,9 +150,6 @@ def slice_state(state, start: int, stop: int):
     """The FitState of instances [start, stop) of ``state``: per-instance tensors and their optimiser moments
     sliced, the shared part (model, shared Adam, history, restarts) kept. How a distributed run takes its block of
     a checkpoint written by another number of processes."""
-    from fitter.model import InstanceState
-    from fitter.multiplex import Multiplex
-    from fitter.optimize import FitState
     optim = dict(state.optim)
     for part in ("cam", "inst"):
         if part in optim:
@@ -150,9 +163,6 @@ def slice_state(state, start: int, stop: int):
 def gather_state(state, dist):
     """The FitState of the whole collection from every rank's block (all-gathered; a collective). The optimiser
     moments are left out: what the RUN folder is written from."""
-    from fitter.model import InstanceState
-    from fitter.multiplex import Multiplex
-    from fitter.optimize import FitState
     return FitState(round=state.round, model=state.model,
                     instances=InstanceState(**{k: dist.gather_rows(x) for k, x in state.instances.tensors().items()}),
                     multiplex=Multiplex(**{k: dist.gather_rows(x) for k, x in state.multiplex.tensors().items()}),
@@ -207,20 +217,10 @@ def load_sharded_checkpoint(folder: Path, config, ids: list[str], start: int, st
         fitter.checkpoint.CheckpointError naming the file as :func:`load_checkpoint` does, and when a shard that
         ``shared.pt`` names is missing, of another round or holds other rows.
     """
-    from fitter.model import InstanceState, MorphableModel
-    from fitter.multiplex import Multiplex
-    from fitter.optimize import FitState
     folder = Path(folder)
-    if fingerprint is None:
-        fingerprint = fit_fingerprint(config, ids, None)
-    defaults = {f"setting {k}": v for k, v in type(config)().to_json().items()}
     path = folder / SHARED_NAME
-    d, _ = read_checkpoint(path, "fit-shared", fingerprint, map_location=device, defaults=defaults)
-    if d["ids"] != list(ids):
-        raise CheckpointError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
-    if d["round"] > config.rounds:
-        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}; "
-                              f"resume with --rounds {d['round']} or more, or fit into another --out")
+    d, fingerprint = _read_resumable(path, "fit-shared", config, ids, device, fingerprint)
+    defaults = _setting_defaults(config)
     parts = []
     for name, lo, hi in d["shards"]:
         if hi <= start or lo >= stop:
@@ -241,8 +241,7 @@ def load_sharded_checkpoint(folder: Path, config, ids: list[str], start: int, st
         raise CheckpointError(f"{path}: its shards hold {covered} of instances {start}-{stop}; the checkpoint is "
                               "incomplete; remove the folder and fit again")
     rows = _cat_rows(parts)
-    m = d["model"]
-    model = MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"])
+    model = _model_of(d)
     optim = dict(rows["optim"], shared=d["optim"]["shared"]) if rows["optim"] else {}
     torch.set_rng_state(d["rng"])
     return FitState(round=d["round"], model=model, instances=InstanceState(**rows["instances"]),
@@ -265,6 +264,17 @@ def instance_meshes(template, state, rows: torch.Tensor | None = None):
     tex_free = None if inst.tex_free is None else inst.tex_free[rows]
     uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
     return template.symmetry.to_full(free), uv
+
+
+def iter_instance_meshes(template, state, chunk: int = 64):
+    """``(row, verts (V, 3), uv (3, H, W))`` of every instance, computed ``chunk`` instances at a time so that
+    memory does not grow with the collection."""
+    n = state.instances.coef.shape[0]
+    for start in range(0, n, chunk):
+        rows = torch.arange(start, min(start + chunk, n), device=state.instances.coef.device)
+        verts, uv = instance_meshes(template, state, rows)
+        for j, r in enumerate(rows.tolist()):
+            yield r, verts[j], uv[j]
 
 
 def pixel_cameras(state, crops) -> list[list]:
@@ -475,26 +485,22 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
         tex_code=inst.tex_code.cpu().numpy(), frame_rotation=frame.rotation,
     )
     atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
-    tmpl = template
-    wrap = tmpl.shrinkwrap
+    wrap = template.shrinkwrap
     atomic.write_json(out / "template.json", {
-        "source": tmpl.source, "frame": frame.to_json(), "homogenised": bool(tmpl.homogenised),
-        "vertices": tmpl.n_verts, "faces": tmpl.n_faces, "scale": float(tmpl.scale),
-        "centre": [float(c) for c in tmpl.centre],
+        "source": template.source, "frame": frame.to_json(), "homogenised": bool(template.homogenised),
+        "vertices": template.n_verts, "faces": template.n_faces, "scale": float(template.scale),
+        "centre": [float(c) for c in template.centre],
         "shrink_wrap": None if wrap is None else {
             "mean_dist": wrap.mean_dist, "max_dist": wrap.max_dist, "mean_dist_back": wrap.mean_dist_back,
             "max_dist_back": wrap.max_dist_back, "area_cv": wrap.area_cv},
-        "notes": list(tmpl.notes),
-        "outputs_at": "working mesh" + (" (the file's mesh is not kept: see notes)" if tmpl.homogenised else "")},
+        "notes": list(template.notes),
+        "outputs_at": "working mesh" + (" (the file's mesh is not kept: see notes)" if template.homogenised else "")},
         indent=1)
     if write_instances:
         (out / "instances").mkdir(exist_ok=True)
-        for start in range(0, len(ids), 64):
-            rows = torch.arange(start, min(start + 64, len(ids)), device=inst.coef.device)
-            verts, uv = instance_meshes(template, state, rows)
-            for j, r in enumerate(rows.tolist()):
-                save_obj(out / "instances" / f"{ids[r]}.obj", to_file(verts[j].cpu().numpy()), faces,
-                         texture=uv[j].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
+        for r, verts, uv in iter_instance_meshes(template, state):
+            save_obj(out / "instances" / f"{ids[r]}.obj", to_file(verts.cpu().numpy()), faces,
+                     texture=uv.permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     atomic.write_json(out / "config.json", config.to_json(), indent=2)
     atomic.write_text(out / "log.jsonl", "".join(json.dumps(finite_json(e)) + "\n" for e in state.history))
     atomic.write_json(out / "restarts.json", finite_json(state.restarts), indent=1)
@@ -595,30 +601,26 @@ def write_file_meshes(out: Path, template, state, ids: list[str], config, write_
         template units), or None when the template is the file's mesh itself (nothing to carry).
     """
     out = Path(out)
-    tmpl = template
-    if not tmpl.homogenised:
+    if not template.homogenised:
         log.info("file meshes: the template is the file's mesh itself; model/mean.obj and instances/ are it")
         return None
     frame = config.template_frame
-    v_file, f_file = load_mesh(tmpl.source)
-    points = tmpl.points_from_file(v_file)
-    faces = tmpl.faces
-    binding = bind_to_surface(points, tmpl.verts, faces)
-    sphere = interpolate(binding, tmpl.sphere, faces)
+    v_file, f_file = load_mesh(template.source)
+    points = template.points_from_file(v_file)
+    faces = template.faces
+    binding = bind_to_surface(points, template.verts, faces)
+    sphere = interpolate(binding, template.sphere, faces)
     sphere /= np.maximum(np.linalg.norm(sphere, axis=1, keepdims=True), 1e-12)
     to_file = frame.points_to_file
     model = state.model
-    mean_full = tmpl.symmetry.to_full(model.mean.detach()[None])[0].cpu().double().numpy()
+    mean_full = template.symmetry.to_full(model.mean.detach()[None])[0].cpu().double().numpy()
     save_obj(out / "model" / "mean_file.obj", to_file(transfer(binding, mean_full, faces)), f_file,
              texture=_mean_texture(model), sphere=sphere)
     if write_instances:
-        for start in range(0, len(ids), 64):
-            rows = torch.arange(start, min(start + 64, len(ids)), device=state.instances.coef.device)
-            verts, uv = instance_meshes(tmpl, state, rows)
-            carried = transfer(binding, verts.detach().cpu().double().numpy(), faces)
-            for j, r in enumerate(rows.tolist()):
-                save_obj(out / "instances_file" / f"{ids[r]}.obj", to_file(carried[j]), f_file,
-                         texture=uv[j].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
+        for r, verts, uv in iter_instance_meshes(template, state):
+            save_obj(out / "instances_file" / f"{ids[r]}.obj",
+                     to_file(transfer(binding, verts.cpu().double().numpy(), faces)), f_file,
+                     texture=uv.permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     info = {"vertices": int(len(v_file)), "faces": int(len(f_file)), "instances": bool(write_instances),
             "max_offset": float(np.linalg.norm(binding.offset, axis=1).max())}
     meta = json.loads((out / "template.json").read_text())
