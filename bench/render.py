@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import provenance  # noqa: E402
 from deformable import rasterizer
-from deformable.cameras import project, random_rotation_quats
+from deformable.cameras import NDCCameras, random_rotation_quats
 from deformable.rasterizer import soft_rasterize
 
 RESULTS = Path(__file__).resolve().parent / "results" / "render.md"
@@ -52,7 +52,7 @@ def bench_mesh(batch: int, dtype: torch.dtype = torch.float32, seed: int = 0):
     q = random_rotation_quats(batch, g, dtype=torch.float64)
     s = torch.full((batch,), 0.8, dtype=torch.float64)
     t = torch.zeros(batch, 2, dtype=torch.float64)
-    return project(v, s, t, q).to(dtype), faces
+    return NDCCameras(s, t, q).project(v).to(dtype), faces
 
 
 def _cpu_seconds() -> float:

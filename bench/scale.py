@@ -8,7 +8,8 @@ schedule's phases, shortened to ``--rounds`` rounds with the pruning after the f
     coarse  one coarse round: K = 12, 64 px, texture (round 0)
     fine    one fine round after pruning: K = 4, 128 px, texture and flip loss, plus a restart check (round 1)
 
-and reports each phase's wall seconds (rank 0's, which includes waiting for the other ranks), the seconds per
+and reports each phase's wall seconds (rank 0's, which includes waiting for the other ranks), the rasteriser's
+share of the whole fit's wall time (forward and backward of its autograd function, timed around each call), the seconds per
 instance of a whole default fit estimated from them (init + prune_round coarse + (rounds - prune_round) fine
 rounds of the default FitConfig), every process's CPU seconds for the whole fit (on a loaded machine the wall
 time of 2 processes may not fall: they share cores with other jobs; the CPU time is the work each did) and peak
@@ -24,6 +25,7 @@ Each run appends a dated block (date, commit, command, machine, load, figures) t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import os
@@ -67,19 +69,48 @@ def bench_config(rounds: int) -> FitConfig:
     return FitConfig(rounds=rounds, prune_round=1, restart_every=1)
 
 
+@contextlib.contextmanager
+def rasterizer_timer():
+    """Seconds spent in the soft rasteriser's forward and backward (either path), accumulated in the yielded dict."""
+    from deformable import rasterizer, rasterizer_compiled
+    spent = {"seconds": 0.0}
+    classes = [rasterizer._SoftRasterFunction, rasterizer_compiled._CompiledSoftRasterFunction]
+    saved = [(c, c.forward, c.backward) for c in classes]
+
+    def timed(fn):
+        def wrapper(*args):
+            t = time.perf_counter()
+            try:
+                return fn(*args)
+            finally:
+                spent["seconds"] += time.perf_counter() - t
+        return staticmethod(wrapper)
+
+    for c, fwd, bwd in saved:
+        c.forward, c.backward = timed(fwd), timed(bwd)
+    try:
+        yield spent
+    finally:
+        for c, fwd, bwd in saved:
+            c.forward, c.backward = staticmethod(fwd), staticmethod(bwd)
+
+
 def measure(collection: str, out: str, split: str, rounds: int, dist=None) -> dict:
-    """One fit (run in each rank by launch_local): rank 0's seconds per logged round and this process's peak RSS."""
+    """One fit (run in each rank by launch_local): rank 0's seconds per logged round, the rasteriser's seconds and
+    this process's peak RSS."""
     from fitter.run import fit_collection
     t0 = time.time()
-    fit_collection(collection, out, bench_config(rounds), split=split, progress=False, report=False, evaluate=False,
-                   write_instances=False, dist=dist)
+    with rasterizer_timer() as raster:
+        fit_collection(collection, out, bench_config(rounds), split=split, progress=False, report=False,
+                       evaluate=False, write_instances=False, dist=dist)
     wall = time.time() - t0
     rounds = None
     if dist is None or dist.is_main:  # rank 0 wrote the RUN's log (the others return without waiting for it)
         history = [json.loads(x) for x in (Path(out) / "log.jsonl").read_text().splitlines()]
         rounds = {e["round"]: e["seconds"] for e in history}
     ru = resource.getrusage(resource.RUSAGE_SELF)
-    return {"wall": wall, "rounds": rounds, "maxrss_mb": ru.ru_maxrss / 1024.0, "cpu": ru.ru_utime + ru.ru_stime}
+    return {"wall": wall, "rounds": rounds, "maxrss_mb": ru.ru_maxrss / 1024.0, "cpu": ru.ru_utime + ru.ru_stime,
+            "raster": raster["seconds"]}
 
 
 def make_bench_collection(root: Path, n: int, sizes: list[int]) -> Path:
@@ -153,7 +184,8 @@ def main() -> None:
                 per_inst = " ".join(f"{k} {1000 * v / n:.0f} ms" for k, v in phases.items())
                 line = (f"N={n} P={p}: per round {per_round}; per instance {per_inst}; whole default fit "
                         f"{full_fit_per_instance(phases, n):.2f} s/instance; wall {res[0]['wall']:.0f} s, CPU per process "
-                        f"{cpu} s; peak RSS per process {rss} MB; load {_load()}")
+                        f"{cpu} s, rasteriser {100 * res[0]['raster'] / res[0]['wall']:.0f}% of rank 0's wall; "
+                        f"peak RSS per process {rss} MB; load {_load()}")
                 print(line, flush=True)
                 lines.append(line)
     for order in ("random", "stratified"):

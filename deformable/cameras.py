@@ -53,6 +53,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "NDCCameras",
     "PixelCamera",
     "CropTransform",
     "quat_mul",
@@ -64,8 +65,6 @@ __all__ = [
     "quat_from_azelcr",
     "azelcr_from_quat",
     "base_quaternion",
-    "project",
-    "flip_camera",
     "multiplex_grid",
     "viewpoint_azel",
     "rotation_error_deg",
@@ -216,35 +215,81 @@ def random_rotation_quats(n: int, generator: torch.Generator | None = None, dtyp
 # ----------------------------------------------------------------------------------------------------------------
 # Projection, reflection, the multiplex grid
 # ----------------------------------------------------------------------------------------------------------------
-def project(verts: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Weak-perspective projection into NDC (or pixels, for a pixel camera).
+@dataclass(frozen=True)
+class NDCCameras:
+    """A batch of weak-perspective cameras in the NDC of square renders (the optimiser's and the networks' camera).
 
-    Args:
-        verts: (N, V, 3) object-frame points (or (V, 3), broadcast over N).
-        s: (N,) scale.
-        t: (N, 2) translation.
-        q: (N, 4) rotation quaternions.
-    Returns:
-        (N, V, 3): ``(s R X + t, s (R X)_z)``.
+    ``x_ndc = s * (R(q) @ X)[:2] + t`` and ``z_ndc = s * (R(q) @ X)[2]`` (module docstring). Any leading batch
+    shape ``(...)``, the same for all three fields; :class:`PixelCamera` is the original-image twin that files hold,
+    and :meth:`CropTransform.camera_to_ndc` / :meth:`CropTransform.camera_from_ndc` convert between them.
+
+    Attributes:
+        s: (...) scales.
+        t: (..., 2) translations.
+        q: (..., 4) rotation quaternions (not necessarily normalised while an optimiser moves them).
     """
-    R = quat_to_matrix(q)
-    xc = torch.einsum("nij,nvj->nvi", R, verts.expand(R.shape[0], -1, -1) if verts.dim() == 2 else verts)
-    xy = s[:, None, None] * xc[..., :2] + t[:, None, :]
-    z = s[:, None] * xc[..., 2]
-    return torch.cat((xy, z[..., None]), dim=-1)
 
+    s: torch.Tensor
+    t: torch.Tensor
+    q: torch.Tensor
 
-def flip_camera(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor):
-    """The reflection camera for NDC cameras (docs/conventions.md#reflection).
+    def __post_init__(self):
+        shape = tuple(self.s.shape)
+        if tuple(self.t.shape) != shape + (2,) or tuple(self.q.shape) != shape + (4,):
+            raise ValueError(f"NDCCameras: s {tuple(self.s.shape)}, t {tuple(self.t.shape)} and q "
+                             f"{tuple(self.q.shape)} do not share a batch shape")
 
-    Rendering the x-mirrored object with the returned camera gives the left-right mirrored image.
+    @property
+    def shape(self) -> torch.Size:
+        return self.s.shape
 
-    Args:
-        s: (N,), t: (N, 2), q: (N, 4)
-    Returns:
-        (s, t', q') with t' = (-t_x, t_y) and q' = (w, x, -y, -z).
-    """
-    return s, t * t.new_tensor([-1.0, 1.0]), q * q.new_tensor([1.0, 1.0, -1.0, -1.0])
+    def __len__(self) -> int:
+        return self.s.shape[0]
+
+    def __getitem__(self, index) -> "NDCCameras":
+        """Index the batch dimensions (an int, a slice, a mask or an index tensor, or a tuple of them)."""
+        return NDCCameras(self.s[index], self.t[index], self.q[index])
+
+    def reshape(self, *shape: int) -> "NDCCameras":
+        """The same cameras with batch shape ``shape``."""
+        return NDCCameras(self.s.reshape(*shape), self.t.reshape(*shape, 2), self.q.reshape(*shape, 4))
+
+    def detach(self) -> "NDCCameras":
+        return NDCCameras(self.s.detach(), self.t.detach(), self.q.detach())
+
+    def to(self, *args, **kwargs) -> "NDCCameras":
+        """``Tensor.to`` on every field (device and / or dtype)."""
+        return NDCCameras(self.s.to(*args, **kwargs), self.t.to(*args, **kwargs), self.q.to(*args, **kwargs))
+
+    @staticmethod
+    def cat(cameras: Sequence["NDCCameras"], dim: int = 0) -> "NDCCameras":
+        """Concatenate along batch dimension ``dim`` (non-negative)."""
+        return NDCCameras(torch.cat([c.s for c in cameras], dim), torch.cat([c.t for c in cameras], dim),
+                          torch.cat([c.q for c in cameras], dim))
+
+    def rotations(self) -> torch.Tensor:
+        """(..., 3, 3) the rotation matrices ``R(q)``."""
+        return quat_to_matrix(self.q)
+
+    def project(self, verts: torch.Tensor) -> torch.Tensor:
+        """Weak-perspective projection into NDC, camera n projecting shape n.
+
+        Args:
+            verts: (N, V, 3) object-frame points, or (V, 3) shared by every camera; the cameras' batch shape is (N,).
+        Returns:
+            (N, V, 3): ``(s R X + t, s (R X)_z)``.
+        """
+        R = self.rotations()
+        xc = torch.einsum("nij,nvj->nvi", R, verts.expand(R.shape[0], -1, -1) if verts.dim() == 2 else verts)
+        xy = self.s[:, None, None] * xc[..., :2] + self.t[:, None, :]
+        z = self.s[:, None] * xc[..., 2]
+        return torch.cat((xy, z[..., None]), dim=-1)
+
+    def flipped(self) -> "NDCCameras":
+        """The reflection cameras (docs/conventions.md#reflection): rendering the x-mirrored object with them gives
+        the left-right mirrored image; ``t -> (-t_x, t_y)`` and ``q -> (w, x, -y, -z)``."""
+        return NDCCameras(self.s, self.t * self.t.new_tensor([-1.0, 1.0]),
+                          self.q * self.q.new_tensor([1.0, 1.0, -1.0, -1.0]))
 
 
 def multiplex_grid(

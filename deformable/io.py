@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import atomic
+from .uv import sphere_to_uv, uv_to_sphere
 
 __all__ = ["MeshFileError", "load_mesh", "load_mesh_with_sphere", "merge_by_position", "save_obj", "obj_corner_uvs"]
 
@@ -130,7 +131,6 @@ def _spherical_map_from_vt(vt: np.ndarray, remap: np.ndarray, n: int, tol: float
     not one consistent spherical map (see :func:`load_mesh_with_sphere`)."""
     import torch
 
-    from .uv import uv_to_sphere
 
     keep = remap >= 0
     idx, vt = remap[keep], vt[keep]
@@ -205,7 +205,6 @@ def obj_corner_uvs(sphere: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     """
     import torch
 
-    from .uv import sphere_to_uv
 
     faces = np.asarray(faces, dtype=np.int64)
     uv = sphere_to_uv(torch.as_tensor(np.asarray(sphere, dtype=np.float64))).numpy()  # (V, 2) in [-1, 1)

@@ -81,6 +81,23 @@ class RenderOutput:
     pairs: int
 
 
+@dataclass(frozen=True)
+class RenderSettings:
+    """How one soft render is made, for the renderers above :func:`soft_rasterize` (the fitter's and the decoder's).
+
+    Attributes:
+        image_size: S, the square render's side in pixels.
+        sigma: blur of the silhouette edges, NDC^2 (``D = sigmoid(-d^2 / sigma)``).
+        gamma: softness of the colour's softmax over depth.
+        cull_backfaces: skip faces turned away from the camera (closed, outward-oriented meshes only).
+    """
+
+    image_size: int
+    sigma: float
+    gamma: float
+    cull_backfaces: bool
+
+
 def cull_radius(sigma: float, eps: float = 1e-4) -> float:
     """NDC distance outside a face beyond which ``D = sigmoid(-d^2 / sigma) < eps`` is treated as 0."""
     return math.sqrt(sigma * math.log(1.0 / eps - 1.0))

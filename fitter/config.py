@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from deformable.frame import TemplateFrame
+from deformable.rasterizer import RenderSettings
 
 __all__ = ["FitConfig", "blur_sigma"]
 
@@ -149,6 +150,10 @@ class FitConfig:
     @property
     def n_cameras(self) -> int:
         return self.grid[0] * self.grid[1]
+
+    def render_settings(self, size: int) -> RenderSettings:
+        """The fit's renders at ``size`` pixels: the blur scaled to stay fixed in pixels (:func:`blur_sigma`)."""
+        return RenderSettings(size, blur_sigma(self.sigma, size), self.gamma, self.cull_backfaces)
 
     @property
     def template_frame(self) -> "TemplateFrame":

@@ -12,8 +12,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from deformable.cameras import flip_camera, multiplex_grid, project, quat_from_azelcr, quat_mul, rotation_error_deg
-from deformable.rasterizer import soft_rasterize
+from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, quat_mul, rotation_error_deg
+from deformable.rasterizer import RenderSettings, soft_rasterize
 from fitter.inputs.preprocess import image_moments, moment_frame_samples
 
 __all__ = [
@@ -60,16 +60,22 @@ class Multiplex:
                   dtype=torch.float32, device=None) -> "Multiplex":
         """Grid rotations for every instance with the given (N, K) scales and (N, K, 2) translations."""
         q = multiplex_grid(n_az, n_el, elevation, dtype=dtype, device=device)
-        return cls.from_cameras(s.to(dtype), t.to(dtype), q.expand(n, -1, -1))
+        return cls.from_cameras(NDCCameras(s.to(dtype), t.to(dtype), q.expand(n, -1, -1)))
 
     @classmethod
-    def from_cameras(cls, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor) -> "Multiplex":
-        """Hypotheses with the given (N, K) scales, (N, K, 2) translations and (N, K, 4) rotations, uniform weights."""
+    def from_cameras(cls, cameras: NDCCameras) -> "Multiplex":
+        """Hypotheses with the given (N, K) cameras, uniform weights."""
+        s, t, q = cameras.s, cameras.t, cameras.q
         n, k = s.shape
         z = torch.zeros(n, k, dtype=s.dtype, device=s.device)
         return cls(s=s.clone(), t=t.clone(), q=q.clone(), mask_loss=z.clone(), pixel_loss=z.clone(),
                    weights=torch.full((n, k), 1.0 / k, dtype=s.dtype, device=s.device),
                    poor_rounds=torch.zeros(n, k, dtype=torch.long, device=s.device))
+
+    @property
+    def cameras(self) -> NDCCameras:
+        """(N, K) the hypotheses as cameras (views of ``s``, ``t``, ``q``)."""
+        return NDCCameras(self.s, self.t, self.q)
 
     def tensors(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -78,11 +84,10 @@ class Multiplex:
         """(N,) index of the highest-weight hypothesis per instance."""
         return self.weights.argmax(dim=1)
 
-    def best_cameras(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(N,), (N, 2), (N, 4): the best hypothesis of every instance."""
+    def best_cameras(self) -> NDCCameras:
+        """(N,) the best hypothesis of every instance."""
         b = self.best()
-        i = torch.arange(self.n, device=b.device)
-        return self.s[i, b], self.t[i, b], self.q[i, b]
+        return self.cameras[torch.arange(self.n, device=b.device), b]
 
     def prune(self, keep: int, min_angle: float = 0.0) -> "Multiplex":
         """Keep ``keep`` high-weight hypotheses per instance (docs/conventions.md#pruning), weights renormalised.
@@ -188,49 +193,49 @@ def axis_angle_to_quat(omega: torch.Tensor) -> torch.Tensor:
     return torch.cat((torch.cos(half), k * omega), dim=-1)
 
 
-def offset_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, d_rot: torch.Tensor, d_trans: torch.Tensor,
-                   d_scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def offset_cameras(cameras: NDCCameras, d_rot: torch.Tensor, d_trans: torch.Tensor,
+                   d_scale: torch.Tensor) -> NDCCameras:
     """Cameras moved by the offsets every camera step optimises: a rotation left-multiplied in the camera frame,
     a translation added, a log-scale.
 
     Args:
-        s: (...,), t: (..., 2), q: (..., 4); d_rot: (..., 3) axis-angle, d_trans: (..., 2), d_scale: (...,).
+        cameras: (...) cameras; d_rot: (..., 3) axis-angle, d_trans: (..., 2), d_scale: (...).
     Returns:
         ``(s exp(d_scale), t + d_trans, axis_angle_to_quat(d_rot) q)``; q is not renormalised.
     """
-    return s * torch.exp(d_scale), t + d_trans, quat_mul(axis_angle_to_quat(d_rot), q)
+    return NDCCameras(cameras.s * torch.exp(d_scale), cameras.t + d_trans,
+                      quat_mul(axis_angle_to_quat(d_rot), cameras.q))
 
 
-def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
-                      image_size: int, sigma: float, gamma: float, face_textures: torch.Tensor | None = None,
-                      flip: bool = False, *, cull_backfaces: bool):
+def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, settings: RenderSettings,
+                      face_textures: torch.Tensor | None = None, flip: bool = False):
     """Render every instance under each of its hypotheses.
 
     Args:
         verts: (B, V, 3) object-frame shapes, or (B, K, V, 3) one per hypothesis.
         faces: (F, 3)
-        s: (B, K), t: (B, K, 2), q: (B, K, 4) NDC cameras.
+        cameras: (B, K) NDC cameras.
+        settings: size, blur and culling; the fit takes ``FitConfig.render_settings``, the amortisation its own
+            (``learn.decoder.MeshDecoder.settings``).
         face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
         flip: render with the reflection cameras of docs/conventions.md#reflection (the mirrored image of the mirrored object).
-        cull_backfaces: skip faces turned away from the camera (the template is closed and outward-oriented). No
-            default: the fit takes ``FitConfig.cull_backfaces``, the amortisation its own (learn.decoder).
     Returns:
         alpha (B, K, S, S) and rgb (B, K, S, S, 3) or None.
     """
-    B, K = s.shape
-    s_, t_, q_ = s.reshape(-1), t.reshape(-1, 2), q.reshape(-1, 4)
+    B, K = cameras.shape
+    cams = cameras.reshape(-1)
     if flip:
-        s_, t_, q_ = flip_camera(s_, t_, q_)
+        cams = cams.flipped()
     V = verts.shape[-2]
     v = (verts if verts.dim() == 4 else verts[:, None]).expand(B, K, V, 3).reshape(B * K, V, 3)
-    proj = project(v, s_, t_, q_)
+    proj = cams.project(v)
     tex = None
     if face_textures is not None:
         ft = face_textures if face_textures.dim() == 5 else face_textures[:, None]
         tex = ft.expand(B, K, *ft.shape[2:]).reshape(B * K, *ft.shape[2:])
-    out = soft_rasterize(proj, faces, image_size, sigma=sigma, gamma=gamma, face_textures=tex,
-                         cull_backfaces=cull_backfaces)
-    S = image_size
+    S = settings.image_size
+    out = soft_rasterize(proj, faces, S, sigma=settings.sigma, gamma=settings.gamma, face_textures=tex,
+                         cull_backfaces=settings.cull_backfaces)
     alpha = out.alpha.reshape(B, K, S, S)
     rgb = None if out.rgb is None else out.rgb.reshape(B, K, S, S, -1)
     return alpha, rgb
@@ -251,7 +256,7 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
     """
     K = q.shape[0]
     s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
-    proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=verts.dtype), q)
+    proj = NDCCameras(s0.expand(K), torch.zeros(K, 2, dtype=verts.dtype), q).project(verts)
     # Front faces only, whatever FitConfig.cull_backfaces says: they cover a closed template's outline at half the
     # cost, and the area and centroid taken here only start the scale and translation that the fit's losses (where
     # the seams between front faces cost accuracy) then refine.
@@ -288,7 +293,7 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     K = q.shape[0]
     dt = verts.dtype
     s0 = 0.5 / verts.abs().max().clamp_min(1e-6)
-    proj = project(verts[None].expand(K, -1, -1), s0.expand(K), torch.zeros(K, 2, dtype=dt, device=verts.device), q)
+    proj = NDCCameras(s0.expand(K), torch.zeros(K, 2, dtype=dt, device=verts.device), q).project(verts)
     # front faces only, as in moment_matched_scale_translation: a starting point scored by moments and dice
     alpha = soft_rasterize(proj, faces, image_size, sigma=sigma, cull_backfaces=True).alpha   # (K, S0, S0)
     area_k, cen_k = image_moments(alpha)

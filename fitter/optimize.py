@@ -31,15 +31,14 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field
 
 import torch
 
-from deformable.cameras import multiplex_grid, quat_normalize, rotation_error_deg
+from deformable.cameras import NDCCameras, multiplex_grid, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template, coarse_faces, icosphere_level
 from deformable.uv import face_texel_uv, sample_face_textures
-from fitter.config import FitConfig, blur_sigma
+from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
@@ -47,7 +46,9 @@ from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_sh
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
                               silhouette_matched_cameras, softmin_weights)
 from fitter.inputs.preprocess import PreparedBatch
+from fitter.restarts import restart_hypotheses
 from fitter.row_adam import RowAdam
+from fitter.state import FitState
 
 log = logging.getLogger(__name__)
 
@@ -59,19 +60,6 @@ def _progress(iterable, enabled: bool, **kw):
         return iterable
     from tqdm.auto import tqdm
     return tqdm(iterable, **kw)
-
-
-@dataclass
-class FitState:
-    """Everything a checkpoint holds: enough to resume a run bit-for-bit."""
-
-    round: int                                 # rounds completed (0 = only initialised)
-    model: MorphableModel
-    instances: InstanceState
-    multiplex: Multiplex
-    history: list[dict] = field(default_factory=list)
-    restarts: list[dict] = field(default_factory=list)
-    optim: dict = field(default_factory=dict)  # optimiser states
 
 
 class CollectionFitter:
@@ -121,10 +109,6 @@ class CollectionFitter:
             self._sizes[size] = self.data.at_size(size)
         return self._sizes[size]
 
-    def sigma(self, size: int) -> float:
-        """The blur is fixed in pixels, so it scales with the NDC size of a pixel."""
-        return blur_sigma(self.cfg.sigma, size)
-
     def full_verts(self, free: torch.Tensor) -> torch.Tensor:
         return self.sym.to_full(free)
 
@@ -156,7 +140,7 @@ class CollectionFitter:
         verts, masks = self.full_verts(self.template_free), self.at_size(64).masks
         if cfg.init_max_roll > 0:
             s, t, q_n, _ = silhouette_matched_cameras(verts, self.faces, q, masks, max_roll=cfg.init_max_roll)
-            mp = Multiplex.from_cameras(s, t, q_n)
+            mp = Multiplex.from_cameras(NDCCameras(s, t, q_n))
         else:
             s, t = moment_matched_scale_translation(verts, self.faces, q, masks)
             mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
@@ -196,8 +180,8 @@ class CollectionFitter:
     # ------------------------------------------------------------------------------------------------------------
     @staticmethod
     def _apply_camera_update(mp: Multiplex, rows: torch.Tensor, d_rot, d_trans, d_scale) -> None:
-        s, t, q = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
-        mp.s[rows], mp.t[rows], mp.q[rows] = s, t, quat_normalize(q)
+        cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
+        mp.s[rows], mp.t[rows], mp.q[rows] = cams.s, cams.t, quat_normalize(cams.q)
 
     def camera_offsets(self, B: int, K: int):
         """Zero offsets (d_rot (B, K, 3), d_trans (B, K, 2), d_scale (B, K)) for one camera step
@@ -259,9 +243,9 @@ class CollectionFitter:
                     if len(rows) == 0:
                         continue
                     d_rot, d_trans, d_scale = self.camera_offsets(len(rows), K)
-                    s, t, q = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
-                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), faces, s, t, q, size,
-                                                 self.sigma(size), cfg.gamma, cull_backfaces=cfg.cull_backfaces)
+                    cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
+                    alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), faces, cams,
+                                                 cfg.render_settings(size))
                     lm = mask_loss(alpha, d.masks[rows, None], d.dts[rows, None])
                     lm.sum().backward()
                     with torch.no_grad():
@@ -298,7 +282,7 @@ class CollectionFitter:
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             verts = self.full_verts(free)                                           # (B, V, 3)
             p = mp.weights[rows]                                                    # (B, K), last pass's, detached
-            s_cam, t_cam, q_cam = offset_cameras(mp.s[rows], mp.t[rows], mp.q[rows], d_rot, d_trans, d_scale)
+            cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
             # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
             V = verts.shape[1]
             v_cam = verts.detach()[:, None].expand(B, K, V, 3)
@@ -310,15 +294,14 @@ class CollectionFitter:
                 ft = sample_face_textures(uv, self.texel_uv)                          # (B, F, TT, 3)
                 ft = ft[:, None].expand(B, K, *ft.shape[1:])
                 face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
-            lm, lp, alpha = self._hypothesis_losses(v_mix, s_cam, t_cam, q_cam, face_tex, d, rows, size, flip)
+            lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip)
             lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
             lp_weigh = lp.detach()
             if use_tex and weigh_pixels and cfg.category_texture_weights:
                 with torch.no_grad():
                     uv0 = instance_textures(model.tex_mean, model.tex_basis, torch.zeros_like(code), None)
                     ft0 = sample_face_textures(uv0, self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
-                    _, lp_weigh, _ = self._hypothesis_losses(v_cam, s_cam.detach(), t_cam.detach(), q_cam.detach(),
-                                                             ft0, d, rows, size, flip)
+                    _, lp_weigh, _ = self._hypothesis_losses(v_cam, cams.detach(), ft0, d, rows, size, flip)
             reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
             total = (lk.sum() + reg * B) / self.n_global
             total.backward()
@@ -384,16 +367,16 @@ class CollectionFitter:
             i += x.numel()
             x.grad = g.clone() if float(have[j]) > 0 else None
 
-    def _hypothesis_losses(self, verts, s, t, q, face_tex, d: PreparedBatch, rows, size: int, flip: bool):
+    def _hypothesis_losses(self, verts, cameras: NDCCameras, face_tex, d: PreparedBatch, rows, size: int,
+                           flip: bool):
         """Per-hypothesis mask and pixel losses, (B, K) each, and the (B, K, S, S) silhouettes.
 
         Args:
-            verts: (B, K, V, 3); s: (B, K); t: (B, K, 2); q: (B, K, 4); face_tex: (B, K, F, T*T, 3) or None.
+            verts: (B, K, V, 3); cameras: (B, K); face_tex: (B, K, F, T*T, 3) or None.
         """
         cfg = self.cfg
-        sig = self.sigma(size)
-        alpha, rgb = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex,
-                                       cull_backfaces=cfg.cull_backfaces)
+        settings = cfg.render_settings(size)
+        alpha, rgb = render_hypotheses(verts, self.faces, cameras, settings, face_tex)
         masks, dts = d.masks[rows, None], d.dts[rows, None]
         lm = mask_loss(alpha, masks, dts)
         if face_tex is None:
@@ -401,8 +384,7 @@ class CollectionFitter:
         images = d.images[rows].permute(0, 2, 3, 1)[:, None]                       # (B, 1, S, S, 3)
         lp = pixel_l1_loss(rgb, images, masks) + cfg.w_ssim * ssim_loss(rgb, images, masks)
         if flip:
-            _, rgb_f = render_hypotheses(verts, self.faces, s, t, q, size, sig, cfg.gamma, face_tex, flip=True,
-                                         cull_backfaces=cfg.cull_backfaces)
+            _, rgb_f = render_hypotheses(verts, self.faces, cameras, settings, face_tex, flip=True)
             images_f, masks_f = images.flip(-2), masks.flip(-1)
             lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + cfg.w_ssim * ssim_loss(rgb_f, images_f, masks_f)
             lp = 0.5 * (lp + lp_f)
@@ -472,7 +454,6 @@ class CollectionFitter:
                 o.load_state_dict(state.optim["cam"][name])
             for name, o in inst_opt.items():
                 o.load_state_dict(state.optim["inst"][name])
-        from fitter.restarts import restart_hypotheses
         for r in range(state.round, cfg.rounds):
             t0 = time.time()
             if r == cfg.prune_round and state.multiplex.k > cfg.prune_to:
@@ -490,7 +471,9 @@ class CollectionFitter:
             if r >= 1 and r % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = self._grow_basis(state)
             if cfg.restarts and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
-                events = restart_hypotheses(self, state, size=min(cfg.restart_size, size), seed=cfg.seed * 31 + r)
+                events = restart_hypotheses(state, self.at_size(min(cfg.restart_size, size)), cfg, self.faces,
+                                            self.texel_uv, self.sym, seed=cfg.seed * 31 + r, dist=self.dist,
+                                            offset=self.offset)
                 for e in events:
                     e["round"] = r
                 state.restarts.extend(events)       # every rank's, in the global order (fitter.restarts)
@@ -534,8 +517,7 @@ class CollectionFitter:
              "best_weight": float(self._all_rows(mp.weights.max(1).values).mean())}
         e.update({k: (round(v, 6) if isinstance(v, float) else v) for k, v in info.items()})
         if self.gt_q is not None:
-            _, _, q = mp.best_cameras()
-            err = self._all_rows(rotation_error_deg(q, self.gt_q))
+            err = self._all_rows(rotation_error_deg(mp.best_cameras().q, self.gt_q))
             e["rot_err_mean"] = float(err.mean())
             e["rot_err_median"] = float(err.median())
             oracle = self._all_rows(rotation_error_deg(mp.q, self.gt_q[:, None]).min(1).values)

@@ -17,19 +17,25 @@ import nlopt
 import numpy as np
 import torch
 
-from deformable.cameras import base_quaternion, quat_from_azelcr, quat_mul, quat_normalize, rotation_error_deg
+from deformable.cameras import (NDCCameras, base_quaternion, quat_from_azelcr, quat_mul, quat_normalize,
+                                rotation_error_deg)
+from deformable.symmetry import Symmetry
 from deformable.uv import sample_face_textures
+from fitter.config import FitConfig
+from fitter.distributed import DistContext
+from fitter.inputs.preprocess import PreparedBatch
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 from fitter.model import instance_shapes, instance_textures
-from fitter.multiplex import (moment_matched_scale_translation, normalised_losses, offset_cameras,
+from fitter.multiplex import (Multiplex, moment_matched_scale_translation, normalised_losses, offset_cameras,
                               render_hypotheses)
+from fitter.state import FitState
 
 __all__ = ["restart_candidates", "restart_hypotheses"]
 
 
 @torch.no_grad()
-def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, use_texture: bool,
-                       max_restarts: int | None = None, dist=None, offset: int = 0):
+def restart_candidates(mp: Multiplex, collapse_deg: float, poor_r: float, patience: int, use_texture: bool,
+                       max_restarts: int | None = None, dist: DistContext | None = None, offset: int = 0):
     """Which hypothesis of each instance to re-seed, if any.
 
     Updates ``mp.poor_rounds``. At most one hypothesis per instance per check (the worst offender), and at most
@@ -66,38 +72,48 @@ def restart_candidates(mp, collapse_deg: float, poor_r: float, patience: int, us
 
 
 @torch.no_grad()
-def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
-    """Re-seed collapsed or poor hypotheses with an nlopt global search; returns one event per restart."""
-    cfg, mp, model, inst = fitter.cfg, state.multiplex, state.model, state.instances
-    dist, offset = getattr(fitter, "dist", None), getattr(fitter, "offset", 0)
+def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torch.Tensor,
+                       texel_uv: torch.Tensor, symmetry: Symmetry, seed: int, dist: DistContext | None = None,
+                       offset: int = 0) -> list[dict]:
+    """Re-seed collapsed or poor hypotheses with an nlopt global search; returns one event per restart.
+
+    Args:
+        state: the fit's state; ``state.multiplex`` is changed in place.
+        data: the instances' crops at the search's resolution (this rank's block).
+        cfg: the fit's settings (the ``restart_*`` fields, the loss weights, the renders').
+        faces: (F, 3) the template's faces; texel_uv: (F, T*T, 2) its texel UVs; symmetry: its mirror pairs.
+        seed: the round's seed (the search is deterministic given it and the instance's global index).
+        dist, offset: a distributed fit's context and this rank's first global instance.
+    """
+    mp, model, inst = state.multiplex, state.model, state.instances
     todo = restart_candidates(mp, cfg.restart_collapse_deg, cfg.restart_poor_r, cfg.restart_patience, cfg.texture,
                               cfg.restart_max_per_check, dist=dist, offset=offset)
     if not todo:
         return []
-    d = fitter.at_size(size)
-    sigma = fitter.sigma(size)
-    qbase = base_quaternion(fitter.dtype, fitter.device)
+    size = data.size
+    settings = cfg.render_settings(size)
+    dtype, device = mp.q.dtype, mp.q.device
+    qbase = base_quaternion(dtype, device)
     events = []
     nA = model.n_active
     for pos, (n_global, k, reason) in enumerate(todo):
         n = n_global - offset                                         # this rank's row; the search runs where
         if not 0 <= n < mp.n:                                         # the instance lives
             continue
-        rows = torch.tensor([n], device=fitter.device)
+        rows = torch.tensor([n], device=device)
         free = instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows])
-        verts = fitter.full_verts(free)                                # (1, V, 3)
+        verts = symmetry.to_full(free)                                # (1, V, 3)
         face_tex = None
         if cfg.texture:
             tex_free = None if inst.tex_free is None else inst.tex_free[rows]
             uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
-            face_tex = sample_face_textures(uv, fitter.texel_uv)      # (1, F, TT, 3)
+            face_tex = sample_face_textures(uv, texel_uv)             # (1, F, TT, 3)
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
-        mask, dt, image = d.masks[n], d.dts[n], d.images[n].permute(1, 2, 0)
+        mask, dt, image = data.masks[n], data.dts[n], data.images[n].permute(1, 2, 0)
 
-        def search_loss_tensor(q, s, t) -> torch.Tensor:
-            """w_mask L_mask + w_pixel L_pixel of one camera: q (1, 4), s (1, 1), t (1, 1, 2)."""
-            alpha, rgb = render_hypotheses(verts, fitter.faces, s, t, q[None], size, sigma, cfg.gamma, face_tex,
-                                             cull_backfaces=cfg.cull_backfaces)
+        def search_loss_tensor(cam: NDCCameras) -> torch.Tensor:
+            """w_mask L_mask + w_pixel L_pixel of one camera, batch shape (1, 1)."""
+            alpha, rgb = render_hypotheses(verts, faces, cam, settings, face_tex)
             lm = mask_loss(alpha[0, 0], mask, dt)
             val = cfg.w_mask * lm
             if rgb is not None:
@@ -105,41 +121,41 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
                 val = val + cfg.w_pixel * lp
             return val
 
-        def search_loss(q, s, t) -> float:
-            return float(search_loss_tensor(q, s, t))
+        def search_loss(cam: NDCCameras) -> float:
+            return float(search_loss_tensor(cam))
 
-        def polish(q, s, t):
+        def polish(cam: NDCCameras) -> NDCCameras:
             """The local stage: Adam steps of the camera on the same loss, with torch gradients. The hypothesis
             it replaces has been refined for rounds; an unrefined global-search point cannot compete with it."""
-            d_rot, d_trans, d_scale = fitter.camera_offsets(1, 1)
+            kw = dict(dtype=dtype, device=device, requires_grad=True)
+            d_rot, d_trans, d_scale = torch.zeros(1, 1, 3, **kw), torch.zeros(1, 1, 2, **kw), torch.zeros(1, 1, **kw)
             opt = torch.optim.Adam([{"params": [d_rot], "lr": cfg.lr_cam_rot},
                                     {"params": [d_scale], "lr": cfg.lr_cam_scale},
                                     {"params": [d_trans], "lr": cfg.lr_cam_trans}])
             with torch.enable_grad():
                 for _ in range(cfg.restart_polish_steps):
                     opt.zero_grad()
-                    s_, t_, q_ = offset_cameras(s, t, q[None], d_rot, d_trans, d_scale)
-                    search_loss_tensor(q_[0], s_, t_).backward()
+                    search_loss_tensor(offset_cameras(cam, d_rot, d_trans, d_scale)).backward()
                     opt.step()
-            s_, t_, q_ = offset_cameras(s, t, q[None], d_rot.detach(), d_trans.detach(), d_scale.detach())
-            return quat_normalize(q_[0]), s_, t_
+            out = offset_cameras(cam, d_rot.detach(), d_trans.detach(), d_scale.detach())
+            return NDCCameras(out.s, out.t, quat_normalize(out.q))
 
         def loss_of(x: np.ndarray):
-            az, el, cr = (torch.tensor(float(v), dtype=fitter.dtype, device=fitter.device) for v in x)
+            az, el, cr = (torch.tensor(float(v), dtype=dtype, device=device) for v in x)
             q = quat_mul(quat_from_azelcr(az, el, cr), qbase)[None]  # (1, 4)
-            s, t = moment_matched_scale_translation(verts[0], fitter.faces, q, mask[None], image_size=size)
-            val = search_loss(q, s, t)
+            s, t = moment_matched_scale_translation(verts[0], faces, q, mask[None], image_size=size)
+            cam = NDCCameras(s, t, q[None])                           # (1, 1)
             near = rotation_error_deg(q, others) if others.shape[0] else torch.zeros(1)
             repel = torch.relu(1.0 - near / (2.0 * cfg.restart_collapse_deg)).pow(2).sum()
-            return val, float(repel), q[0], s[0, 0], t[0, 0]
+            return search_loss(cam), float(repel), cam
 
         best = {"f": math.inf}
 
         def objective(x, grad):
-            val, repel, q, s, t = loss_of(x)
+            val, repel, cam = loss_of(x)
             f = val * (1.0 + repel)
             if f < best["f"]:
-                best.update(f=f, val=val, q=q, s=s, t=t)
+                best.update(f=f, val=val, cam=cam)
             return f
 
         nlopt.srand(int(seed * 1009 + n_global * 17 + k))  # the global index: the same search on any rank
@@ -155,19 +171,20 @@ def restart_hypotheses(fitter, state, size: int, seed: int) -> list[dict]:
         if not math.isfinite(best["f"]):
             continue
         if cfg.restart_polish_steps > 0:
-            q, s_, t_ = polish(best["q"][None], best["s"].view(1, 1), best["t"].view(1, 1, 2))
-            val = search_loss(q, s_, t_)
+            cam = polish(best["cam"])
+            val = search_loss(cam)
             if val < best["val"]:
-                best.update(val=val, q=q[0], s=s_[0, 0], t=t_[0, 0])
+                best.update(val=val, cam=cam)
         # the same loss at the same resolution for the hypothesis being replaced and the instance's best
-        before = search_loss(mp.q[n, k][None], mp.s[n, k].view(1, 1), mp.t[n, k].view(1, 1, 2))
+        before = search_loss(mp.cameras[n:n + 1, k:k + 1])
         b = int(mp.weights[n].argmax())
-        best_before = search_loss(mp.q[n, b][None], mp.s[n, b].view(1, 1), mp.t[n, b].view(1, 1, 2))
+        best_before = search_loss(mp.cameras[n:n + 1, b:b + 1])
         improved = best["val"] < before
         # a collapsed hypothesis is redundant, so it is always moved; a poor one only for something better
         accepted = reason == "collapsed" or improved
         if accepted:
-            mp.q[n, k], mp.s[n, k], mp.t[n, k] = best["q"], best["s"], best["t"]
+            cam = best["cam"]
+            mp.q[n, k], mp.s[n, k], mp.t[n, k] = cam.q[0, 0], cam.s[0, 0], cam.t[0, 0]
         mp.poor_rounds[n, k] = 0
         events.append({"_pos": pos, "instance": n_global, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
                        "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),

@@ -24,6 +24,8 @@ from fitter.results.outputs import (SHARED_NAME, FiniteTracker, finite_json, fit
                             load_sharded_checkpoint, roll_back_non_finite, save_checkpoint, save_sharded_checkpoint,
                             slice_state, write_file_meshes, write_run)
 from fitter.inputs.preprocess import outline_outliers, prepare
+from fitter.results.evaluate import evaluate_run
+from fitter.results.report import write_report
 
 log = logging.getLogger(__name__)
 
@@ -194,13 +196,11 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         summary["warnings"] = warnings_
     if main:
         if evaluate and col.cameras:
-            from fitter.results.evaluate import evaluate_run
             metrics = evaluate_run(out, collection_dir, split)
             atomic.write_json(out / "metrics.json", finite_json(metrics), indent=2)
             summary["metrics"] = metrics
         atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
         if report:
-            from fitter.results.report import write_report
             write_report(out, collection_dir, split)
     # (no barrier: the other ranks are done once the state is gathered; rank 0 alone writes and evaluates)
     return summary

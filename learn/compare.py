@@ -23,7 +23,6 @@ which is the same for all three; ``refined`` includes its amortised prediction.
 """
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -37,12 +36,14 @@ from deformable.io import save_obj
 from fitter.inputs.collection import load_collection, write_cameras_json
 from fitter.model import InstanceState, MorphableModel
 from fitter.optimize import CollectionFitter
-from fitter.results.outputs import camera_to_file, finite_json, write_run
+from fitter.results.outputs import camera_to_file, finite_json, read_run_files, write_run
 from fitter.inputs.preprocess import prepare
 from fitter.run import ground_truth_quats
 
 from .inference import Predictor
-from .warmstart import refine_instances, test_time_config
+from .warmstart import Refinement, refine_instances, test_time_config
+from .networks import Prediction
+from fitter.results.evaluate import evaluate_run
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +111,6 @@ def _amortized(predictor: Predictor, col, ids: list[str], out: Path, progress: b
         save_obj(out / "instances" / f"{i}.obj", frame.points_to_file(verts[0].cpu().numpy()), faces,
                  texture=uv[0].permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     write_cameras_json(out / "cameras.json", {i: camera_to_file(c, frame) for i, c in cams.items()})
-    from .networks import Prediction
 
     return cams, Prediction.cat(preds), seconds
 
@@ -140,7 +140,6 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     Returns:
         The ``compare.json`` content.
     """
-    from fitter.results.evaluate import evaluate_run
 
     cfg = config or CompareConfig()
     unknown = [m for m in cfg.methods if m not in METHODS]
@@ -153,7 +152,8 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     out.mkdir(parents=True, exist_ok=True)
     col = load_collection(collection_dir)
     ids = col.subset(cfg.split)
-    fitted = set(json.loads((run / "cameras.json").read_text())) if (run / "cameras.json").is_file() else set()
+    rf = read_run_files(run)
+    fitted = set(rf.cameras or {})
     overlap = sorted(set(ids) & fitted)
     if overlap:
         log.warning("%d instances of split '%s' were fitted by the RUN (e.g. %s): not a held-out comparison",
@@ -187,9 +187,9 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
             inst = InstanceState(coef=torch.zeros_like(inst.coef), residual=torch.zeros_like(inst.residual),
                                  tex_code=torch.zeros_like(inst.tex_code))
         t0 = time.perf_counter()
-        fitter, state = refine_instances(template, model, data, fit_cfg, [cams[i] for i in ids], inst,
-                                         rounds=cfg.refine_rounds, hypotheses=cfg.hypotheses,
-                                         passes=cfg.refine_passes, spread=cfg.spread, predicted=cfg.predicted,
+        refinement = Refinement(rounds=cfg.refine_rounds, passes=cfg.refine_passes, hypotheses=cfg.hypotheses,
+                                predicted=cfg.predicted, spread=cfg.spread)
+        fitter, state = refine_instances(template, model, data, fit_cfg, [cams[i] for i in ids], inst, refinement,
                                          device=device, progress=progress, gt_q=gt_q)
         seconds["refined"] = (time.perf_counter() - t0) / n + t_amortized / n
         write_run(out / "refined", fitter.template, fitter.data.crops, state, ids, fitter.cfg, skipped)
@@ -202,14 +202,10 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         metrics = evaluate_run(out / m, collection_dir, cfg.split, render_size=cfg.render_size, progress=progress)
         atomic.write_json(out / m / "metrics.json", finite_json(metrics), indent=2)
         result["methods"][m] = _row(metrics, seconds[m])
-    ref = run / "metrics.json"
-    if ref.is_file():
-        try:
-            rm = json.loads(ref.read_text())
-            result["fit_reference"] = {"split": rm.get("split"), **_row(rm, float("nan"))}
-            result["fit_reference"]["seconds_per_image"] = None
-        except (OSError, json.JSONDecodeError):
-            pass
+    rm = rf.metrics
+    if rm is not None:
+        result["fit_reference"] = {"split": rm.get("split"), **_row(rm, float("nan"))}
+        result["fit_reference"]["seconds_per_image"] = None
     atomic.write_json(out / "compare.json", finite_json(result), indent=2)
     atomic.write_text(out / "compare.md", format_table(result))
     plot_comparison(result, out / "compare.png")

@@ -31,10 +31,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_from_axis_angle, quat_mul
+from deformable.cameras import CropTransform, NDCCameras, PixelCamera, quat_from_axis_angle, quat_mul
 from fitter.inputs.collection import Collection, CollectionError
 from fitter.model import InstanceState, MorphableModel
 from fitter.inputs.preprocess import crop_image, square_crop
+from fitter.results.outputs import load_run_model, read_run_cameras
 
 __all__ = ["Augmentation", "RunTargets", "load_targets", "mirrored_code_map", "CropBank", "SampleBatch",
            "sample_framing", "reframe_ndc", "mirror_cameras", "sample_windows", "target_cameras", "on_white"]
@@ -91,7 +92,6 @@ def load_targets(run_dir: str | Path, device="cpu") -> tuple[MorphableModel, Run
     Raises:
         ValueError naming the file when the RUN lacks ``model/model.npz`` or ``cameras.json`` or they disagree.
     """
-    from fitter.results.outputs import load_run_model, read_run_cameras
 
     run = Path(run_dir)
     for need in (run / "model" / "model.npz", run / "cameras.json"):
@@ -158,18 +158,18 @@ def reframe_ndc(s: torch.Tensor, t: torch.Tensor, zoom: torch.Tensor, shift: tor
     return s / zoom, (t - 2.0 * shift) / zoom[..., None]
 
 
-def mirror_cameras(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, mirrored: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def mirror_cameras(cameras: NDCCameras, mirrored: torch.Tensor) -> NDCCameras:
     """NDC cameras replaced by their flip cameras (docs/conventions.md#reflection) where ``mirrored``.
 
     Args:
-        s: (N,), t: (N, 2), q: (N, 4); mirrored: (N,) bool, on the cameras' device.
+        cameras: (N,); mirrored: (N,) bool, on the cameras' device.
     Returns:
-        s (N,), t (N, 2), q (N, 4).
+        (N,) cameras.
     """
-    fs, ft, fq = flip_camera(s, t, q)
+    f = cameras.flipped()
     m = mirrored.to(torch.bool)
-    return torch.where(m, fs, s), torch.where(m[:, None], ft, t), torch.where(m[:, None], fq, q)
+    return NDCCameras(torch.where(m, f.s, cameras.s), torch.where(m[:, None], f.t, cameras.t),
+                      torch.where(m[:, None], f.q, cameras.q))
 
 
 def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: torch.Generator | None = None,
@@ -196,8 +196,7 @@ def sample_windows(crops: list[CropTransform], aug: Augmentation, generator: tor
 
 
 def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mirrored: torch.Tensor,
-                   angles: torch.Tensor | None = None, dtype=torch.float32, device=None
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                   angles: torch.Tensor | None = None, dtype=torch.float32, device=None) -> NDCCameras:
     """NDC cameras of sample windows, rotated in plane and reflected as the samples were (docs/conventions.md#reflection, #crops).
 
     A window's camera is ``window.camera_to_ndc`` (exact: a crop is a similarity). Content rotated by ``phi``
@@ -210,7 +209,7 @@ def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mir
         mirrored: (N,) bool, the samples flipped left-right (after the rotation).
         angles: (N,) in-plane rotations phi in radians, or None.
     Returns:
-        s (N,), t (N, 2), q (N, 4).
+        (N,) cameras.
     """
     st = [w.camera_to_ndc(c) for c, w in zip(cameras, windows)]
     s = torch.tensor([x[0] for x in st], dtype=torch.float64)
@@ -221,8 +220,7 @@ def target_cameras(cameras: list[PixelCamera], windows: list[CropTransform], mir
         c, sn = torch.cos(a), torch.sin(a)
         t = torch.stack((c * t[:, 0] - sn * t[:, 1], sn * t[:, 0] + c * t[:, 1]), dim=1)
         q = quat_mul(quat_from_axis_angle((0.0, 0.0, 1.0), a), q)
-    s, t, q = mirror_cameras(s, t, q, mirrored.cpu())
-    return s.to(dtype=dtype, device=device), t.to(dtype=dtype, device=device), q.to(dtype=dtype, device=device)
+    return mirror_cameras(NDCCameras(s, t, q), mirrored.cpu()).to(dtype=dtype, device=device)
 
 
 def on_white(images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from deformable.cameras import NDCCameras
+from deformable.rasterizer import RenderSettings
 from deformable.template import Template
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import blur_sigma
@@ -49,8 +51,16 @@ class MeshDecoder:
     def n_modes(self) -> int:
         return int(self.model.basis.shape[0])
 
-    def sigma(self, size: int) -> float:
-        return blur_sigma(self.sigma0, size)
+    def settings(self, size: int, sigma: float | None = None, cull_backfaces: bool = True) -> RenderSettings:
+        """Render settings at ``size`` px: the fit's blur (fixed in pixels) unless ``sigma`` (NDC^2) is given.
+
+        ``cull_backfaces`` is True by default, unlike the fit (``FitConfig.cull_backfaces``): the training's render
+        losses and inference's silhouette box take the path at half the cost, where the seams only blur what they
+        compare; pictures with a blur much below a pixel should keep the back faces, or the seams between front
+        faces show (D = 1/2 on each side).
+        """
+        return RenderSettings(size, blur_sigma(self.sigma0, size) if sigma is None else sigma, self.gamma,
+                              cull_backfaces)
 
     def free_verts(self, coef: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
         """(B, M), (B, P+L, 3) -> (B, P+L, 3) free vertices."""
@@ -70,26 +80,21 @@ class MeshDecoder:
         """(B, Mt) codes -> (B, 3, H, W) UV images in [0, 1]."""
         return instance_textures(self.model.tex_mean, self.model.tex_basis, code, residual=residual)
 
-    def render(self, verts: torch.Tensor, uv: torch.Tensor | None, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor,
-               size: int, sigma: float | None = None, cull_backfaces: bool = True,
-               face_textures: torch.Tensor | None = None):
-        """Soft renders of instances under NDC cameras of an ``size`` px crop.
+    def render(self, verts: torch.Tensor, uv: torch.Tensor | None, cameras: NDCCameras,
+               settings: RenderSettings | int, face_textures: torch.Tensor | None = None):
+        """Soft renders of instances under NDC cameras of square crops.
 
         Args:
-            verts: (B, V, 3); uv: (B, 3, H, W) or None (silhouette only); s: (B,), t: (B, 2), q: (B, 4).
+            verts: (B, V, 3); uv: (B, 3, H, W) or None (silhouette only); cameras: (B,).
+            settings: :meth:`settings`, or a size in pixels for ``settings(size)``.
             face_textures: (B, F, T*T, 3) texel colours to render instead of ``uv``'s.
-            cull_backfaces: skip faces turned away from the camera. True by default, unlike the fit
-                (``FitConfig.cull_backfaces``): the training's render losses and inference's silhouette box take
-                the path at half the cost, where the seams only blur what they compare; pictures with a blur much
-                below a pixel should keep the back faces, or the seams between front faces show (D = 1/2 on each
-                side).
         Returns:
             alpha (B, S, S), rgb (B, S, S, 3) or None (black background).
         """
         ft = face_textures
         if ft is None and uv is not None:
             ft = sample_face_textures(uv, self.texel_uv)
-        alpha, rgb = render_hypotheses(verts, self.faces, s[:, None], t[:, None], q[:, None], size,
-                                       self.sigma(size) if sigma is None else sigma, self.gamma, ft,
-                                       cull_backfaces=cull_backfaces)
+        if isinstance(settings, int):
+            settings = self.settings(settings)
+        alpha, rgb = render_hypotheses(verts, self.faces, cameras.reshape(-1, 1), settings, ft)
         return alpha[:, 0], None if rgb is None else rgb[:, 0]

@@ -24,16 +24,21 @@ import numpy as np
 import torch
 
 from deformable import atomic
-from deformable.cameras import CropTransform, PixelCamera, flip_camera, quat_normalize
+from deformable.cameras import CropTransform, PixelCamera, quat_normalize
 from fitter.config import FitConfig
 from fitter.model import InstanceState
-from fitter.results.outputs import load_run_model, load_run_template
-from fitter.inputs.preprocess import crop_image, mask_bbox, square_crop
+from fitter.results.outputs import camera_to_file, instance_meshes, load_run_model, load_run_template, pixel_cameras
+from fitter.inputs.preprocess import PreparedBatch, crop_image, mask_bbox, prepare_sample, square_crop
 
 from .data import mirrored_code_map, on_white
 from .decoder import MeshDecoder
 from .networks import AmortizedNet, Prediction
 from .train import TrainConfig, load_amortized_weights
+from deformable.io import save_obj
+from fitter.inputs.collection import read_image, read_mask
+from .views import render_prediction_views, save_png
+from fitter.results.evaluate import render_silhouette
+from .warmstart import Refinement, refine_instances
 
 __all__ = ["ImagePrediction", "Predictor", "mirror_average", "whole_image_crop", "predict_file"]
 
@@ -56,7 +61,8 @@ def mirror_average(pred: Prediction, pred_mirrored: Prediction, code_map: tuple[
         The averaged :class:`Prediction`.
     """
     A, b = code_map
-    s_m, t_m, q_m = flip_camera(pred_mirrored.s, pred_mirrored.t, pred_mirrored.q)
+    m = pred_mirrored.cameras.flipped()
+    s_m, t_m, q_m = m.s, m.t, m.q
     sign = torch.where((pred.q * q_m).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q_m.dtype)
     tex_res = None
     if pred.tex_residual is not None:
@@ -187,7 +193,7 @@ class Predictor:
     @torch.no_grad()
     def _silhouette_box(self, pred: Prediction, crop: CropTransform) -> np.ndarray | None:
         verts, _ = self.decode(pred)
-        alpha, _ = self.decoder.render(verts, None, pred.s, pred.t, pred.q, self.size)
+        alpha, _ = self.decoder.render(verts, None, pred.cameras, self.size)
         a = alpha[0].cpu().numpy()
         if not (a > 0.5).any():
             return None
@@ -210,7 +216,6 @@ class Predictor:
         Returns:
             :class:`ImagePrediction`
         """
-        from fitter.results.evaluate import render_silhouette
 
         image = np.asarray(image, dtype=np.float32)
         if image.ndim != 3 or image.shape[2] != 3:
@@ -256,9 +261,7 @@ class Predictor:
                                seconds=time.perf_counter() - t0, refined_steps=steps)
 
     def _refine(self, image, mask, camera, pred, steps, hypotheses, progress):
-        from fitter.inputs.preprocess import PreparedBatch, prepare_sample
 
-        from .warmstart import refine_instances
 
         cfg = self.fit_config
         img, msk, dt, crop = prepare_sample(image, mask, size=cfg.size, padding=cfg.padding)
@@ -266,9 +269,8 @@ class Predictor:
                              masks=torch.from_numpy(msk)[None], dts=torch.from_numpy(dt)[None], crops=[crop])
         inst = InstanceState(coef=pred.coef.cpu(), residual=pred.residual.cpu(), tex_code=pred.tex_code.cpu())
         fitter, state = refine_instances(self.decoder.template, self.decoder.model, data, cfg, [camera], inst,
-                                         rounds=int(steps), hypotheses=hypotheses, passes=1, device=self.device,
-                                         progress=progress)
-        from fitter.results.outputs import instance_meshes, pixel_cameras
+                                         Refinement(rounds=int(steps), passes=1, hypotheses=hypotheses),
+                                         device=self.device, progress=progress)
 
         best = int(state.multiplex.best()[0])
         cam = pixel_cameras(state, fitter.data.crops)[0][best]
@@ -318,11 +320,7 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     Raises:
         ValueError / fitter.inputs.collection.CollectionError naming the file for unreadable inputs or a missing model.
     """
-    from deformable.io import save_obj
-    from fitter.inputs.collection import read_image, read_mask
-    from fitter.results.outputs import camera_to_file
 
-    from .views import render_prediction_views, save_png
 
     image_path = Path(image_path)
     image = read_image(image_path)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import torch
 
+from deformable.cameras import NDCCameras
+
 __all__ = ["quaternion_loss", "camera_loss", "coefficient_loss", "vertex_loss", "uv_loss"]
 
 
@@ -23,18 +25,17 @@ def quaternion_loss(q: torch.Tensor, q_target: torch.Tensor) -> torch.Tensor:
     return 1.0 - (qn * tn).sum(-1).abs()
 
 
-def camera_loss(s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, s_target: torch.Tensor, t_target: torch.Tensor,
-                q_target: torch.Tensor) -> torch.Tensor:
+def camera_loss(pred: NDCCameras, target: NDCCameras) -> torch.Tensor:
     """The camera loss of g (docs/conventions.md#networks): quaternion loss plus the mean squared error of (s, t_x, t_y).
 
     Args:
-        s: (B,), t: (B, 2), q: (B, 4) predicted NDC cameras; s_target, t_target, q_target the targets.
+        pred: (B,) predicted NDC cameras; target: (B,) their targets.
     Returns:
         (B,) per-sample loss.
     """
-    st = torch.cat((s[:, None], t), dim=1)
-    st_target = torch.cat((s_target[:, None], t_target), dim=1)
-    return quaternion_loss(q, q_target) + (st - st_target).pow(2).mean(dim=1)
+    st = torch.cat((pred.s[:, None], pred.t), dim=1)
+    st_target = torch.cat((target.s[:, None], target.t), dim=1)
+    return quaternion_loss(pred.q, target.q) + (st - st_target).pow(2).mean(dim=1)
 
 
 def coefficient_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

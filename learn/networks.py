@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from deformable.cameras import base_quaternion, matrix_to_quat, quat_normalize, quat_to_matrix
+from deformable.cameras import NDCCameras, base_quaternion, matrix_to_quat, quat_normalize, quat_to_matrix
 
 from .encoder import Encoder
 
@@ -95,6 +95,11 @@ class Prediction:
     s: torch.Tensor
     t: torch.Tensor
     q: torch.Tensor
+
+    @property
+    def cameras(self) -> NDCCameras:
+        """(B,) the predicted NDC cameras."""
+        return NDCCameras(self.s, self.t, self.q)
 
     def detach(self) -> "Prediction":
         return Prediction(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).detach())

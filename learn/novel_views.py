@@ -44,16 +44,17 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from deformable.cameras import project, quat_from_axis_angle, quat_mul, quat_to_matrix
+from deformable.cameras import NDCCameras, quat_from_axis_angle, quat_mul
 from deformable.rasterizer import soft_rasterize
 from deformable.texels import texel_barycentrics
 from deformable.uv import sample_face_textures
 from fitter.inputs.preprocess import frame_camera
+from fitter.model import InstanceState
 
 from .data import Augmentation, SampleBatch, mirror_cameras, reframe_ndc, sample_framing
 from .decoder import MeshDecoder
 
-__all__ = ["NovelViews", "instance_photo_textures", "mirror_texel_map", "photo_face_textures",
+__all__ = ["NovelViews", "NovelViewSettings", "instance_photo_textures", "mirror_texel_map", "photo_face_textures",
            "render_novel_views", "sample_model_shapes", "join_views"]
 
 
@@ -75,9 +76,9 @@ def mirror_texel_map(verts: torch.Tensor, faces: torch.Tensor, T: int) -> torch.
 
 
 @torch.no_grad()
-def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, s: torch.Tensor, t: torch.Tensor,
-                        q: torch.Tensor, photos: torch.Tensor, masks: torch.Tensor, fallback: torch.Tensor,
-                        mirror: torch.Tensor, depth_tol: float = 0.03) -> torch.Tensor:
+def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, cameras: NDCCameras, photos: torch.Tensor,
+                        masks: torch.Tensor, fallback: torch.Tensor, mirror: torch.Tensor,
+                        depth_tol: float = 0.03) -> torch.Tensor:
     """Face textures sampled from each instance's photo through its camera (module docstring, photo textures).
 
     A texel is seen with weight ``w = facing * mask * visible``: ``facing`` ramps from 0 for faces at grazing
@@ -90,7 +91,7 @@ def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, s: tor
 
     Args:
         verts: (B, V, 3) fitted shapes; faces: (F, 3) long; T: texels per face edge.
-        s: (B,), t: (B, 2), q: (B, 4): NDC cameras of the photos' crops.
+        cameras: (B,) NDC cameras of the photos' crops.
         photos: (B, 3, S, S) crops in [0, 1]; masks: (B, S, S) in [0, 1].
         fallback: (B, F, T*T, 3) colours where neither a texel nor its mirror is seen (the fitted texture).
         mirror: (F*T*T,) long from :func:`mirror_texel_map`.
@@ -101,9 +102,9 @@ def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, s: tor
     TT, S = T * T, photos.shape[-1]
     bary = texel_barycentrics(T, dtype=verts.dtype).to(verts.device)
     tri = verts[:, faces]                                                  # (B, F, 3, 3)
-    p = project(torch.einsum("tk,bfkc->bftc", bary, tri).reshape(B, n_faces * TT, 3), s, t, q)  # (B, F*TT, 3)
+    p = cameras.project(torch.einsum("tk,bfkc->bftc", bary, tri).reshape(B, n_faces * TT, 3))  # (B, F*TT, 3)
     normal = torch.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0], dim=-1)
-    normal = torch.einsum("bij,bfj->bfi", quat_to_matrix(q).to(verts.dtype), normal)
+    normal = torch.einsum("bij,bfj->bfi", cameras.rotations().to(verts.dtype), normal)
     # the camera looks along +z, so an outward normal facing it has a negative z
     facing = (-normal[..., 2] / normal.norm(dim=-1).clamp_min(1e-12)).repeat_interleave(TT, dim=1)
     w_facing = (facing / 0.3).clamp(0.0, 1.0)
@@ -113,7 +114,7 @@ def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, s: tor
     zlo, zhi = z.amin(dim=1, keepdim=True), z.amax(dim=1, keepdim=True)
     z01 = (z - zlo) / (zhi - zlo).clamp_min(1e-12)
     tex = torch.stack((z01, torch.ones_like(z01)), dim=-1).reshape(B, n_faces, TT, 2)
-    pv = project(verts, s, t, q)
+    pv = cameras.project(verts)
     depth = soft_rasterize(pv, faces, S, sigma=1e-3 * (2.0 / S) ** 2, gamma=1e-4, face_textures=tex).rgb
     depth = (depth[..., 0] / depth[..., 1].clamp_min(1e-6))[:, None]      # (B, 1, S, S)
     grid = p[:, None, :, :2].to(photos.dtype)                              # (B, 1, F*TT, 2), NDC = align_corners False
@@ -131,15 +132,14 @@ def photo_face_textures(verts: torch.Tensor, faces: torch.Tensor, T: int, s: tor
 
 
 @torch.no_grad()
-def instance_photo_textures(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
-                            s: torch.Tensor, t: torch.Tensor, q: torch.Tensor, photos: torch.Tensor,
+def instance_photo_textures(decoder: MeshDecoder, instances: InstanceState, cameras: NDCCameras, photos: torch.Tensor,
                             masks: torch.Tensor, batch: int = 16) -> torch.Tensor:
     """:func:`photo_face_textures` of fitted instances, their fitted textures as the fallback.
 
     Args:
         decoder: the RUN's :class:`MeshDecoder`.
-        coef: (N, M), residual: (N, P+L, 3), tex_code: (N, Mt): the fitted instances.
-        s: (N,), t: (N, 2), q: (N, 4): their fitted cameras in the NDC of the photo crops.
+        instances: the N fitted instances (their codes; the UV residual is not used).
+        cameras: (N,) their fitted cameras in the NDC of the photo crops.
         photos: (N, 3, S, S) uint8 or float in [0, 1]; masks: (N, S, S) likewise.
     Returns:
         (N, F, T*T, 3) float32 face textures, on the CPU.
@@ -148,13 +148,13 @@ def instance_photo_textures(decoder: MeshDecoder, coef: torch.Tensor, residual: 
     mirror = mirror_texel_map(torch.as_tensor(decoder.template.verts), decoder.faces, T).to(dev)
     scale = 255.0 if photos.dtype == torch.uint8 else 1.0
     out = []
-    for start in range(0, coef.shape[0], batch):
-        r = torch.arange(start, min(start + batch, coef.shape[0]))
-        V = decoder.full_verts(coef[r].to(dev), residual[r].to(dev))
-        fallback = sample_face_textures(decoder.textures(tex_code[r].to(dev)), decoder.texel_uv)
-        out.append(photo_face_textures(V, decoder.faces, T, s[r].to(dev), t[r].to(dev), q[r].to(dev),
-                                       photos[r].to(dev).float() / scale, masks[r].to(dev).float() / scale,
-                                       fallback, mirror).float().cpu())
+    n = instances.coef.shape[0]
+    for start in range(0, n, batch):
+        r = torch.arange(start, min(start + batch, n))
+        V = decoder.full_verts(instances.coef[r].to(dev), instances.residual[r].to(dev))
+        fallback = sample_face_textures(decoder.textures(instances.tex_code[r].to(dev)), decoder.texel_uv)
+        out.append(photo_face_textures(V, decoder.faces, T, cameras[r].to(dev), photos[r].to(dev).float() / scale,
+                                       masks[r].to(dev).float() / scale, fallback, mirror).float().cpu())
     return torch.cat(out)
 
 
@@ -191,28 +191,25 @@ class NovelViews:
         rows: (N,) long, the shape each view shows: an index into the RUN's instances, then (after them) into
             the model samples trained on beside them (:func:`join_views`).
         images: (N, 3, S, S) uint8 on white; masks: (N, S, S) uint8 alpha.
-        s: (N,), t: (N, 2), q: (N, 4) float32 NDC cameras of the views.
+        cameras: (N,) float32 NDC cameras of the views.
         tex_rows: (N,) long, the instance whose texture paints each view (``rows`` unless swapped).
     """
 
     rows: torch.Tensor
     images: torch.Tensor
     masks: torch.Tensor
-    s: torch.Tensor
-    t: torch.Tensor
-    q: torch.Tensor
+    cameras: NDCCameras
     tex_rows: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.rows.shape[0])
 
     def sample(self, index: torch.Tensor, mirror: float, generator: torch.Generator | None = None,
-               device=None) -> tuple[SampleBatch, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+               device=None) -> tuple[SampleBatch, NDCCameras]:
         """Views ``index``, each mirrored with probability ``mirror`` (image flipped, flip camera).
 
         Returns:
-            A :class:`SampleBatch` (``rows`` are the instances shown; no windows) and its target cameras
-            s (B,), t (B, 2), q (B, 4).
+            A :class:`SampleBatch` (``rows`` are the instances shown; no windows) and its (B,) target cameras.
         """
         index = torch.as_tensor(index, dtype=torch.long).cpu()
         mirrored = torch.rand(len(index), generator=generator) < mirror
@@ -220,39 +217,55 @@ class NovelViews:
         msk = self.masks[index].float() / 255.0
         img = torch.where(mirrored[:, None, None, None], img.flip(-1), img)
         msk = torch.where(mirrored[:, None, None], msk.flip(-1), msk)
-        s, t, q = mirror_cameras(self.s[index], self.t[index], self.q[index], mirrored)
+        cameras = mirror_cameras(self.cameras[index], mirrored)
         batch = SampleBatch(rows=self.rows[index].to(device), images=img.to(device), masks=msk.to(device), windows=[],
                             mirrored=mirrored.to(device),
                             angles=torch.zeros(len(index), dtype=torch.float64, device=device),
                             tex_rows=self.tex_rows[index].to(device))
-        return batch, (s.to(device), t.to(device), q.to(device))
+        return batch, cameras.to(device)
 
 
-@torch.no_grad()
-def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
-                       q_fitted: torch.Tensor, per_instance: int, size: int, padding: float,
-                       augmentation: Augmentation, turn_deg: float = 30.0, tilt_deg: float = 40.0,
-                       generator: torch.Generator | None = None, batch: int = 32, progress: bool = False,
-                       face_textures: torch.Tensor | None = None, texture_swap: float = 0.0,
-                       texture_rows: torch.Tensor | None = None) -> NovelViews:
-    """Render ``per_instance`` views of every fitted instance (module docstring).
+@dataclass(frozen=True)
+class NovelViewSettings:
+    """How :func:`render_novel_views` draws and frames its views.
 
-    Args:
-        decoder: the RUN's :class:`MeshDecoder`.
-        coef: (N, M), residual: (N, P+L, 3): the shapes to show.
-        tex_code: (Nt, Mt): the fitted instances' texture codes.
-        q_fitted: (Nq, 4) the fitted rotations (the viewpoints the views are drawn around).
-        per_instance: views of each instance.
+    Attributes:
+        per_instance: views of each shape.
         size: sample resolution S.
         padding: crop padding, as the photo crops.
         augmentation: its ``scale`` and ``jitter`` move the framing as they move a photo's crop window.
         turn_deg, tilt_deg: half-ranges of the turn about the object's up axis and the tilt about the camera's
-            x axis.
+            x axis, away from a fitted viewpoint.
+        texture_swap: probability that a view shows its shape painted with the texture of another instance (drawn
+            uniformly): new shape and texture pairs, where the collection holds each shape with one texture only.
+        batch: views rendered at once.
+    """
+
+    per_instance: int
+    size: int
+    padding: float
+    augmentation: Augmentation
+    turn_deg: float = 30.0
+    tilt_deg: float = 40.0
+    texture_swap: float = 0.0
+    batch: int = 32
+
+
+@torch.no_grad()
+def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch.Tensor, tex_code: torch.Tensor,
+                       q_fitted: torch.Tensor, settings: NovelViewSettings, generator: torch.Generator | None = None,
+                       face_textures: torch.Tensor | None = None, texture_rows: torch.Tensor | None = None,
+                       progress: bool = False) -> NovelViews:
+    """Render ``settings.per_instance`` views of every shape (module docstring).
+
+    Args:
+        decoder: the RUN's :class:`MeshDecoder`.
+        coef: (N, M), residual: (N, P+L, 3): the shapes to show (fitted instances or model samples).
+        tex_code: (Nt, Mt): the fitted instances' texture codes.
+        q_fitted: (Nq, 4) the fitted rotations (the viewpoints the views are drawn around).
+        settings: the views' number, framing and augmentation.
         face_textures: (Nt, F, T*T, 3) colours to paint the instances with (:func:`photo_face_textures`);
             default their fitted UV textures.
-        texture_swap: probability that a view shows its instance's shape painted with the texture of another
-            instance (drawn uniformly): new shape and texture pairs, where the collection holds each shape with
-            one texture only.
         texture_rows: (N,) long, the texture each shape is painted with (default ``arange(N)``: the shapes are
             the fitted instances; model samples name their donors).
     Returns:
@@ -260,24 +273,26 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
     """
     from tqdm.auto import tqdm
 
+    per_instance, size, padding = settings.per_instance, settings.size, settings.padding
     N = coef.shape[0]
     n = N * per_instance
     dev = decoder.device
     rows = torch.arange(N).repeat_interleave(per_instance)
     others = torch.randint(0, q_fitted.shape[0], (n,), generator=generator)
     u = torch.rand(n, 2, generator=generator, dtype=torch.float64) * 2.0 - 1.0
-    turn = quat_from_axis_angle((0.0, 0.0, 1.0), torch.deg2rad(u[:, 0] * turn_deg))
-    tilt = quat_from_axis_angle((1.0, 0.0, 0.0), torch.deg2rad(u[:, 1] * tilt_deg))
+    turn = quat_from_axis_angle((0.0, 0.0, 1.0), torch.deg2rad(u[:, 0] * settings.turn_deg))
+    tilt = quat_from_axis_angle((1.0, 0.0, 0.0), torch.deg2rad(u[:, 1] * settings.tilt_deg))
     q_all = quat_mul(tilt, quat_mul(q_fitted.detach().cpu().to(torch.float64)[others], turn)).to(torch.float32)
-    zoom, shift = (x.to(torch.float32) for x in sample_framing(n, augmentation, generator))
-    swap = torch.rand(n, generator=generator) < texture_swap
+    zoom, shift = (x.to(torch.float32) for x in sample_framing(n, settings.augmentation, generator))
+    swap = torch.rand(n, generator=generator) < settings.texture_swap
     own = rows if texture_rows is None else torch.as_tensor(texture_rows, dtype=torch.long).cpu()[rows]
     tex_rows = torch.where(swap, torch.randint(0, tex_code.shape[0], (n,), generator=generator), own)
     images, masks, cams = [], [], []
     S2 = 2 * size
-    sigma = 0.25 * (2.0 / S2) ** 2  # an edge about a quarter of a (supersampled) pixel wide
-    for start in tqdm(range(0, n, batch), desc="novel views", unit="batch", disable=not progress):
-        idx = torch.arange(start, min(start + batch, n))
+    # an edge about a quarter of a (supersampled) pixel wide, with the back faces (no seams)
+    render = decoder.settings(S2, sigma=0.25 * (2.0 / S2) ** 2, cull_backfaces=False)
+    for start in tqdm(range(0, n, settings.batch), desc="novel views", unit="batch", disable=not progress):
+        idx = torch.arange(start, min(start + settings.batch, n))
         r = rows[idx]
         V = decoder.full_verts(coef[r].to(dev), residual[r].to(dev))
         tr = tex_rows[idx]
@@ -288,16 +303,16 @@ def render_novel_views(decoder: MeshDecoder, coef: torch.Tensor, residual: torch
         q = q_all[idx].to(dev)
         s, t = frame_camera(V, q, padding)
         s, t = reframe_ndc(s, t, zoom[idx].to(dev), shift[idx].to(dev))
-        alpha, rgb = decoder.render(V, None, s, t, q, S2, sigma=sigma, cull_backfaces=False, face_textures=ft)
+        cam = NDCCameras(s, t, q)
+        alpha, rgb = decoder.render(V, None, cam, render, face_textures=ft)
         img = rgb * alpha[..., None] + (1.0 - alpha[..., None])
         img = F.avg_pool2d(img.permute(0, 3, 1, 2), 2)
         alpha = F.avg_pool2d(alpha[:, None], 2)[:, 0]
         images.append((img.clamp(0, 1) * 255).round().to(torch.uint8).cpu())
         masks.append((alpha.clamp(0, 1) * 255).round().to(torch.uint8).cpu())
-        cams.append((s.cpu(), t.cpu(), q.cpu()))
-    return NovelViews(rows=rows, images=torch.cat(images), masks=torch.cat(masks),
-                      s=torch.cat([c[0] for c in cams]), t=torch.cat([c[1] for c in cams]),
-                      q=torch.cat([c[2] for c in cams]), tex_rows=tex_rows)
+        cams.append(cam.to("cpu"))
+    return NovelViews(rows=rows, images=torch.cat(images), masks=torch.cat(masks), cameras=NDCCameras.cat(cams),
+                      tex_rows=tex_rows)
 
 
 def join_views(views: list[NovelViews], row_offsets: list[int]) -> NovelViews:
@@ -305,4 +320,5 @@ def join_views(views: list[NovelViews], row_offsets: list[int]) -> NovelViews:
     of fitted instances and of model samples index one table of shapes)."""
     cat = lambda name: torch.cat([getattr(v, name) for v in views])  # noqa: E731
     return NovelViews(rows=torch.cat([v.rows + o for v, o in zip(views, row_offsets)]), images=cat("images"),
-                      masks=cat("masks"), s=cat("s"), t=cat("t"), q=cat("q"), tex_rows=cat("tex_rows"))
+                      masks=cat("masks"), cameras=NDCCameras.cat([v.cameras for v in views]),
+                      tex_rows=cat("tex_rows"))

@@ -45,12 +45,12 @@ import torch
 import torch.nn.functional as F
 
 from deformable import atomic
-from deformable.cameras import rotation_error_deg
+from deformable.cameras import NDCCameras, rotation_error_deg
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
 from fitter.inputs.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.losses import mask_loss, pixel_l1_loss
-from fitter.results.outputs import load_run_template
+from fitter.results.outputs import finite_json, load_run_template, read_run_files
 from fitter.inputs.preprocess import mask_distance_transform
 
 from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_targets, mirrored_code_map, on_white,
@@ -58,7 +58,8 @@ from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_ta
 from .decoder import MeshDecoder
 from .losses import camera_loss, coefficient_loss, uv_loss, vertex_loss
 from .networks import AmortizedNet, NetConfig
-from .novel_views import NovelViews, instance_photo_textures, join_views, render_novel_views, sample_model_shapes
+from .novel_views import (NovelViewSettings, NovelViews, instance_photo_textures, join_views, render_novel_views,
+                          sample_model_shapes)
 
 log = logging.getLogger(__name__)
 
@@ -148,16 +149,11 @@ class TrainConfig:
 def find_collection(run_dir: str | Path) -> Path | None:
     """The collection a RUN was fitted on, when the RUN records it (``summary.json`` / ``config.json`` key
     ``collection``, or ``config.json``'s ``extra.collection``); None otherwise."""
-    run = Path(run_dir)
-    for name in ("summary.json", "config.json"):
-        p = run / name
-        if not p.is_file():
+    rf = read_run_files(run_dir)
+    for d in (rf.summary, rf.config):
+        if d is None:
             continue
-        try:
-            d = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        for c in (d.get("collection"), (d.get("extra") or {}).get("collection") if isinstance(d, dict) else None):
+        for c in (d.get("collection"), (d.get("extra") or {}).get("collection")):
             if c and Path(c).is_dir():
                 return Path(c)
     return None
@@ -183,7 +179,6 @@ def _run_fingerprint(run: Path, ids: list[str], cfg: TrainConfig) -> dict:
 
 
 def _write_log(path: Path, history: list[dict]) -> None:
-    from fitter.results.outputs import finite_json
     atomic.write_text(path, "".join(json.dumps(finite_json(e)) + "\n" for e in history))
 
 
@@ -220,16 +215,15 @@ class _Objective:
         self.A, self.b = mirrored_code_map(m.tex_mean, m.tex_basis)
         self.cameras = targets.cameras
 
-    def target_cameras(self, batch: SampleBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def target_cameras(self, batch: SampleBatch) -> NDCCameras:
         """The fitted cameras of a batch of photo crops, moved into their windows (:func:`learn.data.target_cameras`)."""
         return target_cameras([self.cameras[r] for r in batch.rows.tolist()], batch.windows, batch.mirrored,
                               batch.angles, device=self.device)
 
-    def __call__(self, net: AmortizedNet, batch: SampleBatch, cameras: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, dict]:
-        """Loss of a batch whose target NDC cameras are ``cameras`` = (s (B,), t (B, 2), q (B, 4))."""
+    def __call__(self, net: AmortizedNet, batch: SampleBatch, cameras: NDCCameras) -> tuple[torch.Tensor, dict]:
+        """Loss of a batch whose (B,) target NDC cameras are ``cameras``."""
         cfg, dec = self.cfg, self.dec
         rows, mir = batch.rows, batch.mirrored
-        s_t, t_t, q_t = cameras
         pred = net(batch.images)
         tex_rows = batch.texture_rows
         coef_t, res_t, code_t = self.coef[rows], self.residual[rows], self.code[tex_rows]
@@ -246,7 +240,7 @@ class _Objective:
             "shape": vertex_loss(V, V_t),
             "code": coefficient_loss(pred.tex_code, code_t),
             "uv": uv_loss(uv, uv_t),
-            "cam": camera_loss(pred.s, pred.t, pred.q, s_t, t_t, q_t),
+            "cam": camera_loss(pred.cameras, cameras),
         }
         total = (cfg.w_coef * terms["coef"] + cfg.w_shape * terms["shape"] + cfg.w_code * terms["code"]
                  + cfg.w_uv * terms["uv"] + cfg.w_cam * terms["cam"])
@@ -255,10 +249,10 @@ class _Objective:
             r = slice(0, cfg.render_samples if cfg.render_samples > 0 else len(rows))
             R = cfg.render_size
             img_r, msk_r = resize_batch(batch.images[r], batch.masks[r], R)
-            cam = (pred.s[r], pred.t[r], pred.q[r])
+            cam = pred.cameras[r]
             if not cfg.render_camera_grad:
-                cam = tuple(x.detach() for x in cam)
-            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, *cam, R)
+                cam = cam.detach()
+            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, cam, R)
             n_r = alpha.shape[0]
             pad = total.new_zeros(len(rows) - n_r)
             scale = len(rows) / n_r  # so the batch mean weighs the rendered samples as the whole batch
@@ -268,7 +262,7 @@ class _Objective:
                 terms["pixel"] = torch.cat((pixel_l1_loss(rgb, img_r.permute(0, 2, 3, 1), msk_r) * scale, pad))
                 total = total + cfg.w_pixel * terms["pixel"]
         with torch.no_grad():
-            terms["rot_err"] = rotation_error_deg(pred.q.detach(), q_t)
+            terms["rot_err"] = rotation_error_deg(pred.q.detach(), cameras.q)
         return total.mean(), {k: v.detach() for k, v in terms.items()}
 
 
@@ -321,7 +315,7 @@ def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, ma
         b = bank.sample(rows, NO_AUGMENTATION, device=device)
         pred = net(on_white(b.images, b.masks) if masked else b.images)
         gt = [gt_cams[bank.ids[r]] for r in rows.tolist()]
-        _, _, q_gt = target_cameras(gt, b.windows, b.mirrored, device=device)
+        q_gt = target_cameras(gt, b.windows, b.mirrored, device=device).q
         errs.append(rotation_error_deg(pred.q, q_gt).cpu())
     net.train()
     e = torch.cat(errs)
@@ -330,12 +324,12 @@ def _evaluate_split(net: AmortizedNet, bank: CropBank, gt_cams: dict, device, ma
 
 def sample_photos_and_views(bank: CropBank, rows: torch.Tensor, aug: Augmentation, mask_input: float,
                             novel: NovelViews | None, n_views: int, generator: torch.Generator | None = None,
-                            device=None) -> tuple[SampleBatch, SampleBatch | None, tuple[torch.Tensor, ...] | None]:
+                            device=None) -> tuple[SampleBatch, SampleBatch | None, NDCCameras | None]:
     """One training batch: augmented photo crops of ``rows`` (whitened with probability ``mask_input``, see
     :func:`mask_inputs`) and ``n_views`` random novel views (none when ``novel`` is None).
 
     Returns:
-        photos; views or None; the views' target cameras (s (V,), t (V, 2), q (V, 4)) or None.
+        photos; views or None; the views' (V,) target cameras or None.
     """
     photos = mask_inputs(bank.sample(rows, aug, generator, device=device), mask_input, generator)
     if novel is None or n_views <= 0:
@@ -437,15 +431,14 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
             # photos at twice the sample resolution, so the texels read detail finer than a sample's pixel
             photos = CropBank(col, targets.ids, 2 * cfg.size, cfg.padding, margin=0.0)
             unmirrored = torch.zeros(len(photos), dtype=torch.bool)
-            s_ph, t_ph, q_ph = target_cameras(targets.cameras, photos.nominal, unmirrored)
-            face_textures = instance_photo_textures(dec, inst.coef, inst.residual, inst.tex_code, s_ph, t_ph, q_ph,
+            face_textures = instance_photo_textures(dec, inst, target_cameras(targets.cameras, photos.nominal, unmirrored),
                                                     photos.images, photos.masks)
         # views of the fitted shapes and of model samples are drawn alike: only the shapes and generators differ
-        render = functools.partial(render_novel_views, dec, tex_code=inst.tex_code, q_fitted=q_fit,
-                                   per_instance=cfg.novel_views, size=cfg.size, padding=cfg.padding,
-                                   augmentation=aug, turn_deg=cfg.novel_turn_deg, tilt_deg=cfg.novel_tilt_deg,
-                                   progress=progress, face_textures=face_textures,
-                                   texture_swap=cfg.novel_texture_swap)
+        settings = NovelViewSettings(per_instance=cfg.novel_views, size=cfg.size, padding=cfg.padding, augmentation=aug,
+                                     turn_deg=cfg.novel_turn_deg, tilt_deg=cfg.novel_tilt_deg,
+                                     texture_swap=cfg.novel_texture_swap)
+        render = functools.partial(render_novel_views, dec, tex_code=inst.tex_code, q_fitted=q_fit, settings=settings,
+                                   progress=progress, face_textures=face_textures)
         novel = render(inst.coef, inst.residual, generator=torch.Generator().manual_seed(cfg.seed + 7))
         if cfg.novel_shapes > 0:
             gen = torch.Generator().manual_seed(cfg.seed + 11)
@@ -527,7 +520,7 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                                                                  n_views, gen, dev)
             cameras = objective.target_cameras(batch)
             if views is not None:
-                batch, cameras = concat_batches(batch, views), tuple(torch.cat(x) for x in zip(cameras, view_cameras))
+                batch, cameras = concat_batches(batch, views), NDCCameras.cat([cameras, view_cameras])
             loss, terms = objective(ddp, batch, cameras)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -586,7 +579,6 @@ def train_amortized(run_dir: str | Path, collection_dir: str | Path | None = Non
                       "epoch": 0, "run": str(run)}, out / "weights.pt")
     summary = {"out": str(out), "epochs": cfg.epochs, "instances": len(bank), "seconds": round(time.time() - t_start, 1),
                "last": history[-1] if history else None}
-    from fitter.results.outputs import finite_json
     atomic.write_json(out / "summary.json", finite_json(summary), indent=2)
     return summary
 

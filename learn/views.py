@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deformable.cameras import CropTransform, PixelCamera, matrix_to_quat, quat_from_axis_angle, quat_to_matrix
+from deformable.cameras import CropTransform, NDCCameras, PixelCamera, matrix_to_quat, quat_from_axis_angle, quat_to_matrix
 
 from .decoder import MeshDecoder
 
@@ -32,11 +32,11 @@ def render_rgba(decoder: MeshDecoder, verts: np.ndarray, uv: np.ndarray, s: floa
     dev = decoder.device
     v = torch.as_tensor(np.asarray(verts), dtype=torch.float32, device=dev)[None]
     tex = torch.as_tensor(np.asarray(uv), dtype=torch.float32, device=dev).permute(2, 0, 1)[None]
-    st = torch.tensor([float(s)], dtype=torch.float32, device=dev)
-    tt = torch.as_tensor(np.asarray(t, dtype=np.float32), device=dev).reshape(1, 2)
-    qt = torch.as_tensor(np.asarray(q, dtype=np.float32), device=dev).reshape(1, 4)
+    cam = NDCCameras(torch.tensor([float(s)], dtype=torch.float32, device=dev),
+                     torch.as_tensor(np.asarray(t, dtype=np.float32), device=dev).reshape(1, 2),
+                     torch.as_tensor(np.asarray(q, dtype=np.float32), device=dev).reshape(1, 4))
     sig = sigma if sigma is not None else 0.25 * (2.0 / size) ** 2  # an edge about a quarter pixel wide
-    alpha, rgb = decoder.render(v, tex, st, tt, qt, size, sigma=sig, cull_backfaces=False)
+    alpha, rgb = decoder.render(v, tex, cam, decoder.settings(size, sigma=sig, cull_backfaces=False))
     return torch.cat((rgb[0], alpha[0, ..., None]), dim=-1).clamp(0, 1).cpu().numpy()
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -27,10 +28,11 @@ from deformable.cameras import PixelCamera, quat_from_axis_angle, quat_to_matrix
 from fitter.config import FitConfig
 from fitter.model import InstanceState, MorphableModel
 from fitter.multiplex import Multiplex
-from fitter.optimize import CollectionFitter, FitState
+from fitter.optimize import CollectionFitter
+from fitter.state import FitState
 
-__all__ = ["zflip_camera", "hypotheses_around", "fit_state_from_cameras", "test_time_config", "refine_config",
-           "refine_instances"]
+__all__ = ["zflip_camera", "hypotheses_around", "fit_state_from_cameras", "test_time_config", "Refinement",
+           "refine_config", "refine_instances"]
 
 
 def zflip_camera(cam: PixelCamera) -> PixelCamera:
@@ -117,26 +119,45 @@ def test_time_config(base: FitConfig, **overrides) -> FitConfig:
     return dataclasses.replace(base, freeze_shared=True, **overrides)
 
 
-def refine_config(base: FitConfig, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
-                  **overrides) -> FitConfig:
-    """Refinement from predictions: the RUN's schedule cut to ``rounds``, model frozen, no restarts.
+@dataclass(frozen=True)
+class Refinement:
+    """How predictions are refined by the fitter (:func:`refine_instances`).
+
+    Attributes:
+        rounds, passes: refinement rounds and passes per round (one gradient step per instance each pass; None:
+            the RUN's ``passes_per_round``).
+        hypotheses: K hypotheses in all.
+        predicted: how many of them come from the prediction (:func:`hypotheses_around`: it, its twin, turns of
+            +-``spread`` degrees, ...; at most K); the rest are the best cells of a fresh grid multiplex.
+        spread: degrees between the predicted hypotheses' turns.
+    """
+
+    rounds: int = 2
+    passes: int | None = None
+    hypotheses: int = 4
+    predicted: int = 2
+    spread: float = 45.0
+
+
+def refine_config(base: FitConfig, refinement: Refinement, **overrides) -> FitConfig:
+    """Refinement from predictions: the RUN's schedule cut to ``refinement.rounds``, model frozen, no restarts.
 
     A refinement longer than the RUN's coarse stage keeps it (``hypotheses`` at the coarse resolution, pruned to
     the RUN's ``prune_to`` after ``prune_round`` rounds); a shorter one starts at the final resolution.
     """
-    rounds = int(rounds)
-    kw = dict(freeze_shared=True, rounds=rounds, restarts=False, prune_to=min(base.prune_to, int(hypotheses)),
+    rounds = int(refinement.rounds)
+    kw = dict(freeze_shared=True, rounds=rounds, restarts=False,
+              prune_to=min(base.prune_to, int(refinement.hypotheses)),
               prune_round=base.prune_round if rounds > base.prune_round else 0)
-    if passes is not None:
-        kw["passes_per_round"] = int(passes)
+    if refinement.passes is not None:
+        kw["passes_per_round"] = int(refinement.passes)
     kw.update(overrides)
     return dataclasses.replace(base, **kw)
 
 
 def refine_instances(template, model: MorphableModel, data, base_config: FitConfig, cameras: list[PixelCamera],
-                     instances: InstanceState, rounds: int = 2, hypotheses: int = 4, passes: int | None = None,
-                     spread: float = 45.0, predicted: int = 2, device="cpu", progress: bool = False,
-                     gt_q: torch.Tensor | None = None) -> tuple[CollectionFitter, FitState]:
+                     instances: InstanceState, refinement: Refinement = Refinement(), device="cpu",
+                     progress: bool = False, gt_q: torch.Tensor | None = None) -> tuple[CollectionFitter, FitState]:
     """Amortised initialisation + refinement: fit prepared instances starting from predictions, model frozen.
 
     The multiplex holds ``predicted`` hypotheses from :func:`hypotheses_around` (the prediction, its twin, ...)
@@ -150,21 +171,20 @@ def refine_instances(template, model: MorphableModel, data, base_config: FitConf
         base_config: the RUN's :class:`FitConfig`.
         cameras: one predicted pixel camera per instance.
         instances: predicted codes (coef (N, M), residual (N, P+L, 3), tex_code (N, Mt)).
-        rounds, passes: refinement rounds and passes per round (one gradient step per instance each pass).
-        hypotheses: K hypotheses in all.
-        predicted: how many of them come from the prediction (default: it and its twin; at most K).
+        refinement: rounds, passes and hypotheses of the refinement.
         gt_q: optional (N, 4) ground-truth rotations, for the fitter's per-round log only.
     Returns:
         (fitter, final state).
     """
-    if predicted < 1:
-        raise ValueError(f"at least one hypothesis must come from the prediction, got {predicted}")
-    predicted = min(int(predicted), hypotheses)
-    cfg = refine_config(base_config, rounds=rounds, hypotheses=hypotheses, passes=passes)
+    hypotheses = refinement.hypotheses
+    if refinement.predicted < 1:
+        raise ValueError(f"at least one hypothesis must come from the prediction, got {refinement.predicted}")
+    predicted = min(int(refinement.predicted), hypotheses)
+    cfg = refine_config(base_config, refinement)
     frozen = MorphableModel(model.mean.detach().clone(), model.basis.detach().clone(), model.basis.shape[0],
                             model.tex_mean.detach().clone(), model.tex_basis.detach().clone()).to(device)
     fitter = CollectionFitter(template, data, cfg, device=device, progress=progress, gt_q=gt_q)
-    state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, predicted, spread) for c in cameras],
+    state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, predicted, refinement.spread) for c in cameras],
                                    instances)
     if hypotheses > predicted:
         grid = fitter.initial_state(model=frozen)

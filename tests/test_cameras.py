@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import (CropTransform, PixelCamera, azelcr_from_quat, base_quaternion, flip_camera,
-                                matrix_to_quat, multiplex_grid, project, quat_conjugate, quat_from_azelcr, quat_mul,
+from deformable.cameras import (CropTransform, NDCCameras, PixelCamera, azelcr_from_quat, base_quaternion,
+                                matrix_to_quat, multiplex_grid, quat_conjugate, quat_from_azelcr, quat_mul,
                                 quat_to_matrix, random_rotation_quats, rotation_error_deg, viewpoint_azel)
 
 
@@ -72,8 +72,8 @@ def test_flip_camera_mirrors_the_image_of_the_mirrored_object():
     q = random_rotation_quats(1, g, dtype=torch.float64)
     s, t = torch.tensor([0.7], dtype=torch.float64), torch.tensor([[0.1, -0.2]], dtype=torch.float64)
     M = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
-    a = project(X, s, t, q)
-    b = project(X * M, *flip_camera(s, t, q))
+    a = NDCCameras(s, t, q).project(X)
+    b = NDCCameras(s, t, q).flipped().project(X * M)
     assert torch.allclose(b[..., 0], -a[..., 0], atol=1e-12)   # image mirrored left-right
     assert torch.allclose(b[..., 1:], a[..., 1:], atol=1e-12)   # rows and depth unchanged
     cam = PixelCamera(quat_to_matrix(q[0]).numpy(), 3.0, np.array([40.0, 30.0]))
@@ -89,7 +89,8 @@ def test_crop_camera_conversion_is_exact():
     X = np.random.default_rng(0).normal(size=(20, 3))
     pix = cam.project(X)[:, :2]
     s, t, qq = crop.camera_to_ndc(cam)
-    ndc = project(torch.as_tensor(X)[None], torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(qq)[None])[0]
+    ndc = NDCCameras(torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(qq)[None]).project(torch.as_tensor(X)[None])
+    ndc = ndc[0]
     crop_px = (ndc[:, :2].numpy() + 1.0) * crop.size / 2.0
     assert np.allclose(crop_px, crop.to_crop(pix), atol=1e-9)
     back = crop.camera_from_ndc(s, t, qq)

@@ -132,13 +132,14 @@ def test_shard_bounds_split_evenly_and_refuse_more_ranks_than_instances():
 
 
 def test_slice_and_concatenate_a_state_round_trip():
+    from deformable.cameras import NDCCameras
     from fitter.model import InstanceState
     from fitter.multiplex import Multiplex
-    from fitter.optimize import FitState
+    from fitter.state import FitState
     from fitter.results.outputs import _cat_rows, slice_state
     from fitter.row_adam import RowAdam
     n, K = 5, 3
-    mp = Multiplex.from_cameras(torch.rand(n, K), torch.rand(n, K, 2), torch.rand(n, K, 4))
+    mp = Multiplex.from_cameras(NDCCameras(torch.rand(n, K), torch.rand(n, K, 2), torch.rand(n, K, 4)))
     inst = InstanceState(coef=torch.rand(n, 2), residual=torch.rand(n, 7, 3), tex_code=torch.rand(n, 2))
     opt = RowAdam((n, K, 3), 0.1)
     opt.m.uniform_()

@@ -117,7 +117,7 @@ def test_restarts_move_collapsed_hypotheses_and_the_local_stage_lowers_their_los
         mp.mask_loss[:, 0], mp.mask_loss[:, 1] = 0.1, 0.2     # ... which is better
         mp.mask_loss[:, 2:] = 0.15
         before = mp.q.clone()
-        events = restart_hypotheses(fitter, state, size=32, seed=0)
+        events = restart_hypotheses(state, fitter.at_size(32), cfg, fitter.faces, fitter.texel_uv, fitter.sym, seed=0)
         assert len(events) == 4 and all(e["reason"] == "collapsed" and e["accepted"] for e in events)
         for e in events:
             n, k = e["instance"], e["hypothesis"]
@@ -171,7 +171,7 @@ def test_hypotheses_are_weighed_by_the_category_texture_when_asked(collection, c
     code = torch.zeros_like(inst.tex_code) if category else inst.tex_code
     with torch.no_grad():
         ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, code, None), fitter.texel_uv)
-        _, lp, _ = fitter._hypothesis_losses(verts, mp.s, mp.t, mp.q, ft[:, None].expand(n, mp.k, -1, -1, -1),
+        _, lp, _ = fitter._hypothesis_losses(verts, mp.cameras, ft[:, None].expand(n, mp.k, -1, -1, -1),
                                              fitter.at_size(32), rows, 32, False)
     torch.testing.assert_close(mp.pixel_loss, lp, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(mp.weights, softmin_weights(mp.mask_loss, lp, cfg.softmin_peakiness), atol=1e-5,
@@ -186,6 +186,8 @@ def test_the_initialisation_renders_a_coarser_level_where_faces_are_sub_pixel():
     from deformable.template import icosphere, load_template
     from deformable.io import save_obj
     from fitter.losses import soft_iou
+    from deformable.cameras import NDCCameras
+    from deformable.rasterizer import RenderSettings
     from fitter.multiplex import render_hypotheses
     from fitter.optimize import CollectionFitter
 
@@ -206,14 +208,12 @@ def test_the_initialisation_renders_a_coarser_level_where_faces_are_sub_pixel():
     assert fitter.init_faces(32) is fitter.faces
     verts = torch.as_tensor(tmpl.verts, dtype=torch.float32)[None].expand(8, -1, -1)
     q = torch.nn.functional.normalize(torch.randn(8, 1, 4, generator=torch.Generator().manual_seed(0)), dim=-1)
-    s, t = torch.full((8, 1), 0.7), torch.zeros(8, 1, 2)
-    sig = cfg.sigma * 16
+    cams = NDCCameras(torch.full((8, 1), 0.7), torch.zeros(8, 1, 2), q)
     # front faces only, as when this test was written (render_hypotheses culled by default then): a closed
     # mesh's outline, which is what the two levels must share
-    cull = True
-    full, _ = render_hypotheses(verts, fitter.faces, s, t, q, 32, sig, cfg.gamma, cull_backfaces=cull)
-    coarse, _ = render_hypotheses(verts, torch.as_tensor(fitter._init_faces[2]), s, t, q, 32, sig, cfg.gamma,
-                                  cull_backfaces=cull)
+    settings = RenderSettings(32, cfg.sigma * 16, cfg.gamma, cull_backfaces=True)
+    full, _ = render_hypotheses(verts, fitter.faces, cams, settings)
+    coarse, _ = render_hypotheses(verts, torch.as_tensor(fitter._init_faces[2]), cams, settings)
     # the same outline; the soft edge is a little thinner (fewer faces add up in SoftRas's aggregate)
     assert float(soft_iou((coarse[:, 0] > 0.5).float(), (full[:, 0] > 0.5).float()).min()) > 0.93
     assert float((coarse - full).abs().mean()) < 0.05

@@ -166,7 +166,7 @@ def test_grow_basis_without_residuals_activates_the_initial_mode():
 
 
 def test_offset_cameras_identity_at_zero_and_rotate_by_the_offset_angle():
-    from deformable.cameras import random_rotation_quats
+    from deformable.cameras import NDCCameras, random_rotation_quats
     from fitter.multiplex import offset_cameras
 
     g = torch.Generator().manual_seed(5)
@@ -174,19 +174,21 @@ def test_offset_cameras_identity_at_zero_and_rotate_by_the_offset_angle():
     s, t = torch.rand(2, 3, dtype=torch.float64) + 0.5, torch.randn(2, 3, 2, dtype=torch.float64)
     z3, z2, z1 = torch.zeros(2, 3, 3, dtype=torch.float64), torch.zeros(2, 3, 2, dtype=torch.float64), \
         torch.zeros(2, 3, dtype=torch.float64)
-    s0, t0, q0 = offset_cameras(s, t, q, z3, z2, z1)
+    c0 = offset_cameras(NDCCameras(s, t, q), z3, z2, z1)
+    s0, t0, q0 = c0.s, c0.t, c0.q
     assert torch.equal(s0, s) and torch.equal(t0, t) and torch.allclose(q0, q, atol=1e-15)
     d_rot = torch.randn(2, 3, 3, generator=g, dtype=torch.float64) * 0.3
     d_trans = torch.randn(2, 3, 2, generator=g, dtype=torch.float64)
     d_scale = torch.randn(2, 3, generator=g, dtype=torch.float64)
-    s1, t1, q1 = offset_cameras(s, t, q, d_rot, d_trans, d_scale)
+    c1 = offset_cameras(NDCCameras(s, t, q), d_rot, d_trans, d_scale)
+    s1, t1, q1 = c1.s, c1.t, c1.q
     torch.testing.assert_close(s1, s * torch.exp(d_scale))
     torch.testing.assert_close(t1, t + d_trans)
     torch.testing.assert_close(rotation_error_deg(q1, q), torch.rad2deg(d_rot.norm(dim=-1)))
 
 
 def test_silhouette_matched_cameras_recover_the_roll_scale_and_translation_of_a_tilted_view():
-    from deformable.cameras import multiplex_grid, project, quat_from_azelcr, quat_mul
+    from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, quat_mul
     from deformable.rasterizer import soft_rasterize
     from deformable.template import icosphere
     from fitter.multiplex import silhouette_matched_cameras
@@ -201,7 +203,7 @@ def test_silhouette_matched_cameras_recover_the_roll_scale_and_translation_of_a_
     zero = torch.zeros(3)
     q_true = quat_mul(quat_from_azelcr(zero, zero, roll), q[k])
     s_true, t_true = torch.tensor([0.6, 0.4, 0.5]), torch.tensor([[0.1, -0.2], [-0.3, 0.1], [0.0, 0.2]])
-    masks = (soft_rasterize(project(verts[None].expand(3, -1, -1), s_true, t_true, q_true), faces, 64,
+    masks = (soft_rasterize(NDCCameras(s_true, t_true, q_true).project(verts[None].expand(3, -1, -1)), faces, 64,
                             sigma=1e-5).alpha > 0.5).float()                  # binary, as a user's masks
     s, t, q_n, score = silhouette_matched_cameras(verts, faces, q, masks)
     rows = torch.arange(3)

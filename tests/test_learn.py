@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import (PixelCamera, base_quaternion, flip_camera, quat_from_azelcr,
+from deformable.cameras import (NDCCameras, PixelCamera, base_quaternion, quat_from_azelcr,
                                 quat_mul, quat_to_matrix,
                                 random_rotation_quats, rotation_error_deg)
 from deformable.io import load_mesh, save_obj
@@ -28,6 +28,7 @@ from fitter.model import InstanceState, MorphableModel
 from learn.data import NO_AUGMENTATION, Augmentation, CropBank, mirrored_code_map, target_cameras
 from learn.encoder import Encoder
 from learn.losses import camera_loss, quaternion_loss
+from learn.novel_views import NovelViewSettings, render_novel_views
 
 H_IMG, W_IMG = 96, 128
 N_INST, N_TEST = 8, 2
@@ -178,8 +179,10 @@ def test_quaternion_loss_is_sign_invariant_and_zero_only_for_the_same_rotation()
     assert torch.all(quaternion_loss(small, q) > 0)
     # camera loss adds the squared scale / translation error and is sign invariant too
     s, t = torch.rand(64, dtype=torch.float64), torch.rand(64, 2, dtype=torch.float64)
-    torch.testing.assert_close(camera_loss(s, t, q, s, t, -q), torch.zeros(64, dtype=torch.float64), atol=1e-12, rtol=0)
-    torch.testing.assert_close(camera_loss(s + 0.3, t, q, s, t, q), torch.full((64,), 0.09 / 3, dtype=torch.float64))
+    torch.testing.assert_close(camera_loss(NDCCameras(s, t, q), NDCCameras(s, t, -q)), torch.zeros(64, dtype=torch.float64),
+                               atol=1e-12, rtol=0)
+    torch.testing.assert_close(camera_loss(NDCCameras(s + 0.3, t, q), NDCCameras(s, t, q)),
+                               torch.full((64,), 0.09 / 3, dtype=torch.float64))
 
 
 @pytest.mark.parametrize("size", [128, 64, 256])
@@ -235,7 +238,8 @@ def test_mirror_average_returns_a_mirror_consistent_prediction_and_the_rotation_
                       tex_code=torch.randn(B, 2, generator=g), tex_residual=torch.randn(B, 3, 8, 16, generator=g),
                       s=torch.rand(B, generator=g) + 0.5, t=torch.randn(B, 2, generator=g), q=q)
     # the exact mirror image's prediction (its quaternion of the opposite sign) averages back to the prediction
-    fs, ft, fq = flip_camera(pred.s, pred.t, pred.q)
+    f = pred.cameras.flipped()
+    fs, ft, fq = f.s, f.t, f.q
     mirrored = Prediction(coef=pred.coef, residual=pred.residual, tex_code=pred.tex_code @ A.T + b,
                           tex_residual=pred.tex_residual.flip(-1), s=fs, t=ft, q=-fq)
     avg = mirror_average(pred, mirrored, (A, b))
@@ -244,7 +248,7 @@ def test_mirror_average_returns_a_mirror_consistent_prediction_and_the_rotation_
     assert float(rotation_error_deg(avg.q, pred.q).max()) < 1e-2
     # a disagreeing mirror estimate: the rotation lands halfway between the two estimates
     q2 = random_rotation_quats(B, g)
-    s2, t2, fq2 = flip_camera(pred.s, pred.t, q2)
+    fq2 = NDCCameras(pred.s, pred.t, q2).flipped().q
     avg = mirror_average(pred, dataclasses.replace(mirrored, q=fq2), (A, b))
     half = 0.5 * rotation_error_deg(pred.q, q2)
     torch.testing.assert_close(rotation_error_deg(avg.q, pred.q), half, atol=1e-2, rtol=1e-4)
@@ -264,25 +268,23 @@ def test_augmented_target_camera_projects_the_mesh_onto_the_augmented_mask(toy, 
     b = bank.sample(torch.arange(len(ids)), aug, torch.Generator().manual_seed(5))
     assert bool(b.mirrored.all()) == (mirror == 1.0) and bool(b.mirrored.any()) == (mirror == 1.0)
     assert (b.angles.abs() > math.radians(1)).any() == (rotate > 0)
-    s, t, q = target_cameras([toy["cams"][i] for i in ids], b.windows, b.mirrored, b.angles, dtype=torch.float64)
+    cams = target_cameras([toy["cams"][i] for i in ids], b.windows, b.mirrored, b.angles, dtype=torch.float64)
     faces = torch.as_tensor(toy["tmpl"].faces)
-    from deformable.cameras import project
     for k, i in enumerate(ids):
         v = torch.as_tensor(toy["verts"][i], dtype=torch.float64)[None]
         # the framing really moved: the window differs from the nominal crop
         assert abs(b.windows[k].side / bank.nominal[k].side - 1) > 1e-3 or abs(b.windows[k].x0 - bank.nominal[k].x0) > 1e-3
-        alpha = soft_rasterize(project(v, s[k:k + 1], t[k:k + 1], q[k:k + 1]).float(), faces, S, sigma=1e-6).alpha[0]
+        alpha = soft_rasterize(cams[k:k + 1].project(v).float(), faces, S, sigma=1e-6).alpha[0]
         mask = b.masks[k].numpy()
         assert _hard_iou(alpha.numpy(), mask) > 0.95, i
         if mirror:
             # the unreflected camera does not explain the mirrored crop (the test can fail)
-            s0, t0, q0 = flip_camera(s[k:k + 1], t[k:k + 1], q[k:k + 1])
-            wrong = soft_rasterize(project(v, s0, t0, q0).float(), faces, S, sigma=1e-6).alpha[0]
+            wrong = soft_rasterize(cams[k:k + 1].flipped().project(v).float(), faces, S, sigma=1e-6).alpha[0]
             assert _hard_iou(wrong.numpy(), mask) < 0.9
         if rotate and abs(float(b.angles[k])) > math.radians(8):
             # ... nor does the camera without the in-plane rotation
-            s1, t1, q1 = target_cameras([toy["cams"][i]], [b.windows[k]], b.mirrored[k:k + 1], None, torch.float64)
-            wrong = soft_rasterize(project(v, s1, t1, q1).float(), faces, S, sigma=1e-6).alpha[0]
+            unrolled = target_cameras([toy["cams"][i]], [b.windows[k]], b.mirrored[k:k + 1], None, torch.float64)
+            wrong = soft_rasterize(unrolled.project(v).float(), faces, S, sigma=1e-6).alpha[0]
             assert _hard_iou(wrong.numpy(), mask) < 0.93
 
 
@@ -303,25 +305,24 @@ def test_unaugmented_samples_are_the_nominal_crops(toy):
 @pytest.mark.parametrize("mirror", [0.0, 1.0])
 def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_crop(toy, mirror):
     from fitter.inputs.preprocess import mask_bbox
-    from learn.novel_views import render_novel_views
 
     dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S, pad = 64, 0.05
-    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, 2, S, pad, NO_AUGMENTATION,
-                               turn_deg=40.0, tilt_deg=15.0, generator=torch.Generator().manual_seed(0))
+    settings = NovelViewSettings(2, S, pad, NO_AUGMENTATION, turn_deg=40.0, tilt_deg=15.0)
+    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, settings,
+                               generator=torch.Generator().manual_seed(0))
     assert len(views) == 2 * len(toy["train"])
-    b, (s, t, q) = views.sample(torch.arange(len(views)), mirror, torch.Generator().manual_seed(1))
+    b, cams = views.sample(torch.arange(len(views)), mirror, torch.Generator().manual_seed(1))
     assert bool(b.mirrored.all()) == (mirror == 1.0)
     # the views are new viewpoints: none is a fitted camera of its own instance
-    assert float(rotation_error_deg(views.q, q_fit[views.rows]).min()) > 1.0
+    assert float(rotation_error_deg(views.cameras.q, q_fit[views.rows]).min()) > 1.0
     faces = torch.as_tensor(toy["tmpl"].faces)
-    from deformable.cameras import project
     V = dec.full_verts(inst.coef, inst.residual)
     for k in range(len(views)):
         r = int(b.rows[k])
-        alpha = soft_rasterize(project(V[r:r + 1], s[k:k + 1], t[k:k + 1], q[k:k + 1]), faces, S, sigma=1e-6).alpha[0]
+        alpha = soft_rasterize(cams[k:k + 1].project(V[r:r + 1]), faces, S, sigma=1e-6).alpha[0]
         mask = b.masks[k].numpy()
         assert _hard_iou(alpha.numpy(), mask) > 0.93, k
         # framed as square_crop frames a mask: the box's longer side spans S / (1 + 2 pad), centred
@@ -329,8 +330,7 @@ def test_novel_view_camera_projects_the_mesh_onto_the_view_and_frames_it_like_a_
         assert max(x2 - x1, y2 - y1) == pytest.approx(S / (1 + 2 * pad), abs=2.0)
         assert 0.5 * (x1 + x2) == pytest.approx(S / 2, abs=1.5) and 0.5 * (y1 + y2) == pytest.approx(S / 2, abs=1.5)
         if mirror:  # the unreflected camera does not explain the mirrored view
-            s0, t0, q0 = flip_camera(s[k:k + 1], t[k:k + 1], q[k:k + 1])
-            wrong = soft_rasterize(project(V[r:r + 1], s0, t0, q0), faces, S, sigma=1e-6).alpha[0]
+            wrong = soft_rasterize(cams[k:k + 1].flipped().project(V[r:r + 1]), faces, S, sigma=1e-6).alpha[0]
             assert _hard_iou(wrong.numpy(), mask) < 0.9
     # on white, like a masked photo crop
     assert float(b.images[:, :, :2, :2].min()) > 0.99
@@ -345,8 +345,7 @@ def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symm
     col = load_collection(toy["coll"])
     S = 128
     bank = CropBank(col, toy["train"], S, 0.05, margin=0.0)
-    s, t, q = target_cameras([toy["cams"][i] for i in toy["train"]], bank.nominal,
-                             torch.zeros(len(bank), dtype=torch.bool))
+    cams = target_cameras([toy["cams"][i] for i in toy["train"]], bank.nominal, torch.zeros(len(bank), dtype=torch.bool))
     V = dec.full_verts(inst.coef, inst.residual)
     true_ft = sample_face_textures(dec.textures(inst.tex_code), dec.texel_uv)
     grey = torch.full_like(true_ft, 0.5)
@@ -354,21 +353,22 @@ def test_photo_textures_reproduce_the_photo_and_complete_the_unseen_side_by_symm
     mirror = mirror_texel_map(torch.as_tensor(toy["tmpl"].verts), faces, 4)
     # the map is an involution that mirrors texel points
     assert bool((mirror[mirror] == torch.arange(len(mirror))).float().mean() > 0.99)
-    ft = photo_face_textures(V, faces, 4, s, t, q, bank.images.float() / 255, bank.masks.float() / 255, grey, mirror)
+    ft = photo_face_textures(V, faces, 4, cams, bank.images.float() / 255, bank.masks.float() / 255, grey, mirror)
     assert ft.shape == true_ft.shape
+    sharp = dec.settings(S, sigma=1e-6, cull_backfaces=False)
 
-    def err(tex, s_, t_, q_):
-        alpha, rgb = dec.render(V, None, s_, t_, q_, S, sigma=1e-6, cull_backfaces=False, face_textures=tex)
-        _, ref = dec.render(V, None, s_, t_, q_, S, sigma=1e-6, cull_backfaces=False, face_textures=true_ft)
+    def err(tex, cameras):
+        alpha, rgb = dec.render(V, None, cameras, sharp, face_textures=tex)
+        _, ref = dec.render(V, None, cameras, sharp, face_textures=true_ft)
         inner = (alpha > 0.99)[..., None].expand_as(rgb)
         return float((rgb - ref).abs()[inner].mean())
 
     # seen from its own camera, the photo-painted instance is the photo (the toy's photos are exact renders)
-    near, near_grey = err(ft, s, t, q), err(grey, s, t, q)
+    near, near_grey = err(ft, cams), err(grey, cams)
     assert near < 0.03 and near < 0.2 * near_grey, (near, near_grey)
     # under the flip camera (docs/conventions.md#reflection) the instance shows the side the photo did not: its
     # texels take the colours of their mirror texels, which is the truth for a symmetric texture, where the fallback is not
-    far, far_grey = err(ft, *flip_camera(s, t, q)), err(grey, *flip_camera(s, t, q))
+    far, far_grey = err(ft, cams.flipped()), err(grey, cams.flipped())
     assert far < 0.03 and far < 0.2 * far_grey, (far, far_grey)
 
 
@@ -391,22 +391,22 @@ def _objective_on_views(toy, dec, views, S, samples=None):
 
 def test_texture_swapped_views_show_the_donor_texture_and_train_f_towards_the_donor_code(toy):
     from deformable.uv import sample_face_textures
-    from learn.novel_views import render_novel_views
 
     dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     S = 32
-    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, 3, S, 0.05, NO_AUGMENTATION,
-                               generator=torch.Generator().manual_seed(0), texture_swap=1.0)
+    views = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit,
+                               NovelViewSettings(3, S, 0.05, NO_AUGMENTATION, texture_swap=1.0),
+                               generator=torch.Generator().manual_seed(0))
     swapped = views.tex_rows != views.rows
     assert int(swapped.sum()) >= len(views) // 2
     V = dec.full_verts(inst.coef[views.rows], inst.residual[views.rows])
     errs = {}
     for name, rows in (("donor", views.tex_rows), ("own", views.rows)):
         ft = sample_face_textures(dec.textures(inst.tex_code[rows]), dec.texel_uv)
-        alpha, rgb = dec.render(V, None, views.s, views.t, views.q, 2 * S, sigma=0.25 * (1.0 / S) ** 2,
-                                cull_backfaces=False, face_textures=ft)
+        alpha, rgb = dec.render(V, None, views.cameras, dec.settings(2 * S, 0.25 * (1.0 / S) ** 2, False),
+                                face_textures=ft)
         img = rgb * alpha[..., None] + (1.0 - alpha[..., None])
         img = torch.nn.functional.avg_pool2d(img.permute(0, 3, 1, 2), 2)
         errs[name] = (img - views.images.float() / 255).abs().mean(dim=(1, 2, 3))
@@ -435,7 +435,7 @@ def test_model_samples_have_the_fitted_coefficients_mean_and_covariance():
 
 
 def test_model_sample_views_show_the_drawn_shape_and_train_f_towards_it(toy):
-    from learn.novel_views import join_views, render_novel_views, sample_model_shapes
+    from learn.novel_views import join_views, sample_model_shapes
 
     dec = _decoder(toy["model"], toy["tmpl"])
     inst = toy["state"].instances
@@ -445,18 +445,17 @@ def test_model_sample_views_show_the_drawn_shape_and_train_f_towards_it(toy):
     gen = torch.Generator().manual_seed(0)
     coef_k, donors = sample_model_shapes(inst.coef, 3, gen)
     residual_k = inst.residual[donors]
-    fitted = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit, 1, S, 0.05, NO_AUGMENTATION,
-                                generator=gen)
-    sampled = render_novel_views(dec, coef_k, residual_k, inst.tex_code, q_fit, 2, S, 0.05, NO_AUGMENTATION,
-                                 generator=gen, texture_rows=donors)
+    fitted = render_novel_views(dec, inst.coef, inst.residual, inst.tex_code, q_fit,
+                                NovelViewSettings(1, S, 0.05, NO_AUGMENTATION), generator=gen)
+    sampled = render_novel_views(dec, coef_k, residual_k, inst.tex_code, q_fit,
+                                 NovelViewSettings(2, S, 0.05, NO_AUGMENTATION), generator=gen, texture_rows=donors)
     views = join_views([fitted, sampled], [0, N])
     assert len(views) == N + 6
     assert views.rows[N:].tolist() == [N, N, N + 1, N + 1, N + 2, N + 2]
     assert views.tex_rows[N:].tolist() == donors.repeat_interleave(2).tolist()
     # a sampled view is the drawn shape under its camera: its silhouette, re-rendered, matches
     V = dec.full_verts(coef_k, residual_k).repeat_interleave(2, dim=0)
-    alpha, _ = dec.render(V, None, views.s[N:], views.t[N:], views.q[N:], 2 * S, sigma=0.25 * (1.0 / S) ** 2,
-                          cull_backfaces=False)
+    alpha, _ = dec.render(V, None, views.cameras[N:], dec.settings(2 * S, 0.25 * (1.0 / S) ** 2, False))
     alpha = torch.nn.functional.avg_pool2d(alpha[:, None], 2)[:, 0]
     assert float((alpha - views.masks[N:].float() / 255).abs().max()) < 0.02
     # f's shape targets for those views are the drawn coefficients, its texture targets the donors' codes
@@ -494,13 +493,14 @@ def test_fit_state_from_cameras_round_trips_pixel_cameras(toy):
 
 def test_refinement_multiplex_holds_the_prediction_its_twin_and_grid_cells(toy):
     """Zero rounds: the multiplex is exactly what refinement starts from."""
-    from learn.warmstart import refine_instances
+    from learn.warmstart import Refinement, refine_instances
 
     fitter = toy["fitter"]
     cfg = dataclasses.replace(fitter.cfg, init_steps=(2, 1), grid=(4, 2))
     cams = [toy["cams"][i] for i in toy["train"]]
     inst = toy["state"].instances
-    _, state = refine_instances(toy["tmpl"], toy["model"], fitter.data, cfg, cams, inst, rounds=0, hypotheses=4)
+    _, state = refine_instances(toy["tmpl"], toy["model"], fitter.data, cfg, cams, inst,
+                                Refinement(rounds=0, hypotheses=4))
     mp = state.multiplex
     assert mp.k == 4
     torch.testing.assert_close(mp.weights, torch.full_like(mp.weights, 0.25))
@@ -511,7 +511,7 @@ def test_refinement_multiplex_holds_the_prediction_its_twin_and_grid_cells(toy):
     # the grid cells: distinct from each other (NMS off: top-2 of 8 refined cells) and not copies of g's camera
     assert float(rotation_error_deg(mp.q[:, 2], mp.q[:, 3]).min()) > 1e-3
     with pytest.raises(ValueError, match="at least one"):
-        refine_instances(toy["tmpl"], toy["model"], fitter.data, cfg, cams, inst, rounds=0, predicted=0)
+        refine_instances(toy["tmpl"], toy["model"], fitter.data, cfg, cams, inst, Refinement(rounds=0, predicted=0))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -559,7 +559,6 @@ def test_training_on_novel_views_lowers_their_rotation_error(toy, trained, tmp_p
 
 def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_views(toy):
     from learn.networks import AmortizedNet, NetConfig
-    from learn.novel_views import render_novel_views
     from learn.train import recalibrate_batchnorm
 
     col = load_collection(toy["coll"])
@@ -568,7 +567,7 @@ def test_batchnorm_recalibration_averages_over_the_training_mix_of_photos_and_vi
     inst = toy["state"].instances
     q_fit = torch.as_tensor(np.stack([toy["cams"][i].quaternion for i in toy["train"]]), dtype=torch.float32)
     views = render_novel_views(_decoder(toy["model"], toy["tmpl"]), inst.coef, inst.residual, inst.tex_code,
-                               q_fit, 2, 64, 0.05, aug, generator=torch.Generator().manual_seed(0))
+                               q_fit, NovelViewSettings(2, 64, 0.05, aug), generator=torch.Generator().manual_seed(0))
     torch.manual_seed(0)
     net = AmortizedNet(NetConfig(n_modes=2, n_free=int(toy["model"].mean.shape[0]), n_tex_modes=2, uv_size=(16, 32),
                                  size=64, width=8))

@@ -86,9 +86,9 @@ def test_crop_content_and_camera_are_exact(size):
 
     # cameras: the NDC camera of the crop projects the points onto the crop pixels showing them
     s, t, q = crop.camera_to_ndc(cam)
-    from deformable.cameras import project
-    ndc = project(torch.as_tensor(X), torch.tensor([s], dtype=torch.float64), torch.as_tensor(t)[None],
-                  torch.as_tensor(q)[None])[0, :, :2].numpy()
+    from deformable.cameras import NDCCameras
+    cam_ndc = NDCCameras(torch.tensor([s], dtype=torch.float64), torch.as_tensor(t)[None], torch.as_tensor(q)[None])
+    ndc = cam_ndc.project(torch.as_tensor(X))[0, :, :2].numpy()
     crop_px = (ndc + 1.0) * size / 2.0
     np.testing.assert_allclose(crop_px, crop.to_crop(P), atol=1e-9)
     np.testing.assert_allclose(_bilinear(out, crop_px), _f(P), atol=2e-5)

@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from deformable.cameras import flip_camera, project, quat_from_azelcr
+from deformable.cameras import NDCCameras, quat_from_azelcr
 from deformable.rasterizer import soft_rasterize, soft_rasterize_reference
 from deformable.texels import texel_barycentrics, texel_index
 from deformable import rasterizer as rz
@@ -114,7 +114,7 @@ def test_fast_matches_dense_reference_values_and_gradients():
 def test_many_chunks_over_several_workers_match_one_chunk(monkeypatch, shared_texture):
     monkeypatch.setenv("CMFIT_RASTERIZER", "torch")  # chunks and workers are the pure-torch path's
     X, faces, s, t, q = _sphere(B=3, subdivisions=2, seed=12)
-    verts = project(X, s, t, q)
+    verts = NDCCameras(s, t, q).project(X)
     g = torch.Generator().manual_seed(13)
     tex = torch.rand(1 if shared_texture else 3, faces.shape[0], 9, 3, generator=g, dtype=F64)
     wa = torch.randn(3, 32, 32, generator=g, dtype=F64)
@@ -192,7 +192,7 @@ def test_texel_lookup_matches_texels_module_inside_faces():
 # ----------------------------------------------------------------------------------------------------------------
 def test_uniform_texture_renders_that_colour_inside_and_black_outside():
     X, faces, s, t, q = _sphere(B=2, subdivisions=2)
-    verts = project(X, s, t, q)
+    verts = NDCCameras(s, t, q).project(X)
     colour = torch.tensor([0.2, 0.55, 0.9], dtype=F64)
     tex = colour.expand(2, faces.shape[0], 36, 3).contiguous()
     out = soft_rasterize(verts, faces, 48, sigma=1e-4, face_textures=tex)
@@ -210,9 +210,9 @@ def test_flip_camera_renders_the_mirror_image_of_the_mirrored_mesh():
     g = torch.Generator().manual_seed(6)
     tex = torch.rand(3, faces.shape[0], 9, 3, generator=g, dtype=F64)
     S = 40
-    a = soft_rasterize(project(X, s, t, q), faces, S, sigma=3e-4, face_textures=tex)
+    a = soft_rasterize(NDCCameras(s, t, q).project(X), faces, S, sigma=3e-4, face_textures=tex)
     Xm = X * torch.tensor([-1.0, 1.0, 1.0], dtype=F64)
-    b = soft_rasterize(project(Xm, *flip_camera(s, t, q)), faces, S, sigma=3e-4, face_textures=tex)
+    b = soft_rasterize(NDCCameras(s, t, q).flipped().project(Xm), faces, S, sigma=3e-4, face_textures=tex)
     assert float(a.alpha.max()) > 0.99
     assert torch.allclose(b.alpha, a.alpha.flip(-1), atol=1e-9)
     assert torch.allclose(b.rgb, a.rgb.flip(-2), atol=1e-9)
@@ -222,7 +222,7 @@ def test_flip_camera_renders_the_mirror_image_of_the_mirrored_mesh():
 
 def test_batch_equals_separate_calls():
     X, faces, s, t, q = _sphere(B=3, subdivisions=1, seed=7)
-    verts = project(X, s, t, q).requires_grad_()
+    verts = NDCCameras(s, t, q).project(X).requires_grad_()
     g = torch.Generator().manual_seed(8)
     tex = torch.rand(3, faces.shape[0], 4, 3, generator=g, dtype=F64).requires_grad_()
     whole = soft_rasterize(verts, faces, 24, sigma=5e-4, face_textures=tex)
@@ -243,7 +243,7 @@ def test_batch_equals_separate_calls():
 
 def test_float32_agrees_with_float64():
     X, faces, s, t, q = _sphere(B=2, subdivisions=2, seed=9)
-    v64 = project(X, s, t, q)
+    v64 = NDCCameras(s, t, q).project(X)
     a64 = soft_rasterize(v64, faces, 32).alpha
     a32 = soft_rasterize(v64.float(), faces, 32).alpha
     assert a32.dtype == torch.float32
@@ -292,13 +292,14 @@ def test_cuda_matches_cpu():
 
 def test_backface_culling_matches_reference_and_keeps_the_silhouette():
     import trimesh
-    from deformable.cameras import project, random_rotation_quats
+    from deformable.cameras import NDCCameras, random_rotation_quats
     from deformable.rasterizer import soft_rasterize, soft_rasterize_reference
     sphere = trimesh.creation.icosphere(1)
     v = torch.tensor(sphere.vertices, dtype=torch.float64)[None] * torch.tensor([0.6, 0.4, 0.5], dtype=torch.float64)
     f = torch.tensor(sphere.faces, dtype=torch.long)
     q = random_rotation_quats(2, torch.Generator().manual_seed(0), dtype=torch.float64)
-    proj = project(v.expand(2, -1, -1), torch.ones(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), q)
+    cams = NDCCameras(torch.ones(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), q)
+    proj = cams.project(v.expand(2, -1, -1))
     tex = torch.rand(2, f.shape[0], 1, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     full = soft_rasterize(proj, f, 24, sigma=1e-5, face_textures=tex)
     fast = soft_rasterize(proj, f, 24, sigma=1e-5, face_textures=tex, cull_backfaces=True)

@@ -12,7 +12,7 @@ import trimesh
 
 from deformable import rasterizer as rz
 from deformable import rasterizer_compiled as rc
-from deformable.cameras import project, random_rotation_quats
+from deformable.cameras import NDCCameras, random_rotation_quats
 
 if not rc.available():
     pytest.skip(f"compiled rasterizer unavailable: {rc.build_error()}", allow_module_level=True)
@@ -66,7 +66,7 @@ def sphere_views(B, subdivisions, dtype, seed=0, scale=0.8):
     v = v * (1 + 0.15 * torch.sin(3 * x) * torch.cos(2 * y) + 0.1 * torch.sin(4 * z))[:, None]
     v = v / v.norm(dim=-1).max()
     q = random_rotation_quats(B, torch.Generator().manual_seed(seed), dtype=F64)
-    verts = project(v, torch.full((B,), scale, dtype=F64), torch.zeros(B, 2, dtype=F64), q)
+    verts = NDCCameras(torch.full((B,), scale, dtype=F64), torch.zeros(B, 2, dtype=F64), q).project(v)
     return verts.to(dtype), torch.tensor(mesh.faces, dtype=torch.long)
 
 

@@ -13,7 +13,7 @@ import pytest
 import test_evaluate as TE  # the rotation and polygon-fill helpers of the small runs
 import torch
 
-from deformable.cameras import PixelCamera, multiplex_grid, quat_to_matrix, random_rotation_quats
+from deformable.cameras import NDCCameras, PixelCamera, matrix_to_quat, multiplex_grid, quat_to_matrix, random_rotation_quats
 from deformable.io import save_obj
 from deformable.symmetry import find_symmetry
 from deformable.template import icosphere
@@ -192,7 +192,7 @@ def test_render_area_of_a_framed_sphere():
     s, t = rep.frame_ndc_camera(V, R, fill=0.5)
     assert torch.allclose(t, torch.zeros(1, 2), atol=1e-6)
     S = 96
-    rgb, alpha = rep.render_meshes(V, torch.from_numpy(f), R, s, t, S, shade=True)
+    rgb, alpha = rep.render_meshes(V, torch.from_numpy(f), NDCCameras(s, t, matrix_to_quat(R)), S, shade=True)
     # a unit sphere at scale 0.5 covers pi 0.5^2 of the 4 NDC^2 image
     assert alpha.sum() / S ** 2 == pytest.approx(math.pi * 0.25 / 4.0, rel=0.02)
     assert rgb.shape == (1, S, S, 3) and np.allclose(rgb[0, 0, 0], 1.0)  # white background
@@ -210,9 +210,9 @@ def test_best_camera_render_matches_the_input_mask(fake):
         img = cv2.imread(str(fake["coll"] / "images" / f"{i}.png"))[:, :, ::-1] / 255.0
         mask = cv2.imread(str(fake["coll"] / "masks" / f"{i}.png"), cv2.IMREAD_GRAYSCALE) / 255.0
         _, msk, _, crop = prepare_sample(img, mask, size=64, padding=0.05)
-        s, t, _ = crop.camera_to_ndc(fake["gt"][i])
-        _, alpha = rep.render_meshes(shapes.verts[k:k + 1], shapes.faces, torch.as_tensor(fake["gt"][i].R)[None],
-                                     torch.tensor([s]), torch.as_tensor(t)[None], 64)
+        s, t, q = crop.camera_to_ndc(fake["gt"][i])
+        cam = NDCCameras(torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(q)[None])
+        _, alpha = rep.render_meshes(shapes.verts[k:k + 1], shapes.faces, cam, 64)
         a, m = alpha[0] > 0.5, msk > 0.5
         assert (a & m).sum() / (a | m).sum() > 0.9, i
 

@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from deformable.cameras import CropTransform, quat_to_matrix
 
-from .collection import Collection, CollectionError
+from .collection import Collection, CollectionError, IMAGE_EXTENSIONS, mask_grey_fraction
 
 log = logging.getLogger(__name__)
 
@@ -435,7 +435,6 @@ def prepare(
     """
     from tqdm.auto import tqdm
 
-    from .collection import IMAGE_EXTENSIONS, mask_grey_fraction
 
     if plausibility not in ("off", "skip", "warn"):
         raise ValueError(f"plausibility must be 'off', 'skip' or 'warn', got {plausibility!r}")

@@ -42,6 +42,8 @@ import numpy as np
 
 from deformable import atomic
 from deformable.cameras import PixelCamera, geodesic_deg, rotation_angle_deg
+from deformable.frame import frame_rotation as _frame_rotation, parse_axis
+from deformable.io import load_mesh, save_obj
 
 __all__ = [
     "P3D_TO_CMFIT",
@@ -367,7 +369,6 @@ def frame_rotation(left_right: str, back: str, up: str) -> np.ndarray:
     Raises:
         ValueError when two of the axes coincide or a name is unknown.
     """
-    from deformable.frame import frame_rotation as _frame_rotation, parse_axis
 
     axes = [np.abs(parse_axis(a)) for a in (left_right, back, up)]
     if np.linalg.matrix_rank(np.stack(axes)) < 3:
@@ -382,7 +383,6 @@ def write_reoriented_mesh(src: str | os.PathLike, dst: str | os.PathLike, P: np.
     Returns:
         dst as a Path.
     """
-    from deformable.io import load_mesh, save_obj
 
     verts, faces = load_mesh(src)
     dst = Path(dst)

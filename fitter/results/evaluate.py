@@ -47,6 +47,11 @@ import torch
 
 from deformable.cameras import PixelCamera
 from fitter.results import metrics
+from deformable.io import load_mesh as _load
+from deformable.rasterizer import soft_rasterize
+from fitter.inputs.collection import CollectionError, load_collection, read_cameras_json, read_mask
+from fitter.results.outputs import load_run_frame
+from fitter.inputs.keypoints import keypoint_transfer_pck, mask_box_size
 
 __all__ = ["EvaluationError", "load_evaluated_mesh", "render_silhouette", "resample_mask",
            "evaluate_run", "format_report"]
@@ -67,7 +72,6 @@ def load_evaluated_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         EvaluationError naming the file when it is missing, unreadable or holds no triangles.
     """
-    from deformable.io import load_mesh as _load
 
     try:
         return _load(path)
@@ -98,7 +102,6 @@ def render_silhouette(
     Returns:
         (round(H r / S), round(W r / S)) float32 alpha in [0, 1] ((H, W) at full resolution).
     """
-    from deformable.rasterizer import soft_rasterize
 
     H, W = int(image_hw[0]), int(image_hw[1])
     S = max(H, W)
@@ -145,7 +148,6 @@ def resample_mask(mask: np.ndarray, render_size: int | None = None) -> np.ndarra
 
 def _read_gt_mask(coll, id: str) -> np.ndarray:
     """(H, W) GT mask of the original image; folder collections read only the mask file, not the photo."""
-    from fitter.inputs.collection import read_mask
 
     path = getattr(coll, "mask_paths", {}).get(id)
     if getattr(coll, "layout", None) == "folder" and path is not None:
@@ -200,7 +202,6 @@ def evaluate_run(
         EvaluationError / fitter.inputs.collection.CollectionError naming the file for a missing or malformed run
         cameras.json or an unreadable collection.
     """
-    from fitter.inputs.collection import CollectionError, load_collection, read_cameras_json
 
     run_dir, collection_dir = Path(run_dir), Path(collection_dir)
     read_mesh = load_mesh_fn or load_evaluated_mesh
@@ -216,7 +217,6 @@ def evaluate_run(
 
     # Cameras
     gt_cams = {i: coll.cameras[i] for i in ids if i in coll.cameras}
-    from fitter.results.outputs import load_run_frame
     frame = load_run_frame(run_dir)
     out["cameras"] = (metrics.evaluate_cameras({i: pred[i] for i in ids if i in pred}, gt_cams, frame=frame)
                       if gt_cams else None)
@@ -293,7 +293,6 @@ def evaluate_run(
 
 def _box_size(coll, id: str, mask: np.ndarray) -> float:
     """max(w, h) of the PCK box: the annotated box where the collection has one (CUB), else the mask's."""
-    from fitter.inputs.keypoints import mask_box_size
 
     bb = getattr(coll, "bboxes", {}).get(id)
     if bb is not None:
@@ -304,7 +303,6 @@ def _box_size(coll, id: str, mask: np.ndarray) -> float:
 def _keypoint_pck(coll, ids: list[str], meshes: dict, cams: dict, box_sizes: dict, alpha: float,
                   skipped: dict) -> dict | None:
     """PCK over the ids with keypoints and a fitted mesh of the shared topology (module docstring), or None."""
-    from fitter.inputs.keypoints import keypoint_transfer_pck
 
     kps = getattr(coll, "keypoints", {}) or {}
     use = [i for i in ids if i in kps and i in meshes]

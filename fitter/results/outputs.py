@@ -32,7 +32,9 @@ from __future__ import annotations
 import json
 import logging
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,13 +45,16 @@ from deformable.frame import TemplateFrame
 from deformable.io import load_mesh, save_obj
 from deformable.transfer import bind_to_surface, interpolate, transfer
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
-from fitter.inputs.collection import read_cameras_json, write_cameras_json
+from fitter.inputs.collection import CollectionError, read_cameras_json, write_cameras_json
 from fitter.model import InstanceState, MorphableModel, instance_shapes, instance_textures
 from fitter.multiplex import Multiplex
-from fitter.optimize import FitState
+from fitter.state import FitState
+from deformable.symmetry import Symmetry
+from deformable.template import Template
 
-__all__ = ["save_checkpoint", "load_checkpoint", "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state",
-           "gather_state", "fit_fingerprint", "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run",
+__all__ = ["RunFiles", "read_run_files", "save_checkpoint", "load_checkpoint", "save_sharded_checkpoint",
+           "load_sharded_checkpoint", "slice_state", "gather_state", "fit_fingerprint", "instance_meshes",
+           "iter_instance_meshes", "pixel_cameras", "write_run",
            "load_run_model", "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file",
            "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes"]
 
@@ -525,7 +530,6 @@ def load_run_model(run_dir: str | Path, device="cpu"):
         FileNotFoundError when the file is missing, KeyError when it lacks an array, ValueError when the arrays
         disagree; each message names the file.
     """
-    from fitter.model import InstanceState, MorphableModel
     path = Path(run_dir) / "model" / "model.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing")
@@ -547,8 +551,6 @@ def load_run_model(run_dir: str | Path, device="cpu"):
 
 def load_run_template(run_dir: str | Path):
     """The (homogenised, symmetrised) template a RUN was fitted with, rebuilt from ``model/model.npz``."""
-    from deformable.symmetry import Symmetry
-    from deformable.template import Template
     z = np.load(Path(run_dir) / "model" / "model.npz")
     verts = z["template_verts"]
     sym = Symmetry(axis=int(z["sym_axis"]), n_verts=len(verts), plane=z["sym_plane"], left=z["sym_left"],
@@ -628,3 +630,96 @@ def write_file_meshes(out: Path, template, state, ids: list[str], config, write_
     meta["outputs_at"] = "working mesh, and the file's mesh carried by each fit (model/mean_file.obj, instances_file/)"
     atomic.write_json(out / "template.json", meta, indent=1)
     return info
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reading the RUN folder
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class RunFiles:
+    """What a RUN folder holds, each None when absent or unreadable (the reason is in ``notes``).
+
+    Attributes:
+        run_dir: the folder.
+        cameras: id -> best camera (pixel camera of the original image).
+        multiplex: id -> hypotheses ``{"R", "s", "t", "weight", "mask_loss", "pixel_loss"}``.
+        log: one dict per round from ``log.jsonl``.
+        metrics, summary, config, template: the JSON objects (``template.json``: the template's source and notes).
+        restarts: the restart events; skipped: the skipped instances.
+        notes: human-readable problems found while reading.
+    """
+
+    run_dir: Path
+    cameras: dict[str, PixelCamera] | None = None
+    multiplex: dict[str, list[dict]] | None = None
+    log: list[dict] | None = None
+    metrics: dict | None = None
+    summary: dict | None = None
+    config: dict | None = None
+    template: dict | None = None
+    restarts: list | None = None
+    skipped: list | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def _read_json(path: Path, notes: list[str], kind: type | tuple = (dict, list)) -> Any:
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        notes.append(f"{path.name}: unreadable ({e})")
+        return None
+    if not isinstance(data, kind):
+        notes.append(f"{path.name}: unexpected content ({type(data).__name__})")
+        return None
+    return data
+
+
+def read_run_files(run_dir: str | Path) -> RunFiles:
+    """Read the JSON files of a RUN folder without failing on missing or malformed ones."""
+
+    run = Path(run_dir)
+    rf = RunFiles(run_dir=run)
+    if (run / "cameras.json").is_file():
+        try:
+            rf.cameras = read_cameras_json(run / "cameras.json")
+        except CollectionError as e:
+            rf.notes.append(str(e))
+    else:
+        rf.notes.append("cameras.json: missing (no best cameras)")
+    mp = _read_json(run / "multiplex.json", rf.notes, dict)
+    if mp is not None:
+        good = {}
+        for k, hyps in mp.items():
+            if isinstance(hyps, list) and all(isinstance(h, dict) and "R" in h for h in hyps) and hyps:
+                good[str(k)] = hyps
+        if len(good) < len(mp):
+            rf.notes.append(f"multiplex.json: {len(mp) - len(good)} malformed entries ignored")
+        rf.multiplex = good
+    else:
+        rf.notes.append("multiplex.json: missing or unreadable (no multiplex scatter)")
+    if (run / "log.jsonl").is_file():
+        rows, bad = [], 0
+        for line in (run / "log.jsonl").read_text().splitlines():
+            if not line.strip():
+                continue
+            try:
+                e = json.loads(line)
+            except json.JSONDecodeError:
+                bad += 1
+                continue
+            if isinstance(e, dict):
+                rows.append(e)
+        if bad:
+            rf.notes.append(f"log.jsonl: {bad} unreadable lines ignored")
+        rf.log = rows
+    else:
+        rf.notes.append("log.jsonl: missing (no loss curves)")
+    rf.metrics = _read_json(run / "metrics.json", rf.notes, dict)
+    rf.summary = _read_json(run / "summary.json", rf.notes, dict)
+    rf.config = _read_json(run / "config.json", rf.notes, dict)
+    rf.template = _read_json(run / "template.json", rf.notes, dict)
+    rf.restarts = _read_json(run / "restarts.json", rf.notes, list)
+    rf.skipped = _read_json(run / "skipped.json", rf.notes, list)
+    return rf

@@ -36,16 +36,21 @@ import numpy as np
 import torch
 
 from deformable import atomic
-from deformable.cameras import PixelCamera, base_quaternion, quat_from_axis_angle, quat_from_azelcr, quat_mul, quat_to_matrix
+from deformable.cameras import (NDCCameras, PixelCamera, base_quaternion, matrix_to_quat, quat_from_axis_angle,
+                                quat_from_azelcr, quat_mul, quat_to_matrix)
 from deformable.frame import TemplateFrame
-from fitter.model import instance_textures
-from fitter.results.outputs import camera_from_file, load_run_frame
+from fitter.model import instance_shapes, instance_textures
+from fitter.results.outputs import (RunFiles, camera_from_file, load_run_frame, load_run_model, load_run_template,
+                                    read_run_files)
+from fitter.inputs.collection import CollectionError, load_collection
+from fitter.results.metrics import azel_from_rotations, rotation_errors
+from deformable.rasterizer import soft_rasterize
+from deformable.uv import face_texel_uv, sample_face_textures
+from fitter.inputs.preprocess import frame_camera, prepare_sample
 
 __all__ = [
-    "RunFiles",
     "FittedShapes",
     "write_report",
-    "read_run_files",
     "read_fitted_shapes",
     "multiplex_azel",
     "shape_pca",
@@ -66,98 +71,6 @@ NOVEL_TURNS_DEG = (90.0, 180.0)
 THREE_QUARTER_AZEL_DEG = (45.0, 20.0)  # grid azimuth, elevation (camera above) of the shape-mode view
 LIGHT_DIR = (-0.35, -0.55, -1.0)  # camera frame, towards the light: upper left, from the viewer's side
 AMBIENT = 0.45
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Reading the RUN folder
-# ----------------------------------------------------------------------------------------------------------------
-@dataclass
-class RunFiles:
-    """What a RUN folder holds, each None when absent or unreadable (the reason is in ``notes``).
-
-    Attributes:
-        run_dir: the folder.
-        cameras: id -> best camera (pixel camera of the original image).
-        multiplex: id -> hypotheses ``{"R", "s", "t", "weight", "mask_loss", "pixel_loss"}``.
-        log: one dict per round from ``log.jsonl``.
-        metrics, summary, config: the JSON objects.
-        restarts: the restart events; skipped: the skipped instances.
-        notes: human-readable problems found while reading.
-    """
-
-    run_dir: Path
-    cameras: dict[str, PixelCamera] | None = None
-    multiplex: dict[str, list[dict]] | None = None
-    log: list[dict] | None = None
-    metrics: dict | None = None
-    summary: dict | None = None
-    config: dict | None = None
-    restarts: list | None = None
-    skipped: list | None = None
-    notes: list[str] = field(default_factory=list)
-
-
-def _read_json(path: Path, notes: list[str], kind: type | tuple = (dict, list)) -> Any:
-    if not path.is_file():
-        return None
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        notes.append(f"{path.name}: unreadable ({e})")
-        return None
-    if not isinstance(data, kind):
-        notes.append(f"{path.name}: unexpected content ({type(data).__name__})")
-        return None
-    return data
-
-
-def read_run_files(run_dir: str | Path) -> RunFiles:
-    """Read the JSON files of a RUN folder without failing on missing or malformed ones."""
-    from fitter.inputs.collection import CollectionError, read_cameras_json
-
-    run = Path(run_dir)
-    rf = RunFiles(run_dir=run)
-    if (run / "cameras.json").is_file():
-        try:
-            rf.cameras = read_cameras_json(run / "cameras.json")
-        except CollectionError as e:
-            rf.notes.append(str(e))
-    else:
-        rf.notes.append("cameras.json: missing (no best cameras)")
-    mp = _read_json(run / "multiplex.json", rf.notes, dict)
-    if mp is not None:
-        good = {}
-        for k, hyps in mp.items():
-            if isinstance(hyps, list) and all(isinstance(h, dict) and "R" in h for h in hyps) and hyps:
-                good[str(k)] = hyps
-        if len(good) < len(mp):
-            rf.notes.append(f"multiplex.json: {len(mp) - len(good)} malformed entries ignored")
-        rf.multiplex = good
-    else:
-        rf.notes.append("multiplex.json: missing or unreadable (no multiplex scatter)")
-    if (run / "log.jsonl").is_file():
-        rows, bad = [], 0
-        for line in (run / "log.jsonl").read_text().splitlines():
-            if not line.strip():
-                continue
-            try:
-                e = json.loads(line)
-            except json.JSONDecodeError:
-                bad += 1
-                continue
-            if isinstance(e, dict):
-                rows.append(e)
-        if bad:
-            rf.notes.append(f"log.jsonl: {bad} unreadable lines ignored")
-        rf.log = rows
-    else:
-        rf.notes.append("log.jsonl: missing (no loss curves)")
-    rf.metrics = _read_json(run / "metrics.json", rf.notes, dict)
-    rf.summary = _read_json(run / "summary.json", rf.notes, dict)
-    rf.config = _read_json(run / "config.json", rf.notes, dict)
-    rf.restarts = _read_json(run / "restarts.json", rf.notes, list)
-    rf.skipped = _read_json(run / "skipped.json", rf.notes, list)
-    return rf
 
 
 @dataclass
@@ -202,8 +115,6 @@ def read_fitted_shapes(run_dir: str | Path) -> FittedShapes:
     Raises:
         FileNotFoundError / KeyError / ValueError naming the file when it is missing, lacks a key or disagrees.
     """
-    from fitter.model import instance_shapes
-    from fitter.results.outputs import load_run_model, load_run_template
 
     model, ids, inst = load_run_model(run_dir)
     tmpl = load_run_template(run_dir)
@@ -225,7 +136,6 @@ def multiplex_azel(multiplex: dict[str, list[dict]], ids: Sequence[str] | None =
     Returns:
         azel (H, 2) degrees (azimuth, elevation) and weights (H,) over all H hypotheses of the instances.
     """
-    from fitter.results.metrics import azel_from_rotations
 
     ids = list(multiplex) if ids is None else [i for i in ids if i in multiplex]
     Rs = [h["R"] for i in ids for h in multiplex[i]]
@@ -313,15 +223,15 @@ def lambert_shading(verts_cam: torch.Tensor, faces: torch.Tensor, ambient: float
     return ambient + (1.0 - ambient) * (n @ L).abs()
 
 
-def render_meshes(verts: torch.Tensor, faces: torch.Tensor, R: torch.Tensor, s: torch.Tensor, t: torch.Tensor,
-                  size: int, uv_images: torch.Tensor | None = None, sphere: torch.Tensor | None = None,
+def render_meshes(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, size: int,
+                  uv_images: torch.Tensor | None = None, sphere: torch.Tensor | None = None,
                   shade: bool | torch.Tensor = True, colour: Sequence[float] = (0.72, 0.74, 0.78),
                   chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Crisp renders over white of meshes seen by NDC cameras.
 
     Args:
         verts: (B, V, 3) object-frame vertices; faces: (F, 3) long.
-        R: (B, 3, 3), s: (B,), t: (B, 2): NDC cameras ``x = s (R X)_xy + t``, ``z = s (R X)_z``.
+        cameras: (B,) NDC cameras.
         size: render side in pixels.
         uv_images: (B, 3, H, W) UV textures in [0, 1] with ``sphere`` (V, 3) their sphere points; None: ``colour``.
         shade: multiply by :func:`lambert_shading`; a bool, or a (B,) bool tensor per mesh.
@@ -333,24 +243,22 @@ def render_meshes(verts: torch.Tensor, faces: torch.Tensor, R: torch.Tensor, s: 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _render_meshes(verts, faces, R, s, t, size, uv_images, sphere, shade, colour, chunk)
+        return _render_meshes(verts, faces, cameras, size, uv_images, sphere, shade, colour, chunk)
     finally:
         torch.set_num_threads(threads)
 
 
 @torch.no_grad()
-def _render_meshes(verts, faces, R, s, t, size, uv_images, sphere, shade, colour, chunk):
-    from deformable.rasterizer import soft_rasterize
-    from deformable.uv import face_texel_uv, sample_face_textures
+def _render_meshes(verts, faces, cameras, size, uv_images, sphere, shade, colour, chunk):
 
     faces = faces.long()
     texel_uv = face_texel_uv(sphere.float(), faces, TEXELS) if uv_images is not None else None
     rgbs, alphas = [], []
     for a in range(0, verts.shape[0], chunk):
         b = slice(a, a + chunk)
-        vc = torch.einsum("bij,bvj->bvi", R[b].float(), verts[b].float())
-        sb = s[b].float()[:, None, None]
-        ndc = torch.cat((sb * vc[..., :2] + t[b].float()[:, None], sb * vc[..., 2:]), -1)
+        cam = cameras[b].to(torch.float32)
+        vc = torch.einsum("bij,bvj->bvi", cam.rotations(), verts[b].float())   # camera frame, for the shading
+        ndc = cam.project(verts[b].float())
         if uv_images is not None:
             tex = sample_face_textures(uv_images[b].float(), texel_uv)  # (b, F, T*T, 3)
         else:
@@ -573,7 +481,6 @@ def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
     if collection_dir is None:
         notes.append("no collection given: no inputs and no ground truth")
         return gt
-    from fitter.inputs.collection import CollectionError, load_collection
     try:
         # only CUB benefits from loading one split (fewer .mat files); a folder collection loads lazily anyway
         hint = None if split in (None, "all") or not (Path(collection_dir) / "cachedir").is_dir() else split
@@ -593,7 +500,6 @@ def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
 
 
 def _section_viewpoints(out: Path, rf: RunFiles, ids: list[str], gt: _GroundTruth) -> str | None:
-    from fitter.results.metrics import azel_from_rotations, rotation_errors
 
     hyp = multiplex_azel(rf.multiplex, ids) if rf.multiplex else None
     if hyp is not None and len(hyp[1]) == 0:
@@ -614,8 +520,6 @@ def _section_viewpoints(out: Path, rf: RunFiles, ids: list[str], gt: _GroundTrut
 
 def _input_crop(gt: _GroundTruth, id: str, size: int, padding: float):
     """(image (S, S, 3), mask (S, S), crop) of one instance, or None when the collection cannot give it."""
-    from fitter.inputs.collection import CollectionError
-    from fitter.inputs.preprocess import prepare_sample
 
     if gt.collection is None or id not in gt.collection.image_paths:
         return None
@@ -630,8 +534,6 @@ def _input_crop(gt: _GroundTruth, id: str, size: int, padding: float):
 
 def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt: _GroundTruth,
                        n_show: int, size: int, notes: list[str]) -> str | None:
-    from fitter.results.metrics import rotation_errors
-    from fitter.inputs.preprocess import frame_camera
 
     if shapes is None:
         return None
@@ -683,9 +585,10 @@ def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt:
             ts.append(t * k[:, None])
         # the best view shows the texture as fitted; novel views (and untextured meshes) get shading
         shade = torch.tensor([not textured] * B + [True] * (B * len(NOVEL_TURNS_DEG)))
-        rgb, alpha = render_meshes(verts.repeat(n_views, 1, 1), shapes.faces, torch.cat(Rs), torch.cat(ss),
-                                   torch.cat(ts), size, None if uv_images is None else uv_images.repeat(n_views, 1, 1, 1),
-                                   shapes.sphere, shade=shade)
+        cams = NDCCameras(torch.cat(ss), torch.cat(ts), matrix_to_quat(torch.cat(Rs)))
+        rgb, alpha = render_meshes(verts.repeat(n_views, 1, 1), shapes.faces, cams, size,
+                                   None if uv_images is None else uv_images.repeat(n_views, 1, 1, 1), shapes.sphere,
+                                   shade=shade)
         views = [list(rgb[v * B:(v + 1) * B]) for v in range(n_views)]
         edges = [outline(a) for a in alpha[:B]]
     errs = {i: float(rotation_errors(rf.cameras[i].R[None], gt.cameras[i].R[None])[0]) for i in ids if i in gt.cameras}
@@ -734,7 +637,7 @@ def _section_pca(out: Path, shapes: FittedShapes | None, size: int) -> tuple[str
     s = torch.full((V.shape[0],), 0.9 / max(float(half), 1e-12))
     t = (-s[0] * c2).expand(V.shape[0], 2)
     size = int(round(1.5 * size))  # modes are subtle: larger pictures
-    rgb, _ = render_meshes(V, shapes.faces, R, s, t, size, shade=True)
+    rgb, _ = render_meshes(V, shapes.faces, NDCCameras(s, t, q.expand(V.shape[0], 4)), size, shade=True)
     k = dirs.shape[0]
     if k == 0:
         why = "one instance" if shapes.verts.shape[0] < 2 else "identical shapes"
@@ -881,7 +784,7 @@ def write_report(run_dir: str | Path, collection_dir: str | Path | None = None, 
     if rf.skipped:
         sk = [(str(e.get("id", "?")), str(e.get("reason", ""))) for e in rf.skipped if isinstance(e, dict)]
         tables.append(f"<h3>skipped.json ({len(sk)})</h3>" + _table(sk[:50], ("id", "reason")))
-    template = _read_json(run / "template.json", [], dict) if (run / "template.json").is_file() else None
+    template = rf.template
     if template:
         # the user's mesh may have been replaced by a shrink-wrap: say so where they look, with the reasons
         rows = [("source", str(template.get("source"))), ("homogenised", str(template.get("homogenised")))]

@@ -31,8 +31,8 @@ import numpy as np
 
 from deformable.cameras import PixelCamera
 from deformable.frame import TemplateFrame
-from deformable.io import load_mesh, save_obj
-from fitter.inputs.collection import write_cameras_json
+from deformable.io import load_mesh, load_mesh_with_sphere, save_obj
+from fitter.inputs.collection import read_cameras_json, write_cameras_json
 from fitter.synthetic import (
     CameraDistribution,
     fit_camera_to_image,
@@ -40,6 +40,7 @@ from fitter.synthetic import (
     read_sfm_rotations,
     sample_rotations,
 )
+from deformable.template import load_template
 
 __all__ = ["Category", "SUITE", "SuiteSettings", "QUICK", "FULL", "find_data_dir", "make_category_collection",
            "deform", "AppearancePlan", "appearance_plan", "region_albedo", "paint", "render_hard", "write_in_frame"]
@@ -355,7 +356,6 @@ def _normalised_template(path: Path, frame: TemplateFrame) -> tuple[np.ndarray, 
     mean off the mirror axis, the mirror plane on it, largest extent 2); the ground truth is put in the same
     place so that shape errors measure shape, not a shift of the origin.
     """
-    from deformable.template import load_template
 
     verts, faces = load_mesh(path)
     tmpl = load_template(path, frame=frame)
@@ -456,8 +456,6 @@ def write_in_frame(folder: str | Path, frame: TemplateFrame) -> None:
 
     The rotation is a signed permutation, so the rewrite loses nothing; ``meta.json`` records the frame.
     """
-    from deformable.io import load_mesh_with_sphere
-    from fitter.inputs.collection import read_cameras_json
 
     folder = Path(folder)
     if frame.is_default:

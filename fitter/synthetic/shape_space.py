@@ -9,6 +9,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
+from deformable.laplacian import graph_laplacian
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -219,7 +220,6 @@ def smooth_random_fields(
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
-    from deformable.laplacian import graph_laplacian
 
     L = graph_laplacian(faces, n_verts)
     solve = splu((sp.identity(n_verts, format="csc") + t * L).tocsc()).solve

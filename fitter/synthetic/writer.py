@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import torch
 
-from deformable.cameras import PixelCamera
+from deformable.cameras import PixelCamera, matrix_to_quat, viewpoint_azel
 from fitter.synthetic.appearance import (
     REGIONS,
     Palette,
@@ -32,6 +32,11 @@ from fitter.synthetic.cameras import (
     sample_rotations,
 )
 from fitter.synthetic.shape_space import SyntheticShapeModel, bird_mesh, build_morphable_model
+from deformable.io import save_obj
+from deformable.template import load_template
+from deformable.uv import face_texel_uv, sample_face_textures, uv_grid_sphere_points, uv_image_size
+from deformable.rasterizer import soft_rasterize
+from fitter.inputs.keypoints import front_surface_points
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -204,9 +209,6 @@ def build_category(cfg: SyntheticConfig, workdir: str | Path | None = None) -> S
     """
     import tempfile
 
-    from deformable.io import save_obj
-    from deformable.template import load_template
-    from deformable.uv import face_texel_uv, uv_grid_sphere_points, uv_image_size
 
     rng = _rng(cfg.seed, 0)
     if cfg.template is None:
@@ -280,8 +282,6 @@ def render_instances(
     Returns:
         per instance (image (H, W, 3) uint8 RGB, mask (H, W) uint8 in {0, 255}).
     """
-    from deformable.rasterizer import soft_rasterize
-    from deformable.uv import sample_face_textures
 
     faces = torch.as_tensor(cat.template.faces, dtype=torch.long)
     out = []
@@ -360,7 +360,6 @@ def synthetic_keypoints(verts: np.ndarray, faces: np.ndarray, camera: PixelCamer
     Returns:
         (P, 3) float64 ``(col, row, visible)``.
     """
-    from fitter.inputs.keypoints import front_surface_points
 
     proj = camera.project(verts)
     pts = proj[index]
@@ -412,8 +411,6 @@ def make_collection(
     Returns:
         a summary: ids, timings (seconds) and the folder.
     """
-    from deformable.cameras import matrix_to_quat, viewpoint_azel
-    from deformable.io import save_obj
 
     t0 = time.perf_counter()
     out = Path(out)
