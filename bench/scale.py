@@ -28,6 +28,7 @@ import argparse
 import contextlib
 import datetime
 import json
+import multiprocessing
 import os
 import platform
 import resource
@@ -170,7 +171,15 @@ def main() -> None:
         root.mkdir(parents=True, exist_ok=True)
         if a.sizes:
             t = time.time()
-            col = make_bench_collection(root, max(a.sizes), a.sizes)
+            # in a child process: a rank's peak RSS (ru_maxrss) counts the memory of the process it was started
+            # from, so the parent must stay small
+            maker = multiprocessing.get_context("spawn").Process(target=make_bench_collection,
+                                                                 args=(root, max(a.sizes), a.sizes))
+            maker.start()
+            maker.join()
+            if maker.exitcode != 0:
+                raise SystemExit(f"making the collection failed (exit code {maker.exitcode})")
+            col = root / f"collection{max(a.sizes)}"
             print(f"collection of {max(a.sizes)} in {time.time() - t:.0f} s", flush=True)
         for n in a.sizes:
             for p in a.procs:

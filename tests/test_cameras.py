@@ -81,6 +81,28 @@ def test_flip_camera_mirrors_the_image_of_the_mirrored_object():
     assert np.allclose(pb[:, 0], 100.0 - pa[:, 0]) and np.allclose(pb[:, 1:], pa[:, 1:])
 
 
+def test_ndc_cameras_project_like_the_pixel_camera_and_index_as_a_batch():
+    g = torch.Generator().manual_seed(6)
+    q = random_rotation_quats(6, g, dtype=torch.float64).view(2, 3, 4)
+    s = torch.rand(2, 3, generator=g, dtype=torch.float64) + 0.5
+    t = torch.randn(2, 3, 2, generator=g, dtype=torch.float64)
+    cams = NDCCameras(s, t, q)
+    assert cams.shape == (2, 3) and len(cams) == 2
+    X = torch.randn(4, 3, generator=g, dtype=torch.float64)
+    flat = cams.reshape(-1)
+    proj = flat.project(X)                                                  # (6, 4, 3), one shape for all
+    for k in range(6):
+        pix = PixelCamera(quat_to_matrix(flat.q[k]).numpy(), float(flat.s[k]), flat.t[k].numpy())
+        np.testing.assert_allclose(proj[k].numpy(), pix.project(X.numpy()), atol=1e-12)
+    one = cams[1, 2]
+    assert one.shape == () and float(one.s) == float(s[1, 2])
+    both = NDCCameras.cat([cams[:, :1], cams[:, 1:]], dim=1)
+    assert torch.equal(both.q, q) and torch.equal(both.t, t)
+    assert torch.equal(cams.flipped().flipped().q, q)                       # the reflection is an involution
+    with pytest.raises(ValueError, match="batch shape"):
+        NDCCameras(s, t[:1], q)
+
+
 def test_crop_camera_conversion_is_exact():
     g = torch.Generator().manual_seed(4)
     q = random_rotation_quats(1, g, dtype=torch.float64)[0]
