@@ -99,13 +99,18 @@ def ssim_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor, window
     H, W = rgb.shape[-3:-1]
     luma = rgb.new_tensor([0.299, 0.587, 0.114])
     a = ((rgb @ luma) * mask).reshape(-1, 1, H, W)
-    b = ((image @ luma) * mask).expand(rgb.shape[:-1]).reshape(-1, 1, H, W)
+    target = (image @ luma) * mask          # one per target, however many renders (hypotheses) share it
 
     blur = lambda x: box_filter(x, window)  # noqa: E731
 
-    mu_a, mu_b = blur(a), blur(b)
+    def per_render(x: torch.Tensor) -> torch.Tensor:
+        """A target's statistic, filtered once, repeated for every render compared with it."""
+        return blur(x.reshape(-1, 1, H, W)).reshape(x.shape).expand(rgb.shape[:-1]).reshape(-1, 1, H, W)
+
+    b = target.expand(rgb.shape[:-1]).reshape(-1, 1, H, W)
+    mu_a, mu_b = blur(a), per_render(target)
     var_a = blur(a * a) - mu_a ** 2
-    var_b = blur(b * b) - mu_b ** 2
+    var_b = per_render(target * target) - mu_b ** 2
     cov = blur(a * b) - mu_a * mu_b
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     ssim = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (var_a + var_b + c2))

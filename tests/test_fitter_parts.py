@@ -45,6 +45,33 @@ def test_pixel_losses_zero_for_identical_and_positive_otherwise():
     assert (pixel_l1_loss(other, img, mask) > 0.1).all() and (ssim_loss(other, img, mask) > 0.5).all()
 
 
+def test_ssim_of_hypotheses_sharing_a_target_is_the_textbook_box_ssim_of_each():
+    """Renders of K hypotheses share one target, whose statistics ssim_loss filters once: the result is the
+    per-render box-window SSIM (average pooling, clipped at the border), as for a target copied per render."""
+    from fitter.losses import box_filter_reference
+
+    g = torch.Generator().manual_seed(2)
+    B, K, S = 3, 4, 24
+    rgb = torch.rand(B, K, S, S, 3, generator=g, dtype=torch.float64)
+    img = torch.rand(B, 1, S, S, 3, generator=g, dtype=torch.float64)
+    mask = (torch.rand(B, 1, S, S, generator=g, dtype=torch.float64) > 0.3).double()
+    shared = ssim_loss(rgb, img, mask)
+    expanded = ssim_loss(rgb, img.expand(B, K, S, S, 3).contiguous(), mask.expand(B, K, S, S).contiguous())
+    torch.testing.assert_close(shared, expanded, rtol=0, atol=1e-12)
+    luma = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float64)
+    for b in range(B):
+        for k in range(K):
+            m = mask[b, 0]
+            x, y = ((rgb[b, k] @ luma) * m)[None, None], ((img[b, 0] @ luma) * m)[None, None]
+            mu = lambda v: box_filter_reference(v, 7)  # noqa: E731
+            mx, my = mu(x), mu(y)
+            vx, vy, cxy = mu(x * x) - mx ** 2, mu(y * y) - my ** 2, mu(x * y) - mx * my
+            c1, c2 = 0.01 ** 2, 0.03 ** 2
+            ssim = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (vx + vy + c2))
+            want = ((1 - ssim[0, 0]) * m).sum() / m.sum()
+            assert abs(float(shared[b, k]) - float(want)) < 1e-9
+
+
 def test_grow_basis_keeps_shapes_and_explains_residuals():
     g = torch.Generator().manual_seed(1)
     mean = torch.randn(30, 3, generator=g)
