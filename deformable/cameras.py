@@ -291,6 +291,15 @@ class NDCCameras:
         return NDCCameras(self.s, self.t * self.t.new_tensor([-1.0, 1.0]),
                           self.q * self.q.new_tensor([1.0, 1.0, -1.0, -1.0]))
 
+    def depth_reversed(self) -> "NDCCameras":
+        """The depth-reversed twins ``R' = D R M`` (``D = diag(1, 1, -1)``, ``M = diag(-1, 1, 1)``), s and t kept:
+        they project the x-mirrored object where these cameras project the object, with depth reversed, so a
+        mirror-symmetric shape has the same silhouette under both (the weak-perspective ambiguity;
+        docs/conventions.md#reflection). ``q' = (0, 0, 1, 0) (x) (w, x, -y, -z)``: a half-turn about the camera's y
+        axis after the flip camera's rotation."""
+        half_turn_y = self.q.new_tensor([0.0, 0.0, 1.0, 0.0]).expand_as(self.q)
+        return NDCCameras(self.s, self.t, quat_mul(half_turn_y, self.q * self.q.new_tensor([1.0, 1.0, -1.0, -1.0])))
+
 
 def multiplex_grid(
     n_az: int = 8,
@@ -420,6 +429,12 @@ class PixelCamera:
         """Camera of the x-mirrored object in the left-right mirrored image of the given width."""
         M = np.diag([-1.0, 1.0, 1.0])
         return PixelCamera(M @ self.R @ M, self.s, np.array([width - self.t[0], self.t[1]]))
+
+    def depth_reversed(self) -> "PixelCamera":
+        """The depth-reversed twin ``D R M`` (as :meth:`NDCCameras.depth_reversed`): the same silhouette for a
+        mirror-symmetric object, opposite depth order."""
+        R = np.diag([1.0, 1.0, -1.0]) @ np.asarray(self.R, dtype=np.float64) @ np.diag([-1.0, 1.0, 1.0])
+        return PixelCamera(R, self.s, np.asarray(self.t, dtype=np.float64).copy())
 
     def to_json(self) -> dict:
         return {"R": np.asarray(self.R).tolist(), "s": float(self.s), "t": [float(v) for v in self.t]}

@@ -31,15 +31,8 @@ from fitter.multiplex import Multiplex
 from fitter.optimize import CollectionFitter
 from fitter.state import FitState
 
-__all__ = ["zflip_camera", "hypotheses_around", "fit_state_from_cameras", "test_time_config", "Refinement",
+__all__ = ["hypotheses_around", "fit_state_from_cameras", "test_time_config", "Refinement",
            "refine_config", "refine_instances"]
-
-
-def zflip_camera(cam: PixelCamera) -> PixelCamera:
-    """The depth-reversed twin ``R' = diag(1, 1, -1) R diag(-1, 1, 1)``: same silhouette for a symmetric
-    object (the projection sees the mirrored object, which is the object), opposite depth order."""
-    R = np.diag([1.0, 1.0, -1.0]) @ np.asarray(cam.R, dtype=np.float64) @ np.diag([-1.0, 1.0, 1.0])
-    return PixelCamera(R, cam.s, np.asarray(cam.t, dtype=np.float64).copy())
 
 
 def hypotheses_around(cam: PixelCamera, k: int, spread: float = 45.0) -> list[PixelCamera]:
@@ -58,7 +51,7 @@ def hypotheses_around(cam: PixelCamera, k: int, spread: float = 45.0) -> list[Pi
         raise ValueError(f"need at least one hypothesis, got {k}")
     out = [cam]
     if k > 1:
-        out.append(zflip_camera(cam))
+        out.append(cam.depth_reversed())
     step = 1
     while len(out) < k:
         for sign in (1.0, -1.0):

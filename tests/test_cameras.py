@@ -103,6 +103,26 @@ def test_ndc_cameras_project_like_the_pixel_camera_and_index_as_a_batch():
         NDCCameras(s, t[:1], q)
 
 
+def test_depth_reversed_twin_is_d_r_m_an_involution_with_the_mirrored_shapes_image():
+    g = torch.Generator().manual_seed(7)
+    q = random_rotation_quats(8, g, dtype=torch.float64)
+    cams = NDCCameras(torch.rand(8, generator=g, dtype=torch.float64) + 0.5,
+                      torch.randn(8, 2, generator=g, dtype=torch.float64), q)
+    twin = cams.depth_reversed()
+    D, M = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)), torch.diag(
+        torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(twin.rotations(), D @ cams.rotations() @ M, atol=1e-12, rtol=0)
+    assert float(rotation_error_deg(twin.depth_reversed().q, q).max()) < 1e-5
+    assert float(rotation_error_deg(twin.q, q).min()) > 1.0                  # another rotation ...
+    X = torch.randn(8, 50, 3, generator=g, dtype=torch.float64)
+    a, b = cams.project(X), twin.project(X * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(b[..., :2], a[..., :2], atol=1e-12, rtol=0)   # ... with the mirrored shape's image
+    torch.testing.assert_close(b[..., 2], -a[..., 2], atol=1e-12, rtol=0)    # and the depth order reversed
+    for k in range(8):
+        pix = PixelCamera(quat_to_matrix(q[k]).numpy(), 2.0, np.array([5.0, 6.0])).depth_reversed()
+        np.testing.assert_allclose(pix.R, twin.rotations()[k].numpy(), atol=1e-12)
+
+
 def test_crop_camera_conversion_is_exact():
     g = torch.Generator().manual_seed(4)
     q = random_rotation_quats(1, g, dtype=torch.float64)[0]
