@@ -147,7 +147,7 @@ def fit_main(argv: list[str] | None = None) -> int:
     """``cmfit-fit`` / ``scripts/fit_collection.py``."""
     from fitter.run import fit_collection
 
-    from fitter.distributed import init_from_env
+    from fitter.distributed import close_group, init_from_env
 
     p = fit_parser()
     a = p.parse_args(argv)
@@ -155,15 +155,16 @@ def fit_main(argv: list[str] | None = None) -> int:
     dist = init_from_env(a.device)                      # a process group when launched by torchrun, else None
     cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)  # rank 0 speaks for the run
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")
+    completed = False
     try:
         summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split,
                                  device=a.device if dist is None else str(dist.device), resume=a.resume,
                                  write_instances=not a.no_instances, report=not a.no_report, progress=not a.quiet,
                                  keep_implausible=a.keep_implausible, file_meshes=a.file_meshes, dist=dist)
+        completed = True
     finally:
         if dist is not None:
-            import torch.distributed
-            torch.distributed.destroy_process_group()
+            close_group(completed)
     if dist is None or dist.is_main:
         print(json.dumps(summary, indent=2))
         print(f"wrote {out}")

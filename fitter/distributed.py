@@ -32,7 +32,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DistContext", "init_from_env", "shard_bounds"]
+__all__ = ["DistContext", "init_from_env", "close_group", "shard_bounds", "launch_local"]
 
 
 def shard_bounds(n: int, world: int, rank: int) -> tuple[int, int]:
@@ -166,6 +166,20 @@ def context_of_group(device: str | torch.device = "cpu") -> DistContext | None:
     return DistContext(rank=torch.distributed.get_rank(), world=world, device=torch.device(device))
 
 
+def close_group(completed: bool) -> None:
+    """Tear this process's group down. After a completed run every rank first waits for the others: a rank that
+    destroys its group while another still holds their gloo connection can abort in gloo's threads ("terminate
+    called without an active exception"). After a failure there is no waiting (the other ranks may never come).
+    """
+    if not torch.distributed.is_initialized():
+        return
+    try:
+        if completed:
+            torch.distributed.barrier()
+    finally:
+        torch.distributed.destroy_process_group()
+
+
 def _free_port() -> int:
     import socket
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -181,11 +195,13 @@ def _local_worker(rank: int, world: int, port: int, threads: int, result_dir: st
     torch.set_num_threads(threads)
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world,
                                          timeout=datetime.timedelta(seconds=600))
+    completed = False
     try:
         out = fn(*args, dist=context_of_group(), **kwargs)
         (Path(result_dir) / f"rank{rank}.pkl").write_bytes(pickle.dumps(out))
+        completed = True
     finally:
-        torch.distributed.destroy_process_group()
+        close_group(completed)
 
 
 def launch_local(world: int, fn, *args, threads: int = 1, **kwargs) -> list:
