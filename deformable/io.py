@@ -131,7 +131,6 @@ def _spherical_map_from_vt(vt: np.ndarray, remap: np.ndarray, n: int, tol: float
     not one consistent spherical map (see :func:`load_mesh_with_sphere`)."""
     import torch
 
-
     keep = remap >= 0
     idx, vt = remap[keep], vt[keep]
     u, v = 2.0 * vt[:, 0] - 1.0, 1.0 - 2.0 * vt[:, 1]
@@ -204,7 +203,6 @@ def obj_corner_uvs(sphere: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
         beyond 1 in u), and face_vt (F, 3) int64 indices into vt.
     """
     import torch
-
 
     faces = np.asarray(faces, dtype=np.int64)
     uv = sphere_to_uv(torch.as_tensor(np.asarray(sphere, dtype=np.float64))).numpy()  # (V, 2) in [-1, 1)

@@ -261,8 +261,6 @@ class Predictor:
                                seconds=time.perf_counter() - t0, refined_steps=steps)
 
     def _refine(self, image, mask, camera, pred, steps, hypotheses, progress):
-
-
         cfg = self.fit_config
         img, msk, dt, crop = prepare_sample(image, mask, size=cfg.size, padding=cfg.padding)
         data = PreparedBatch(ids=["image"], images=torch.from_numpy(img).permute(2, 0, 1)[None],
@@ -320,7 +318,6 @@ def predict_file(image_path: str | Path, run_dir: str | Path, mask_path: str | P
     Raises:
         ValueError / fitter.inputs.collection.CollectionError naming the file for unreadable inputs or a missing model.
     """
-
 
     image_path = Path(image_path)
     image = read_image(image_path)

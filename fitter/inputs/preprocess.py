@@ -435,7 +435,6 @@ def prepare(
     """
     from tqdm.auto import tqdm
 
-
     if plausibility not in ("off", "skip", "warn"):
         raise ValueError(f"plausibility must be 'off', 'skip' or 'warn', got {plausibility!r}")
     ids = list(ids)

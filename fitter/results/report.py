@@ -250,7 +250,6 @@ def render_meshes(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras,
 
 @torch.no_grad()
 def _render_meshes(verts, faces, cameras, size, uv_images, sphere, shade, colour, chunk):
-
     faces = faces.long()
     texel_uv = face_texel_uv(sphere.float(), faces, TEXELS) if uv_images is not None else None
     rgbs, alphas = [], []
@@ -500,7 +499,6 @@ def _open_collection(collection_dir, split, notes: list[str]) -> _GroundTruth:
 
 
 def _section_viewpoints(out: Path, rf: RunFiles, ids: list[str], gt: _GroundTruth) -> str | None:
-
     hyp = multiplex_azel(rf.multiplex, ids) if rf.multiplex else None
     if hyp is not None and len(hyp[1]) == 0:
         hyp = None

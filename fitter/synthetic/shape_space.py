@@ -220,7 +220,6 @@ def smooth_random_fields(
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
-
     L = graph_laplacian(faces, n_verts)
     solve = splu((sp.identity(n_verts, format="csc") + t * L).tocsc()).solve
     out = []

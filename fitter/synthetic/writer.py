@@ -209,7 +209,6 @@ def build_category(cfg: SyntheticConfig, workdir: str | Path | None = None) -> S
     """
     import tempfile
 
-
     rng = _rng(cfg.seed, 0)
     if cfg.template is None:
         with tempfile.TemporaryDirectory(dir=workdir) as tmp:
