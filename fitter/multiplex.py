@@ -21,6 +21,7 @@ __all__ = [
     "softmin_weights",
     "normalised_losses",
     "axis_angle_to_quat",
+    "zero_offsets",
     "offset_cameras",
     "render_hypotheses",
     "moment_matched_scale_translation",
@@ -191,6 +192,13 @@ def axis_angle_to_quat(omega: torch.Tensor) -> torch.Tensor:
     # sin(theta/2)/theta with its series near zero so gradients at omega = 0 are exact (= 1/2).
     k = torch.where(theta2 < 1e-8, 0.5 - theta2 / 48.0, torch.sin(half) / theta)
     return torch.cat((torch.cos(half), k * omega), dim=-1)
+
+
+def zero_offsets(B: int, K: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Zero offsets d_rot (B, K, 3), d_trans (B, K, 2), d_scale (B, K), requiring gradients: one camera step's
+    variables for :func:`offset_cameras`."""
+    kw = dict(dtype=dtype, device=device, requires_grad=True)
+    return torch.zeros(B, K, 3, **kw), torch.zeros(B, K, 2, **kw), torch.zeros(B, K, **kw)
 
 
 def offset_cameras(cameras: NDCCameras, d_rot: torch.Tensor, d_trans: torch.Tensor,

@@ -44,7 +44,7 @@ from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
-                              silhouette_matched_cameras, softmin_weights)
+                              silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
 from fitter.row_adam import RowAdam
@@ -183,12 +183,6 @@ class CollectionFitter:
         cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
         mp.s[rows], mp.t[rows], mp.q[rows] = cams.s, cams.t, quat_normalize(cams.q)
 
-    def camera_offsets(self, B: int, K: int):
-        """Zero offsets (d_rot (B, K, 3), d_trans (B, K, 2), d_scale (B, K)) for one camera step
-        (:func:`fitter.multiplex.offset_cameras`)."""
-        kw = dict(dtype=self.dtype, device=self.device, requires_grad=True)
-        return torch.zeros(B, K, 3, **kw), torch.zeros(B, K, 2, **kw), torch.zeros(B, K, **kw)
-
     def _batches(self, n_per_batch: int, seed: int) -> list[tuple[torch.Tensor, int]]:
         """The mini-batches of one pass: ``(rows, B)`` with this process's rows (local indices) of each global batch
         and the global batch's size B.
@@ -242,7 +236,7 @@ class CollectionFitter:
                 for rows, _ in self._batches(per_batch, cfg.seed * 7919 + step + 1000 * size):
                     if len(rows) == 0:
                         continue
-                    d_rot, d_trans, d_scale = self.camera_offsets(len(rows), K)
+                    d_rot, d_trans, d_scale = zero_offsets(len(rows), K, self.dtype, self.device)
                     cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
                     alpha, _ = render_hypotheses(verts[None].expand(len(rows), -1, -1), faces, cams,
                                                  cfg.render_settings(size))
@@ -277,7 +271,7 @@ class CollectionFitter:
             residual = inst.residual[rows].clone().requires_grad_(True)
             code = inst.tex_code[rows].clone().requires_grad_(True)
             tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
-            d_rot, d_trans, d_scale = self.camera_offsets(B, K)
+            d_rot, d_trans, d_scale = zero_offsets(B, K, self.dtype, self.device)
 
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             verts = self.full_verts(free)                                           # (B, V, 3)

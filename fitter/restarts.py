@@ -27,7 +27,7 @@ from fitter.inputs.preprocess import PreparedBatch
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 from fitter.model import instance_shapes, instance_textures
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, normalised_losses, offset_cameras,
-                              render_hypotheses)
+                              render_hypotheses, zero_offsets)
 from fitter.state import FitState
 
 __all__ = ["restart_candidates", "restart_hypotheses"]
@@ -127,8 +127,7 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
         def polish(cam: NDCCameras) -> NDCCameras:
             """The local stage: Adam steps of the camera on the same loss, with torch gradients. The hypothesis
             it replaces has been refined for rounds; an unrefined global-search point cannot compete with it."""
-            kw = dict(dtype=dtype, device=device, requires_grad=True)
-            d_rot, d_trans, d_scale = torch.zeros(1, 1, 3, **kw), torch.zeros(1, 1, 2, **kw), torch.zeros(1, 1, **kw)
+            d_rot, d_trans, d_scale = zero_offsets(1, 1, dtype, device)
             opt = torch.optim.Adam([{"params": [d_rot], "lr": cfg.lr_cam_rot},
                                     {"params": [d_scale], "lr": cfg.lr_cam_scale},
                                     {"params": [d_trans], "lr": cfg.lr_cam_trans}])
