@@ -145,26 +145,19 @@ def fit_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Fit
 @cli.entry
 def fit_main(argv: list[str] | None = None) -> int:
     """``cmfit-fit`` / ``scripts/fit_collection.py``."""
+    from fitter.distributed import process_group
     from fitter.run import fit_collection
-
-    from fitter.distributed import close_group, init_from_env
 
     p = fit_parser()
     a = p.parse_args(argv)
     cfg = fit_config(a, p)
-    dist = init_from_env(a.device)                      # a process group when launched by torchrun, else None
-    cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)  # rank 0 speaks for the run
     out = Path(a.out) if a.out else Path(a.collection).resolve().parent / (Path(a.collection).resolve().name + "_run")
-    completed = False
-    try:
+    with process_group(a.device) as dist:              # a process group when launched by torchrun, else None
+        cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)  # rank 0 speaks for the run
         summary = fit_collection(a.collection, out, cfg, template=a.template, split=a.split,
                                  device=a.device if dist is None else str(dist.device), resume=a.resume,
                                  write_instances=not a.no_instances, report=not a.no_report, progress=not a.quiet,
                                  keep_implausible=a.keep_implausible, file_meshes=a.file_meshes, dist=dist)
-        completed = True
-    finally:
-        if dist is not None:
-            close_group(completed)
     if dist is None or dist.is_main:
         print(json.dumps(summary, indent=2))
         print(f"wrote {out}")

@@ -23,16 +23,18 @@ single-process fit, bit for bit.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime
 import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DistContext", "init_from_env", "close_group", "shard_bounds", "launch_local"]
+__all__ = ["DistContext", "init_from_env", "process_group", "close_group", "shard_bounds", "launch_local"]
 
 
 def shard_bounds(n: int, world: int, rank: int) -> tuple[int, int]:
@@ -178,6 +180,20 @@ def close_group(completed: bool) -> None:
             torch.distributed.barrier()
     finally:
         torch.distributed.destroy_process_group()
+
+
+@contextlib.contextmanager
+def process_group(device: str = "cpu") -> Iterator[DistContext | None]:
+    """:func:`init_from_env` for the body of a command, and :func:`close_group` after it (waiting for the other
+    ranks only when the body completed). Yields None for one process."""
+    dist = init_from_env(device)
+    completed = False
+    try:
+        yield dist
+        completed = True
+    finally:
+        if dist is not None:
+            close_group(completed)
 
 
 def _free_port() -> int:

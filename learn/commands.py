@@ -102,21 +102,15 @@ def amortize_main(argv: list[str] | None = None) -> int:
     """``cmfit-amortize`` / ``scripts/amortize.py``."""
     from learn.train import train_amortized
 
-    from fitter.distributed import close_group, init_from_env
+    from fitter.distributed import process_group
 
     a = amortize_parser().parse_args(argv)
     cfg = amortize_config(a)
-    dist = init_from_env(a.device)           # DistributedDataParallel when launched by torchrun, else None
-    cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)
-    completed = False
-    try:
+    with process_group(a.device) as dist:    # DistributedDataParallel when launched by torchrun, else None
+        cli.setup_logging(a.debug, quiet=dist is not None and not dist.is_main)
         summary = train_amortized(a.run, a.collection, a.out, cfg, device=a.device if dist is None else str(dist.device),
                                   resume=a.resume, progress=not a.quiet, val_split=a.val_split, dist=dist,
                                   checkpoint_seconds=a.checkpoint_every)
-        completed = True
-    finally:
-        if dist is not None:
-            close_group(completed)
     if dist is None or dist.is_main:
         print(json.dumps(summary, indent=2))
     return 0
