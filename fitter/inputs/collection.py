@@ -193,12 +193,7 @@ def read_image(path: str | Path) -> np.ndarray:
     Raises:
         CollectionError naming the file when it cannot be read or decoded.
     """
-    path = Path(path)
-    raw = _decode(path, gray=False)
-    try:
-        return to_rgb_float(raw, bgr=True)
-    except ValueError as e:
-        raise CollectionError(f"{path}: {e}") from None
+    return _read_decoded(path, False, lambda raw: to_rgb_float(raw, bgr=True))
 
 
 def read_mask(path: str | Path) -> np.ndarray:
@@ -207,10 +202,15 @@ def read_mask(path: str | Path) -> np.ndarray:
     Raises:
         CollectionError naming the file when it cannot be read or decoded.
     """
+    return _read_decoded(path, True, binarize_mask)
+
+
+def _read_decoded(path: str | Path, gray: bool, convert) -> np.ndarray:
+    """``convert`` of the decoded file, its ValueError (an unusable array) reported as a CollectionError naming it."""
     path = Path(path)
-    raw = _decode(path, gray=True)
+    raw = _decode(path, gray=gray)
     try:
-        return binarize_mask(raw)
+        return convert(raw)
     except ValueError as e:
         raise CollectionError(f"{path}: {e}") from None
 
