@@ -81,12 +81,12 @@ class MeshDecoder:
         return instance_textures(self.model.tex_mean, self.model.tex_basis, code, residual=residual)
 
     def render(self, verts: torch.Tensor, uv: torch.Tensor | None, cameras: NDCCameras,
-               settings: RenderSettings | int, face_textures: torch.Tensor | None = None):
+               settings: RenderSettings, face_textures: torch.Tensor | None = None):
         """Soft renders of instances under NDC cameras of square crops.
 
         Args:
             verts: (B, V, 3); uv: (B, 3, H, W) or None (silhouette only); cameras: (B,).
-            settings: :meth:`settings`, or a size in pixels for ``settings(size)``.
+            settings: from :meth:`settings` (the RUN's blur at a size, or another).
             face_textures: (B, F, T*T, 3) texel colours to render instead of ``uv``'s.
         Returns:
             alpha (B, S, S), rgb (B, S, S, 3) or None (black background).
@@ -94,7 +94,5 @@ class MeshDecoder:
         ft = face_textures
         if ft is None and uv is not None:
             ft = sample_face_textures(uv, self.texel_uv)
-        if isinstance(settings, int):
-            settings = self.settings(settings)
         alpha, rgb = render_hypotheses(verts, self.faces, cameras.reshape(-1, 1), settings, ft)
         return alpha[:, 0], None if rgb is None else rgb[:, 0]

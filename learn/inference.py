@@ -193,7 +193,7 @@ class Predictor:
     @torch.no_grad()
     def _silhouette_box(self, pred: Prediction, crop: CropTransform) -> np.ndarray | None:
         verts, _ = self.decode(pred)
-        alpha, _ = self.decoder.render(verts, None, pred.cameras, self.size)
+        alpha, _ = self.decoder.render(verts, None, pred.cameras, self.decoder.settings(self.size))
         a = alpha[0].cpu().numpy()
         if not (a > 0.5).any():
             return None

@@ -252,7 +252,7 @@ class _Objective:
             cam = pred.cameras[r]
             if not cfg.render_camera_grad:
                 cam = cam.detach()
-            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, cam, R)
+            alpha, rgb = dec.render(V[r], uv[r] if cfg.w_pixel > 0 else None, cam, dec.settings(R))
             n_r = alpha.shape[0]
             pad = total.new_zeros(len(rows) - n_r)
             scale = len(rows) / n_r  # so the batch mean weighs the rendered samples as the whole batch
