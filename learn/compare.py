@@ -36,7 +36,7 @@ from deformable.io import save_obj
 from fitter.inputs.collection import load_collection, write_cameras_json
 from fitter.model import InstanceState, MorphableModel
 from fitter.optimize import CollectionFitter
-from fitter.results.outputs import camera_to_file, finite_json, read_run_files, write_run
+from fitter.results.outputs import camera_to_file, finite_json, read_run_json, write_run
 from fitter.inputs.preprocess import prepare
 from fitter.run import ground_truth_quats
 
@@ -152,8 +152,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     out.mkdir(parents=True, exist_ok=True)
     col = load_collection(collection_dir)
     ids = col.subset(cfg.split)
-    rf = read_run_files(run)
-    fitted = set(rf.cameras or {})
+    fitted = set(read_run_json(run, "cameras.json") or {})
     overlap = sorted(set(ids) & fitted)
     if overlap:
         log.warning("%d instances of split '%s' were fitted by the RUN (e.g. %s): not a held-out comparison",
@@ -202,7 +201,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         metrics = evaluate_run(out / m, collection_dir, cfg.split, render_size=cfg.render_size, progress=progress)
         atomic.write_json(out / m / "metrics.json", finite_json(metrics), indent=2)
         result["methods"][m] = _row(metrics, seconds[m])
-    rm = rf.metrics
+    rm = read_run_json(run, "metrics.json")
     if rm is not None:
         result["fit_reference"] = {"split": rm.get("split"), **_row(rm, float("nan"))}
         result["fit_reference"]["seconds_per_image"] = None

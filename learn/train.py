@@ -50,7 +50,7 @@ from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha
 from fitter.inputs.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.losses import mask_loss, pixel_l1_loss
-from fitter.results.outputs import finite_json, load_run_template, read_run_files
+from fitter.results.outputs import finite_json, load_run_template, read_run_json
 from fitter.inputs.preprocess import mask_distance_transform
 
 from .data import (Augmentation, CropBank, NO_AUGMENTATION, SampleBatch, load_targets, mirrored_code_map, on_white,
@@ -149,8 +149,7 @@ class TrainConfig:
 def find_collection(run_dir: str | Path) -> Path | None:
     """The collection a RUN was fitted on, when the RUN records it (``summary.json`` / ``config.json`` key
     ``collection``, or ``config.json``'s ``extra.collection``); None otherwise."""
-    rf = read_run_files(run_dir)
-    for d in (rf.summary, rf.config):
+    for d in (read_run_json(run_dir, "summary.json"), read_run_json(run_dir, "config.json")):
         if d is None:
             continue
         for c in (d.get("collection"), (d.get("extra") or {}).get("collection")):

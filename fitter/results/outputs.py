@@ -52,11 +52,11 @@ from fitter.state import FitState
 from deformable.symmetry import Symmetry
 from deformable.template import Template
 
-__all__ = ["RunFiles", "read_run_files", "save_checkpoint", "load_checkpoint", "save_sharded_checkpoint",
-           "load_sharded_checkpoint", "slice_state", "gather_state", "fit_fingerprint", "instance_meshes",
-           "iter_instance_meshes", "pixel_cameras", "write_run",
-           "load_run_model", "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file",
-           "camera_from_file", "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes"]
+__all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "load_checkpoint",
+           "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state", "gather_state", "fit_fingerprint",
+           "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run", "load_run_model",
+           "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file",
+           "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes"]
 
 log = logging.getLogger(__name__)
 
@@ -662,7 +662,11 @@ class RunFiles:
     notes: list[str] = field(default_factory=list)
 
 
-def _read_json(path: Path, notes: list[str], kind: type | tuple = (dict, list)) -> Any:
+def read_run_json(run_dir: str | Path, name: str, kind: type | tuple = dict, notes: list[str] | None = None) -> Any:
+    """One JSON file of a RUN folder, or None when it is missing, unreadable or not of ``kind`` (the reason then
+    appended to ``notes``): for a reader that needs one file, where :func:`read_run_files` reads them all."""
+    path = Path(run_dir) / name
+    notes = [] if notes is None else notes
     if not path.is_file():
         return None
     try:
@@ -688,7 +692,7 @@ def read_run_files(run_dir: str | Path) -> RunFiles:
             rf.notes.append(str(e))
     else:
         rf.notes.append("cameras.json: missing (no best cameras)")
-    mp = _read_json(run / "multiplex.json", rf.notes, dict)
+    mp = read_run_json(run, "multiplex.json", dict, rf.notes)
     if mp is not None:
         good = {}
         for k, hyps in mp.items():
@@ -716,10 +720,10 @@ def read_run_files(run_dir: str | Path) -> RunFiles:
         rf.log = rows
     else:
         rf.notes.append("log.jsonl: missing (no loss curves)")
-    rf.metrics = _read_json(run / "metrics.json", rf.notes, dict)
-    rf.summary = _read_json(run / "summary.json", rf.notes, dict)
-    rf.config = _read_json(run / "config.json", rf.notes, dict)
-    rf.template = _read_json(run / "template.json", rf.notes, dict)
-    rf.restarts = _read_json(run / "restarts.json", rf.notes, list)
-    rf.skipped = _read_json(run / "skipped.json", rf.notes, list)
+    rf.metrics = read_run_json(run, "metrics.json", dict, rf.notes)
+    rf.summary = read_run_json(run, "summary.json", dict, rf.notes)
+    rf.config = read_run_json(run, "config.json", dict, rf.notes)
+    rf.template = read_run_json(run, "template.json", dict, rf.notes)
+    rf.restarts = read_run_json(run, "restarts.json", list, rf.notes)
+    rf.skipped = read_run_json(run, "skipped.json", list, rf.notes)
     return rf
