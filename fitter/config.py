@@ -44,10 +44,18 @@ class FitConfig:
     residual_round: int = 1000       # per-instance residuals are learned from this round on (before: frozen at 0);
                                      # free residuals reshape silhouettes to fit wrong cameras, so off by default
     n_tex_modes: int = 2             # texture basis size
+    # Instance texture codes are learned from this round on (before: frozen at 0, every instance renders the
+    # category's mean texture). A code fitted under an instance's current best camera favours that camera, so
+    # early codes turn an arbitrary pick between two silhouette twins into a lasting one.
+    tex_code_round: int = 0
     uv_size: tuple[int, int] = (16, 32)  # (H, W) of the UV textures
     texels: int = 3                  # texels per face edge T
     texture: bool = True             # False: U-CMR noTex (mask loss only)
     free_texture: bool = False       # per-instance UV images without the shared basis (ablation)
+    # Renders are albedo times Lambertian shading under each hypothesis's own light (deformable.shading): the
+    # texture no longer bakes the shading in, and the shading tells a camera from its depth-reversed twin.
+    # False: unshaded renders (the reference's).
+    shading: bool = True
     # --- camera-multiplex -----------------------------------------------------------------------------------
     grid: tuple[int, int] = (8, 5)   # (n_az, n_el); 8x5 = 40 hypotheses
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
@@ -126,6 +134,7 @@ class FitConfig:
     lr_cam_trans: float = 0.01
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06
+    lr_light: float = 0.05           # each hypothesis's light (ambient logit, l_x, l_y)
     # Per-round factor on every learning rate after pruning. The shared model is still learning at the last
     # round, so decay only slows it.
     lr_decay: float = 1.0

@@ -14,6 +14,7 @@ import torch
 
 from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, quat_mul, rotation_error_deg
 from deformable.rasterizer import RenderSettings, soft_rasterize
+from deformable.shading import Lighting, lambertian_shading, mirror_lights, texel_normals, texels_per_edge
 from fitter.inputs.preprocess import image_moments, moment_frame_samples
 
 __all__ = [
@@ -38,6 +39,8 @@ class Multiplex:
         mask_loss, pixel_loss: (N, K) the latest per-hypothesis losses (detached).
         weights: (N, K) softmin weights p_k.
         poor_rounds: (N, K) consecutive checks a hypothesis has been poor (for restarts).
+        light: (N, K, 3) each hypothesis's light in its camera frame (:mod:`deformable.shading`; used with
+            ``FitConfig.shading``); zeros (a frontal light) when not given.
     """
 
     s: torch.Tensor
@@ -47,6 +50,11 @@ class Multiplex:
     pixel_loss: torch.Tensor
     weights: torch.Tensor
     poor_rounds: torch.Tensor
+    light: torch.Tensor | None = None
+
+    def __post_init__(self):
+        if self.light is None:
+            self.light = self.s.new_zeros(*self.s.shape, 3)
 
     @property
     def n(self) -> int:
@@ -129,7 +137,7 @@ class Multiplex:
         w = take(self.weights)
         return Multiplex(s=take(self.s), t=take(self.t), q=take(self.q), mask_loss=take(self.mask_loss),
                          pixel_loss=take(self.pixel_loss), weights=w / w.sum(1, keepdim=True),
-                         poor_rounds=take(self.poor_rounds))
+                         poor_rounds=take(self.poor_rounds), light=take(self.light))
 
     @staticmethod
     def cat(multiplexes: list["Multiplex"]) -> "Multiplex":
@@ -216,7 +224,7 @@ def offset_cameras(cameras: NDCCameras, d_rot: torch.Tensor, d_trans: torch.Tens
 
 
 def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, settings: RenderSettings,
-                      face_textures: torch.Tensor | None = None, flip: bool = False):
+                      face_textures: torch.Tensor | None = None, flip: bool = False, lighting: Lighting | None = None):
     """Render every instance under each of its hypotheses.
 
     Args:
@@ -227,6 +235,8 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
             (``learn.decoder.MeshDecoder.settings``).
         face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
         flip: render with the reflection cameras of docs/conventions.md#reflection (the mirrored image of the mirrored object).
+        lighting: each hypothesis's light (mirrored with ``flip``) and the normals: the face textures are shaded
+            (:mod:`deformable.shading`; without normals, ``verts`` must be (B, V, 3)). None: unshaded (albedo).
     Returns:
         alpha (B, K, S, S) and rgb (B, K, S, S, 3) or None.
     """
@@ -241,6 +251,15 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
     if face_textures is not None:
         ft = face_textures if face_textures.dim() == 5 else face_textures[:, None]
         tex = ft.expand(B, K, *ft.shape[2:]).reshape(B * K, *ft.shape[2:])
+        if lighting is not None:
+            normals = lighting.normals
+            if normals is None:
+                if verts.dim() != 3:
+                    raise ValueError("shading per-hypothesis shapes needs their normals (Lighting.normals)")
+                normals = texel_normals(verts, faces, texels_per_edge(tex.shape[2]))
+            light = mirror_lights(lighting.light) if flip else lighting.light
+            shade = lambertian_shading(normals, cams.rotations().reshape(B, K, 3, 3), light, lighting.normal_weights)
+            tex = tex * shade.reshape(B * K, *shade.shape[2:], 1)
     S = settings.image_size
     out = soft_rasterize(proj, faces, S, sigma=settings.sigma, gamma=settings.gamma, face_textures=tex,
                          cull_backfaces=settings.cull_backfaces)

@@ -37,6 +37,7 @@ import torch
 from deformable.cameras import NDCCameras, multiplex_grid, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template, coarse_faces, icosphere_level
+from deformable.shading import Lighting, texel_normals
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
@@ -152,6 +153,7 @@ class CollectionFitter:
             "rot": RowAdam((self.n, K, 3), lr_rot, **kw),
             "trans": RowAdam((self.n, K, 2), cfg.lr_cam_trans, **kw),
             "scale": RowAdam((self.n, K), cfg.lr_cam_scale, **kw),
+            "light": RowAdam((self.n, K, 3), cfg.lr_light, **kw),
         }
 
     def _instance_optimisers(self, state: FitState) -> dict[str, RowAdam]:
@@ -272,6 +274,7 @@ class CollectionFitter:
             code = inst.tex_code[rows].clone().requires_grad_(True)
             tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
             d_rot, d_trans, d_scale = zero_offsets(B, K, self.dtype, self.device)
+            light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
 
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             verts = self.full_verts(free)                                           # (B, V, 3)
@@ -288,14 +291,16 @@ class CollectionFitter:
                 ft = sample_face_textures(uv, self.texel_uv)                          # (B, F, TT, 3)
                 ft = ft[:, None].expand(B, K, *ft.shape[1:])
                 face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
-            lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip)
+            lighting = None if light is None else Lighting(light, texel_normals(verts, self.faces, cfg.texels), p)
+            lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
             lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
             lp_weigh = lp.detach()
             if use_tex and weigh_pixels and cfg.category_texture_weights:
                 with torch.no_grad():
                     uv0 = instance_textures(model.tex_mean, model.tex_basis, torch.zeros_like(code), None)
                     ft0 = sample_face_textures(uv0, self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
-                    _, lp_weigh, _ = self._hypothesis_losses(v_cam, cams.detach(), ft0, d, rows, size, flip)
+                    _, lp_weigh, _ = self._hypothesis_losses(v_cam, cams.detach(), ft0, d, rows, size, flip,
+                                                             None if lighting is None else lighting.detach())
             reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
             total = (lk.sum() + reg * B) / self.n_global
             total.backward()
@@ -303,6 +308,8 @@ class CollectionFitter:
                 self._apply_camera_update(mp, rows, cam_opt["rot"].update(rows, d_rot.grad),
                                           cam_opt["trans"].update(rows, d_trans.grad),
                                           cam_opt["scale"].update(rows, d_scale.grad))
+                if light is not None:
+                    mp.light[rows] += cam_opt["light"].update(rows, light.grad)
                 inst.coef[rows] += inst_opt["coef"].update(rows, coef.grad)
                 inst.residual[rows] += inst_opt["residual"].update(rows, residual.grad)
                 if use_tex and tex_free is None:
@@ -362,15 +369,16 @@ class CollectionFitter:
             x.grad = g.clone() if float(have[j]) > 0 else None
 
     def _hypothesis_losses(self, verts, cameras: NDCCameras, face_tex, d: PreparedBatch, rows, size: int,
-                           flip: bool):
+                           flip: bool, lighting: Lighting | None = None):
         """Per-hypothesis mask and pixel losses, (B, K) each, and the (B, K, S, S) silhouettes.
 
         Args:
-            verts: (B, K, V, 3); cameras: (B, K); face_tex: (B, K, F, T*T, 3) or None.
+            verts: (B, K, V, 3); cameras: (B, K); face_tex: (B, K, F, T*T, 3) or None;
+            lighting: the hypotheses' lights and the instances' normals (shaded renders) or None.
         """
         cfg = self.cfg
         settings = cfg.render_settings(size)
-        alpha, rgb = render_hypotheses(verts, self.faces, cameras, settings, face_tex)
+        alpha, rgb = render_hypotheses(verts, self.faces, cameras, settings, face_tex, lighting=lighting)
         masks, dts = d.masks[rows, None], d.dts[rows, None]
         lm = mask_loss(alpha, masks, dts)
         if face_tex is None:
@@ -378,7 +386,7 @@ class CollectionFitter:
         images = d.images[rows].permute(0, 2, 3, 1)[:, None]                       # (B, 1, S, S, 3)
         lp = pixel_l1_loss(rgb, images, masks) + cfg.w_ssim * ssim_loss(rgb, images, masks)
         if flip:
-            _, rgb_f = render_hypotheses(verts, self.faces, cameras, settings, face_tex, flip=True)
+            _, rgb_f = render_hypotheses(verts, self.faces, cameras, settings, face_tex, flip=True, lighting=lighting)
             images_f, masks_f = images.flip(-2), masks.flip(-1)
             lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + cfg.w_ssim * ssim_loss(rgb_f, images_f, masks_f)
             lp = 0.5 * (lp + lp_f)
@@ -403,13 +411,15 @@ class CollectionFitter:
         """Learning rates of round ``r``: ``lr_decay ** (rounds since pruning)`` times the configured ones."""
         cfg = self.cfg
         f = cfg.lr_decay ** max(0, r - cfg.prune_round + 1)
-        cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr = \
-            f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale
+        cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr, cam_opt["light"].lr = \
+            f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale, f * cfg.lr_light
         base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex}
         for name, o in inst_opt.items():
             o.lr = f * base[name]
         if r < cfg.residual_round:
             inst_opt["residual"].lr = 0.0
+        if r < cfg.tex_code_round:
+            inst_opt["tex_code"].lr = 0.0
         for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex)):
             group["lr"] = f * lr
 
@@ -445,7 +455,8 @@ class CollectionFitter:
         if state.optim:
             shared_opt.load_state_dict(state.optim["shared"])
             for name, o in cam_opt.items():
-                o.load_state_dict(state.optim["cam"][name])
+                if name in state.optim["cam"]:      # checkpoints before the lights have none for them
+                    o.load_state_dict(state.optim["cam"][name])
             for name, o in inst_opt.items():
                 o.load_state_dict(state.optim["inst"][name])
         for r in range(state.round, cfg.rounds):
@@ -476,6 +487,7 @@ class CollectionFitter:
                     n = e["instance"] - self.offset
                     if 0 <= n < self.n:
                         cam_opt["rot"].reset(torch.tensor([n]), torch.tensor([e["hypothesis"]]))
+                        cam_opt["light"].reset(torch.tensor([n]), torch.tensor([e["hypothesis"]]))
             state.round = r + 1
             state.optim = {"shared": shared_opt.state_dict(),
                            "cam": {k: o.state_dict() for k, o in cam_opt.items()},

@@ -19,6 +19,7 @@ import torch
 
 from deformable.cameras import (NDCCameras, base_quaternion, quat_from_azelcr, quat_mul, quat_normalize,
                                 rotation_error_deg)
+from deformable.shading import Lighting
 from deformable.symmetry import Symmetry
 from deformable.uv import sample_face_textures
 from fitter.config import FitConfig
@@ -108,12 +109,16 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
             tex_free = None if inst.tex_free is None else inst.tex_free[rows]
             uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
             face_tex = sample_face_textures(uv, texel_uv)             # (1, F, TT, 3)
+        b = int(mp.weights[n].argmax())
+        # the search shades with the instance's best hypothesis's light: a light in the camera frame belongs to
+        # the photo, not to one pose
+        lighting = Lighting(mp.light[n:n + 1, b:b + 1]) if cfg.shading and face_tex is not None else None
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
         mask, dt, image = data.masks[n], data.dts[n], data.images[n].permute(1, 2, 0)
 
         def search_loss_tensor(cam: NDCCameras) -> torch.Tensor:
             """w_mask L_mask + w_pixel L_pixel of one camera, batch shape (1, 1)."""
-            alpha, rgb = render_hypotheses(verts, faces, cam, settings, face_tex)
+            alpha, rgb = render_hypotheses(verts, faces, cam, settings, face_tex, lighting=lighting)
             lm = mask_loss(alpha[0, 0], mask, dt)
             val = cfg.w_mask * lm
             if rgb is not None:
@@ -176,7 +181,6 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
                 best.update(val=val, cam=cam)
         # the same loss at the same resolution for the hypothesis being replaced and the instance's best
         before = search_loss(mp.cameras[n:n + 1, k:k + 1])
-        b = int(mp.weights[n].argmax())
         best_before = search_loss(mp.cameras[n:n + 1, b:b + 1])
         improved = best["val"] < before
         # a collapsed hypothesis is redundant, so it is always moved; a poor one only for something better
@@ -184,6 +188,7 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
         if accepted:
             cam = best["cam"]
             mp.q[n, k], mp.s[n, k], mp.t[n, k] = cam.q[0, 0], cam.s[0, 0], cam.t[0, 0]
+            mp.light[n, k] = mp.light[n, b]
         mp.poor_rounds[n, k] = 0
         events.append({"_pos": pos, "instance": n_global, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
                        "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),

@@ -1,0 +1,140 @@
+"""Lambertian shading of face textures: one directional light and an ambient term, in the camera frame.
+
+A photograph is albedo times shading. A render without shading makes the texture bake the shading in, and the
+shading is also what tells a camera from its depth-reversed twin: the twin has the same silhouette but shows the
+other side of the surface, whose normals, and so whose shading, differ (docs/conventions.md#shading).
+
+The light of a camera is three numbers ``(a, l_x, l_y)``: the ambient fraction ``sigmoid(a)`` and the direction
+``normalise(l_x, l_y, -1)`` in the camera frame, pointing at the viewer's side; zeros are a frontal light with half
+ambient. The surface is lit on the side that faces the viewer (two-sided), so the shading does not depend on the
+mesh's winding::
+
+    shade = ambient + (1 - ambient) * max(0, n_v . l)      n_v: the normal turned towards the viewer
+
+This is the shading model of unsupervised 3D reconstruction from single images (e.g. Wu et al. 2020).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from deformable.texels import texel_barycentrics
+
+__all__ = ["Lighting", "vertex_normals", "texel_normals", "light_directions", "lambertian_shading", "mirror_lights",
+           "texels_per_edge"]
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """What a shaded render of B objects under K cameras each needs besides their face textures.
+
+    Attributes:
+        light: (B, K, 3) each camera's light ``(a, l_x, l_y)`` (module docstring).
+        normals: (B, F, T*T, 3) the objects' texel normals (:func:`texel_normals`), or None: computed from the
+            rendered shapes.
+        normal_weights: (B, K) the weight of each camera's gradient on the normals, or None (see
+            :func:`lambertian_shading`).
+    """
+
+    light: torch.Tensor
+    normals: torch.Tensor | None = None
+    normal_weights: torch.Tensor | None = None
+
+    def detach(self) -> "Lighting":
+        def d(x):
+            return None if x is None else x.detach()
+        return Lighting(self.light.detach(), d(self.normals), d(self.normal_weights))
+
+
+def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals.
+
+    Args:
+        verts: (B, V, 3); faces: (F, 3).
+    Returns:
+        (B, V, 3)
+    """
+    a, b, c = (verts[:, faces[:, i]] for i in range(3))
+    fn = torch.cross(b - a, c - a, dim=-1)                      # (B, F, 3), length twice the area
+    n = torch.zeros_like(verts)
+    for i in range(3):
+        n = n.index_add(1, faces[:, i], fn)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def texel_normals(verts: torch.Tensor, faces: torch.Tensor, T: int) -> torch.Tensor:
+    """Unit normals at the texel centroids of every face (:func:`deformable.texels.texel_barycentrics`): the vertex
+    normals interpolated (smooth shading, as the face textures' texels are laid out).
+
+    Args:
+        verts: (B, V, 3); faces: (F, 3); T: texels per face edge.
+    Returns:
+        (B, F, T*T, 3)
+    """
+    bary = texel_barycentrics(T, dtype=verts.dtype).to(verts.device)             # (TT, 3)
+    vn = vertex_normals(verts, faces)[:, faces]                                  # (B, F, 3, 3)
+    n = torch.einsum("tk,bfkc->bftc", bary, vn)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def light_directions(light: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ambient fractions and unit directions of lights ``(a, l_x, l_y)`` (module docstring).
+
+    Args:
+        light: (..., 3)
+    Returns:
+        ambient (...) in (0, 1) and direction (..., 3).
+    """
+    d = torch.cat((light[..., 1:], -torch.ones_like(light[..., :1])), dim=-1)
+    return torch.sigmoid(light[..., 0]), d / d.norm(dim=-1, keepdim=True)
+
+
+def mirror_lights(light: torch.Tensor) -> torch.Tensor:
+    """The lights of the left-right mirrored image (``l_x -> -l_x``), for the reflection cameras'
+    renders (docs/conventions.md#reflection).
+
+    Args:
+        light: (..., 3)
+    Returns:
+        (..., 3)
+    """
+    return light * light.new_tensor([1.0, -1.0, 1.0])
+
+
+def lambertian_shading(normals: torch.Tensor, rotations: torch.Tensor, light: torch.Tensor,
+                       normal_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The shading factor of every texel of an object seen by each of its cameras (module docstring).
+
+    Args:
+        normals: (B, F, TT, 3) object-frame unit normals (:func:`texel_normals`).
+        rotations: (B, K, 3, 3) the cameras' rotations (object to camera).
+        light: (B, K, 3) the cameras' lights ``(a, l_x, l_y)``.
+        normal_weights: (B, K) or None: the gradient that reaches ``normals`` from camera k is scaled by its weight
+            (the values are unchanged; the multiplex's softmin-weighted shape gradient).
+    Returns:
+        (B, K, F, TT) in [ambient, 1].
+    """
+    B, F, TT, _ = normals.shape
+    ambient, d = light_directions(light)
+    # the light and the viewing axis in the object frame (R^T l and R's third row), against every normal at once
+    axes = torch.cat((torch.einsum("bkij,bki->bkj", rotations, d), rotations[:, :, 2, :]), dim=1)   # (B, 2K, 3)
+    n = normals.reshape(B, F * TT, 3).transpose(1, 2)                                                # (B, 3, FT)
+    if normal_weights is None:
+        dots = torch.bmm(axes, n)
+    else:
+        w = torch.cat((normal_weights, normal_weights), dim=1)[..., None]
+        dots = torch.bmm(axes, n.detach()) + torch.bmm((w * axes).detach(), n - n.detach())
+    K = rotations.shape[1]
+    lam = torch.relu(-torch.sign(dots[:, K:]) * dots[:, :K])       # lit on the side facing the viewer
+    a = ambient[..., None]
+    return (a + (1.0 - a) * lam).reshape(B, K, F, TT)
+
+
+def texels_per_edge(tt: int) -> int:
+    """T of a face texture with ``tt = T*T`` texels."""
+    T = int(round(math.sqrt(tt)))
+    if T * T != tt:
+        raise ValueError(f"a face texture has T*T texels, got {tt}")
+    return T
