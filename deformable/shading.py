@@ -22,8 +22,8 @@ import torch
 
 from deformable.texels import texel_barycentrics
 
-__all__ = ["Lighting", "vertex_normals", "texel_normals", "light_directions", "lambertian_shading", "mirror_lights",
-           "texels_per_edge"]
+__all__ = ["Lighting", "SurfaceNormals", "vertex_normals", "texel_normals", "light_directions", "lambertian_shading",
+           "mirror_lights", "texels_per_edge"]
 
 
 @dataclass(frozen=True)
@@ -48,35 +48,77 @@ class Lighting:
         return Lighting(self.light.detach(), d(self.normals), d(self.normal_weights))
 
 
+class SurfaceNormals:
+    """Unit vertex and texel normals of meshes with one topology, as sparse linear maps of the vertices.
+
+    The face corners, the sum of face normals at each vertex and the interpolation at the texel centroids
+    (:func:`deformable.texels.texel_barycentrics`) are sparse products built once: their gradients are
+    deterministic, where indexing's scatter-adds sum in an order that varies between multi-threaded runs.
+
+    Args:
+        faces: (F, 3); n_verts: V; T: texels per face edge.
+    """
+
+    def __init__(self, faces: torch.Tensor, n_verts: int, T: int, dtype=torch.float32, device=None):
+        faces = faces.to(device=device, dtype=torch.long)
+        F, V, TT = len(faces), n_verts, T * T
+        self.n_verts, self.n_faces, self.T = V, F, T
+        ar = torch.arange(F, device=device)
+
+        def sparse(rows, cols, vals, shape):
+            return torch.sparse_coo_tensor(torch.stack((rows, cols)), vals.to(dtype), shape, check_invariants=True).coalesce()
+
+        ones = torch.ones(F, dtype=dtype, device=device)
+        self.corners = [sparse(ar, faces[:, i], ones, (F, V)) for i in range(3)]
+        self.incidence = sparse(faces.reshape(-1), ar.repeat_interleave(3), ones.repeat(3), (V, F))
+        bary = texel_barycentrics(T, dtype=dtype).to(device)                           # (TT, 3)
+        self.interpolation = sparse(torch.arange(F * TT, device=device).repeat_interleave(3),
+                                    faces[:, None, :].expand(F, TT, 3).reshape(-1),
+                                    bary[None].expand(F, TT, 3).reshape(-1), (F * TT, V))
+
+    @staticmethod
+    def _apply(m: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(R, C) sparse times (C, B, 3) -> (R, B, 3)."""
+        C, B, _ = x.shape
+        return torch.sparse.mm(m, x.reshape(C, B * 3)).reshape(-1, B, 3)
+
+    def _vertex_normals(self, verts: torch.Tensor) -> torch.Tensor:
+        x = verts.transpose(0, 1)                                                       # (V, B, 3)
+        a, b, c = (self._apply(m, x) for m in self.corners)
+        n = self._apply(self.incidence, torch.cross(b - a, c - a, dim=-1))              # area-weighted sums
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+    def vertex_normals(self, verts: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3) -> (B, V, 3) area-weighted unit vertex normals."""
+        return self._vertex_normals(verts).transpose(0, 1)
+
+    def texel_normals(self, verts: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3) -> (B, F, T*T, 3): the vertex normals interpolated at the texel centroids (smooth shading)."""
+        n = self._apply(self.interpolation, self._vertex_normals(verts))                # (F*TT, B, 3)
+        n = n.reshape(self.n_faces, self.T * self.T, -1, 3).permute(2, 0, 1, 3)
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
 def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals.
+    """Area-weighted unit vertex normals (:class:`SurfaceNormals`, built for this call).
 
     Args:
         verts: (B, V, 3); faces: (F, 3).
     Returns:
         (B, V, 3)
     """
-    a, b, c = (verts[:, faces[:, i]] for i in range(3))
-    fn = torch.cross(b - a, c - a, dim=-1)                      # (B, F, 3), length twice the area
-    n = torch.zeros_like(verts)
-    for i in range(3):
-        n = n.index_add(1, faces[:, i], fn)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return SurfaceNormals(faces, verts.shape[1], 1, verts.dtype, verts.device).vertex_normals(verts)
 
 
 def texel_normals(verts: torch.Tensor, faces: torch.Tensor, T: int) -> torch.Tensor:
-    """Unit normals at the texel centroids of every face (:func:`deformable.texels.texel_barycentrics`): the vertex
-    normals interpolated (smooth shading, as the face textures' texels are laid out).
+    """Unit normals at the texel centroids of every face (:class:`SurfaceNormals`, built for this call).
 
     Args:
         verts: (B, V, 3); faces: (F, 3); T: texels per face edge.
     Returns:
         (B, F, T*T, 3)
     """
-    bary = texel_barycentrics(T, dtype=verts.dtype).to(verts.device)             # (TT, 3)
-    vn = vertex_normals(verts, faces)[:, faces]                                  # (B, F, 3, 3)
-    n = torch.einsum("tk,bfkc->bftc", bary, vn)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return SurfaceNormals(faces, verts.shape[1], T, verts.dtype, verts.device).texel_normals(verts)
 
 
 def light_directions(light: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -37,7 +37,7 @@ import torch
 from deformable.cameras import NDCCameras, multiplex_grid, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template, coarse_faces, icosphere_level
-from deformable.shading import Lighting, texel_normals
+from deformable.shading import Lighting, SurfaceNormals
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
@@ -89,6 +89,7 @@ class CollectionFitter:
         self.L = to_torch_sparse(self.laplacian, self.dtype, self.device)
         sphere = torch.as_tensor(template.sphere, dtype=self.dtype, device=self.device)
         self.texel_uv = face_texel_uv(sphere, self.faces, config.texels)
+        self.normals = SurfaceNormals(self.faces, len(template.verts), config.texels, self.dtype, self.device)
         self.data = data.to(self.device)
         self._sizes: dict[int, PreparedBatch] = {data.size: self.data}
         self.gt_q = None if gt_q is None else gt_q.to(self.device, self.dtype)
@@ -291,7 +292,7 @@ class CollectionFitter:
                 ft = sample_face_textures(uv, self.texel_uv)                          # (B, F, TT, 3)
                 ft = ft[:, None].expand(B, K, *ft.shape[1:])
                 face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
-            lighting = None if light is None else Lighting(light, texel_normals(verts, self.faces, cfg.texels), p)
+            lighting = None if light is None else Lighting(light, self.normals.texel_normals(verts), p)
             lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
             lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
             lp_weigh = lp.detach()

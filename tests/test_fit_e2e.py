@@ -145,6 +145,7 @@ def test_softmin_weights_take_the_pixel_loss_from_pixel_weights_round_on(collect
 @pytest.mark.parametrize("category", [False, True])
 def test_hypotheses_are_weighed_by_the_category_texture_when_asked(collection, category):
     """``category_texture_weights``: the pixel loss in the softmin renders the mean texture (codes zero)."""
+    from deformable.shading import Lighting
     from deformable.template import load_template
     from deformable.uv import sample_face_textures
     from fitter.inputs.collection import load_collection
@@ -171,8 +172,9 @@ def test_hypotheses_are_weighed_by_the_category_texture_when_asked(collection, c
     code = torch.zeros_like(inst.tex_code) if category else inst.tex_code
     with torch.no_grad():
         ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, code, None), fitter.texel_uv)
+        lighting = Lighting(mp.light, fitter.normals.texel_normals(verts[:, 0])) if cfg.shading else None
         _, lp, _ = fitter._hypothesis_losses(verts, mp.cameras, ft[:, None].expand(n, mp.k, -1, -1, -1),
-                                             fitter.at_size(32), rows, 32, False)
+                                             fitter.at_size(32), rows, 32, False, lighting)
     torch.testing.assert_close(mp.pixel_loss, lp, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(mp.weights, softmin_weights(mp.mask_loss, lp, cfg.softmin_peakiness), atol=1e-5,
                                rtol=1e-4)
