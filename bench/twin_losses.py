@@ -22,6 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
+from deformable.shading import Lighting, texel_normals  # noqa: E402
 from deformable.template import load_template  # noqa: E402
 from deformable.uv import face_texel_uv, sample_face_textures  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
@@ -36,13 +37,14 @@ from fitter.run import default_split, ground_truth_quats  # noqa: E402
 TERMS = ("mask", "l1", "ssim", "l1_flip", "ssim_flip", "pixel")
 
 
-def loss_terms(cfg: FitConfig, verts, faces, cams: NDCCameras, face_tex, data, size: int) -> dict[str, np.ndarray]:
-    """(N, C) arrays of each term for verts (N, V, 3) under cameras (N, C) and face textures (N, F, T*T, 3)."""
+def loss_terms(cfg: FitConfig, verts, faces, cams: NDCCameras, face_tex, data, size: int,
+               light: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+    """(N, C) arrays of each term for verts (N, V, 3) under cameras (N, C) and face textures (N, F, T*T, 3), shaded
+    under lights (N, C, 3) when given (a RUN fitted with ``shading``)."""
     settings = cfg.render_settings(size)
-    C = cams.shape[1]
-    v = verts[:, None].expand(-1, C, -1, -1)
-    alpha, rgb = render_hypotheses(v, faces, cams, settings, face_tex)
-    _, rgb_f = render_hypotheses(v, faces, cams, settings, face_tex, flip=True)
+    lighting = None if light is None else Lighting(light, texel_normals(verts, faces, cfg.texels))
+    alpha, rgb = render_hypotheses(verts, faces, cams, settings, face_tex, lighting=lighting)
+    _, rgb_f = render_hypotheses(verts, faces, cams, settings, face_tex, flip=True, lighting=lighting)
     masks, dts = data.masks[:, None], data.dts[:, None]
     images = data.images.permute(0, 2, 3, 1)[:, None]
     out = {"mask": mask_loss(alpha, masks, dts), "l1": pixel_l1_loss(rgb, images, masks),
@@ -72,10 +74,11 @@ def analyse(work: Path, category: str) -> None:
     verts = template.symmetry.to_full(instance_shapes(model.mean, model.basis[:nA], inst.coef[:, :nA], inst.residual))
     cams = NDCCameras.cat([mp.cameras, mp.cameras.depth_reversed()], dim=1)      # (N, 2K): hypotheses, then twins
     err = rotation_error_deg(cams.q, gt_q[:, None].expand_as(cams.q)).numpy()
+    light = torch.cat((mp.light, mp.light), dim=1) if cfg.shading else None    # a twin under its hypothesis's light
     terms = {}
     for name, codes in (("instance", inst.tex_code), ("mean", torch.zeros_like(inst.tex_code))):
         ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, codes), texel_uv)
-        terms[name] = loss_terms(cfg, verts, faces, cams, ft, data, cfg.size)
+        terms[name] = loss_terms(cfg, verts, faces, cams, ft, data, cfg.size, light)
     w = mp.weights.numpy()
     best = w.argmax(1)
     rows = torch.arange(N)

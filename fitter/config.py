@@ -128,6 +128,9 @@ class FitConfig:
     w_coef: float = 0.01
     w_mean_prior: float = 1.0        # keeps the mean shape near the template (fixes the scale gauge)
     w_tex_code: float = 0.01
+    # Each hypothesis's light is pulled towards the collection's mean light (softmin-weighted, camera frame): a free
+    # light per hypothesis can otherwise darken one side of the object to mimic a wrong camera's texture.
+    w_light_prior: float = 0.0
     flip_texture: bool = True        # flip-camera texture loss after pruning (docs/conventions.md#reflection)
     # --- learning rates (Adam) ------------------------------------------------------------------------------
     lr_cam_rot: float = 0.04         # radians per step: hypotheses must be able to move (docs/conventions.md#camera-offsets)

@@ -256,9 +256,17 @@ class CollectionFitter:
     # ------------------------------------------------------------------------------------------------------------
     # one pass of the alternation
     # ------------------------------------------------------------------------------------------------------------
+    def _mean_light(self, mp: Multiplex) -> torch.Tensor:
+        """(3,) the collection's softmin-weighted mean light (all ranks), detached."""
+        sums = torch.cat(((mp.weights[..., None] * mp.light).sum((0, 1)), mp.weights.sum().view(1)))
+        if self.dist is not None:
+            self.dist.all_reduce_(sums)
+        return sums[:3] / sums[3].clamp_min(1e-12)
+
     def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
               weigh_pixels: bool = True) -> dict:
         cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
+        mean_light = self._mean_light(mp) if cfg.shading and cfg.w_light_prior > 0 else None
         d = self.at_size(size)
         K = mp.k
         per_batch = max(1, cfg.batch_renders // (K * (2 if flip else 1)))
@@ -303,6 +311,8 @@ class CollectionFitter:
                     _, lp_weigh, _ = self._hypothesis_losses(v_cam, cams.detach(), ft0, d, rows, size, flip,
                                                              None if lighting is None else lighting.detach())
             reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
+            if light is not None and mean_light is not None:
+                lk = lk + cfg.w_light_prior * (light - mean_light).pow(2).sum(-1)
             total = (lk.sum() + reg * B) / self.n_global
             total.backward()
             with torch.no_grad():
