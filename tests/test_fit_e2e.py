@@ -219,3 +219,27 @@ def test_the_initialisation_renders_a_coarser_level_where_faces_are_sub_pixel():
     # the same outline; the soft edge is a little thinner (fewer faces add up in SoftRas's aggregate)
     assert float(soft_iou((coarse[:, 0] > 0.5).float(), (full[:, 0] > 0.5).float()).min()) > 0.93
     assert float((coarse - full).abs().mean()) < 0.05
+
+
+@pytest.mark.parametrize("shading", [False, True])
+def test_each_hypothesis_refines_its_own_light_when_shading(collection, shading):
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(4, 2), shading=shading, flip_texture=False)
+    data, _ = prepare(col, col.subset("all")[:6], size=32, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    cam, io, shared = (fitter._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot), fitter._instance_optimisers(state),
+                       fitter._shared_optimiser(state.model))
+    fitter._pass(state, 32, False, 0, cam, io, shared)
+    light = state.multiplex.light
+    if not shading:
+        assert light.abs().max() == 0
+        return
+    # every light took Adam steps of about lr_light from zero, each on its own hypothesis's loss
+    assert light.abs().amax(-1).min() > 0.5 * cfg.lr_light
+    assert (light[:, :, None] - light[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-3
