@@ -243,3 +243,29 @@ def test_each_hypothesis_refines_its_own_light_when_shading(collection, shading)
     # every light took Adam steps of about lr_light from zero, each on its own hypothesis's loss
     assert light.abs().amax(-1).min() > 0.5 * cfg.lr_light
     assert (light[:, :, None] - light[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-3
+
+
+def test_the_light_prior_pulls_every_hypothesis_light_towards_the_collections(collection):
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    data = None
+    spread = {}
+    for w in (0.0, 50.0):
+        cfg = small_config(grid=(4, 2), flip_texture=False, w_light_prior=w)
+        if data is None:
+            data, _ = prepare(col, col.subset("all")[:6], size=32, padding=cfg.padding, progress=False)
+        fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+        state = fitter.initial_state()
+        state.multiplex.light.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+        cam, io, shared = (fitter._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot),
+                           fitter._instance_optimisers(state), fitter._shared_optimiser(state.model))
+        mean = fitter._mean_light(state.multiplex)
+        before = (state.multiplex.light - mean).norm(dim=-1).mean()
+        for p in range(3):
+            fitter._pass(state, 32, False, p, cam, io, shared)
+        spread[w] = float((state.multiplex.light - fitter._mean_light(state.multiplex)).norm(dim=-1).mean() / before)
+    assert spread[50.0] < spread[0.0] - 0.05, spread
