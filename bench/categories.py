@@ -14,7 +14,8 @@ seconds; and for every instance off by more than 45 degrees the reason (``failur
     .venv/bin/python bench/categories.py --only cow,car --jobs 2
 
 Collections and RUNs go under ``--work`` (default ``/tmp/cmfit_categories``); a finished RUN is reused unless
-``--refit``. Results: ``bench/results/categories-<date>-<mode>.json`` and a dated block in
+``--refit``. Results: ``bench/results/categories-<date>-<mode>.json`` (``-<date>-<HHMM>-<mode>`` when the day's
+file exists) and a dated block in
 ``bench/results/categories.md``.
 """
 from __future__ import annotations
@@ -164,7 +165,10 @@ def main(argv=None) -> int:
         meta = {"date": day, "commit": provenance.commit(), "command": cmd, "mode": mode,
                 "machine": f"{platform.machine()}, {mp.cpu_count()} cores, no GPU", "jobs": a.jobs,
                 "wall_seconds": round(time.time() - t0, 1), "results": results}
-        (RESULTS / f"categories-{day}-{mode}.json").write_text(json.dumps(meta, indent=1))
+        out = RESULTS / f"categories-{day}-{mode}.json"
+        if out.exists():  # a second run of the day keeps the first's
+            out = RESULTS / f"categories-{day}-{dt.datetime.now():%H%M}-{mode}.json"
+        out.write_text(json.dumps(meta, indent=1))
         with open(RESULTS / "categories.md", "a") as f:
             f.write(f"\n## {day}, commit {meta['commit']}, `{cmd}`, {meta['machine']}, {a.jobs} jobs, "
                     f"{meta['wall_seconds']:.0f} s wall\n\n{table}")
