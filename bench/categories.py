@@ -7,7 +7,9 @@ seconds; and for every instance off by more than 45 degrees the reason (``failur
 
 * ``never found``: no hypothesis of the initial 40 was within 30 degrees of the truth;
 * ``lost``: one was, but none of the kept hypotheses is at the end;
-* ``beaten``: a kept hypothesis is within 30 degrees, yet another one has the higher softmin weight.
+* ``beaten``: a kept hypothesis is within 30 degrees, yet another one has the higher softmin weight;
+* ``twin`` (across the three): the chosen camera is within 30 degrees of the true camera's depth-reversed twin
+  (``D R M``, the same silhouette for a mirror-symmetric shape; docs/conventions.md#reflection).
 
     .venv/bin/python bench/categories.py --quick            # 32 images of 112 px per category
     .venv/bin/python bench/categories.py                    # 100 images of 160 px (the full suite)
@@ -49,10 +51,13 @@ def _rotation_errors(pred: dict, gt: dict, ids: list[str]) -> np.ndarray:
 
 
 def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: np.ndarray,
-                    far: float = 45.0, near: float = 30.0) -> dict:
-    """Counts of the instances off by more than ``far`` degrees, by cause (module docstring)."""
+                    twin_err: np.ndarray | None = None, far: float = 45.0, near: float = 30.0) -> dict:
+    """Counts of the instances off by more than ``far`` degrees, by cause (module docstring), and of those whose
+    camera is within ``near`` of the truth's depth-reversed twin (``twin_err``: each instance's error to it)."""
     grid = next((e.get("rot_err_oracle_grid_each") for e in log_rows if e.get("round") == -1), None)
     out = {"never_found": 0, "lost": 0, "beaten": 0, "unknown": 0}
+    if twin_err is not None:
+        out["twin"] = int(((final_err > far) & (twin_err <= near)).sum())
     for n in np.nonzero(final_err > far)[0]:
         if final_oracle[n] <= near:
             out["beaten"] += 1
@@ -91,6 +96,11 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     gt = read_cameras_json(col / "cameras.json")
     ids = sorted(set(pred) & set(gt))
     err = _rotation_errors(pred, gt, ids)
+    # the twin D R M of each true camera, in cmfit's frame (where the mirror is x) and back in the file's
+    D, M, frame = np.diag([1.0, 1.0, -1.0]), np.diag([-1.0, 1.0, 1.0]), cat.frame
+    twins = {i: PixelCamera(frame.rotation_to_file(D @ frame.rotation_from_file(gt[i].R) @ M), gt[i].s, gt[i].t)
+             for i in ids}
+    twin_err = _rotation_errors(pred, twins, ids)
     mp_json = json.loads((run / "multiplex.json").read_text())
     oracle = np.array([min(float(_rotation_errors({0: PixelCamera.from_json(h)}, {0: gt[i]}, [0])[0])
                            for h in mp_json[i]) for i in ids])
@@ -103,7 +113,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
         "w_az": cams.get("w_az"), "w_el": cams.get("w_el"), "iou": masks.get("soft"),
         "shape": shape.get("mean"), "shape_template": shape.get("template_mean"),
         "seconds": summary.get("seconds"), "fit_seconds_this_call": round(time.time() - t0, 1),
-        "failures": failure_classes(rows, err, oracle),
+        "failures": failure_classes(rows, err, oracle, twin_err),
         "errors": {i: round(float(e), 2) for i, e in zip(ids, err)},
     }
 
