@@ -22,8 +22,8 @@ import torch
 
 from deformable.texels import texel_barycentrics
 
-__all__ = ["Lighting", "SurfaceNormals", "vertex_normals", "texel_normals", "light_directions", "lambertian_shading",
-           "mirror_lights", "texels_per_edge"]
+__all__ = ["Lighting", "SurfaceNormals", "texel_normals", "light_directions", "lambertian_shading", "mirror_lights",
+           "texels_per_edge"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ class Lighting:
 
 
 class SurfaceNormals:
-    """Unit vertex and texel normals of meshes with one topology, as sparse linear maps of the vertices.
+    """Unit texel normals of meshes with one topology, as sparse linear maps of the vertices.
 
     The face corners, the sum of face normals at each vertex and the interpolation at the texel centroids
     (:func:`deformable.texels.texel_barycentrics`) are sparse products built once: their gradients are
@@ -88,26 +88,11 @@ class SurfaceNormals:
         n = self._apply(self.incidence, torch.cross(b - a, c - a, dim=-1))              # area-weighted sums
         return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
-    def vertex_normals(self, verts: torch.Tensor) -> torch.Tensor:
-        """(B, V, 3) -> (B, V, 3) area-weighted unit vertex normals."""
-        return self._vertex_normals(verts).transpose(0, 1)
-
     def texel_normals(self, verts: torch.Tensor) -> torch.Tensor:
         """(B, V, 3) -> (B, F, T*T, 3): the vertex normals interpolated at the texel centroids (smooth shading)."""
         n = self._apply(self.interpolation, self._vertex_normals(verts))                # (F*TT, B, 3)
         n = n.reshape(self.n_faces, self.T * self.T, -1, 3).permute(2, 0, 1, 3)
         return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
-def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals (:class:`SurfaceNormals`, built for this call).
-
-    Args:
-        verts: (B, V, 3); faces: (F, 3).
-    Returns:
-        (B, V, 3)
-    """
-    return SurfaceNormals(faces, verts.shape[1], 1, verts.dtype, verts.device).vertex_normals(verts)
 
 
 def texel_normals(verts: torch.Tensor, faces: torch.Tensor, T: int) -> torch.Tensor:

@@ -19,7 +19,7 @@ import torch
 
 from deformable.cameras import (NDCCameras, base_quaternion, quat_from_azelcr, quat_mul, quat_normalize,
                                 rotation_error_deg)
-from deformable.shading import Lighting
+from deformable.shading import Lighting, texel_normals, texels_per_edge
 from deformable.symmetry import Symmetry
 from deformable.uv import sample_face_textures
 from fitter.config import FitConfig
@@ -112,7 +112,10 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
         b = int(mp.weights[n].argmax())
         # the search shades with the instance's best hypothesis's light: a light in the camera frame belongs to
         # the photo, not to one pose
-        lighting = Lighting(mp.light[n:n + 1, b:b + 1]) if cfg.shading and face_tex is not None else None
+        lighting = None
+        if cfg.shading and face_tex is not None:      # the shape is fixed during the search: its normals once
+            normals = texel_normals(verts, faces, texels_per_edge(face_tex.shape[2]))
+            lighting = Lighting(mp.light[n:n + 1, b:b + 1], normals)
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
         mask, dt, image = data.masks[n], data.dts[n], data.images[n].permute(1, 2, 0)
 
