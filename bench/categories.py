@@ -96,10 +96,12 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     gt = read_cameras_json(col / "cameras.json")
     ids = sorted(set(pred) & set(gt))
     err = _rotation_errors(pred, gt, ids)
-    # the twin D R M of each true camera, in cmfit's frame (where the mirror is x) and back in the file's
-    D, M, frame = np.diag([1.0, 1.0, -1.0]), np.diag([-1.0, 1.0, 1.0]), cat.frame
-    twins = {i: PixelCamera(frame.rotation_to_file(D @ frame.rotation_from_file(gt[i].R) @ M), gt[i].s, gt[i].t)
-             for i in ids}
+    # each true camera's depth-reversed twin, taken in cmfit's frame (where the mirror is x), back in the file's
+    frame = cat.frame
+    twins = {}
+    for i in ids:
+        twin = PixelCamera(frame.rotation_from_file(gt[i].R), gt[i].s, gt[i].t).depth_reversed()
+        twins[i] = PixelCamera(frame.rotation_to_file(twin.R), twin.s, twin.t)
     twin_err = _rotation_errors(pred, twins, ids)
     mp_json = json.loads((run / "multiplex.json").read_text())
     oracle = np.array([min(float(_rotation_errors({0: PixelCamera.from_json(h)}, {0: gt[i]}, [0])[0])
