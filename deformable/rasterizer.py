@@ -55,6 +55,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from deformable.texels import texels_per_edge
 
 __all__ = ["RenderOutput", "soft_rasterize", "soft_rasterize_reference", "cull_radius", "backend"]
 
@@ -138,9 +139,11 @@ def _check_inputs(verts, faces, image_size, sigma, gamma, face_textures, eps, na
         if face_textures.dim() != 4 or face_textures.shape[0] not in (1, B) or face_textures.shape[1] != Fn:
             raise ValueError(f"{name}: face_textures must be (B, F, T*T, C) or (1, F, T*T, C) with B={B}, F={Fn}, "
                              f"got {tuple(face_textures.shape)}")
-        T = math.isqrt(face_textures.shape[2])
-        if T * T != face_textures.shape[2] or T == 0:
-            raise ValueError(f"{name}: face_textures' third dimension must be T*T texels, got {face_textures.shape[2]}")
+        try:
+            T = texels_per_edge(face_textures.shape[2])
+        except ValueError:
+            raise ValueError(f"{name}: face_textures' third dimension must be T*T texels, got {face_textures.shape[2]}"
+                             ) from None
         if face_textures.dtype != verts.dtype or face_textures.device != verts.device:
             raise ValueError(f"{name}: face_textures ({face_textures.dtype}, {face_textures.device}) must match "
                              f"verts ({verts.dtype}, {verts.device})")

@@ -15,15 +15,13 @@ This is the shading model of unsupervised 3D reconstruction from single images (
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
 from deformable.texels import texel_barycentrics
 
-__all__ = ["Lighting", "SurfaceNormals", "texel_normals", "light_directions", "lambertian_shading", "mirror_lights",
-           "texels_per_edge"]
+__all__ = ["Lighting", "SurfaceNormals", "texel_normals", "light_directions", "lambertian_shading", "mirror_lights"]
 
 
 @dataclass(frozen=True)
@@ -157,11 +155,3 @@ def lambertian_shading(normals: torch.Tensor, rotations: torch.Tensor, light: to
     lam = torch.relu(-torch.sign(dots[:, K:]) * dots[:, :K])       # lit on the side facing the viewer
     a = ambient[..., None]
     return (a + (1.0 - a) * lam).reshape(B, K, F, TT)
-
-
-def texels_per_edge(tt: int) -> int:
-    """T of a face texture with ``tt = T*T`` texels."""
-    T = int(round(math.sqrt(tt)))
-    if T * T != tt:
-        raise ValueError(f"a face texture has T*T texels, got {tt}")
-    return T

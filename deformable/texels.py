@@ -9,9 +9,23 @@ are used exactly once. A texel's colour is the texture at its sub-triangle's cen
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["texel_barycentrics", "texel_index"]
+__all__ = ["texels_per_edge", "texel_barycentrics", "texel_index"]
+
+
+def texels_per_edge(tt: int) -> int:
+    """T of a face texture with ``tt = T*T`` texels (T >= 1).
+
+    Raises:
+        ValueError when ``tt`` is not a positive square.
+    """
+    T = math.isqrt(tt)
+    if T == 0 or T * T != tt:
+        raise ValueError(f"a face texture has T*T texels, got {tt}")
+    return T
 
 
 def texel_barycentrics(T: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:

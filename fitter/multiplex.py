@@ -14,7 +14,8 @@ import torch
 
 from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, quat_mul, rotation_error_deg
 from deformable.rasterizer import RenderSettings, soft_rasterize
-from deformable.shading import Lighting, lambertian_shading, mirror_lights, texel_normals, texels_per_edge
+from deformable.shading import Lighting, lambertian_shading, mirror_lights, texel_normals
+from deformable.texels import texels_per_edge
 from fitter.inputs.preprocess import image_moments, moment_frame_samples
 
 __all__ = [

@@ -19,8 +19,9 @@ import torch
 
 from deformable.cameras import (NDCCameras, base_quaternion, quat_from_azelcr, quat_mul, quat_normalize,
                                 rotation_error_deg)
-from deformable.shading import Lighting, texel_normals, texels_per_edge
+from deformable.shading import Lighting, texel_normals
 from deformable.symmetry import Symmetry
+from deformable.texels import texels_per_edge
 from deformable.uv import sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
