@@ -30,8 +30,8 @@ class Lighting:
 
     Attributes:
         light: (B, K, 3) each camera's light ``(a, l_x, l_y)`` (module docstring).
-        normals: (B, F, T*T, 3) the objects' texel normals (:func:`texel_normals`), or None: computed from the
-            rendered shapes.
+        normals: (B, F, T*T, 3) the objects' texel normals (:func:`texel_normals`), (B, K, F, T*T, 3) one object per
+            camera, or None: computed from the rendered shapes.
         normal_weights: (B, K) the weight of each camera's gradient on the normals, or None (see
             :func:`lambertian_shading`).
     """

@@ -48,6 +48,11 @@ class FitConfig:
     # category's mean texture). A code fitted under an instance's current best camera favours that camera, so
     # early codes turn an arbitrary pick between two silhouette twins into a lasting one.
     tex_code_round: int = 0
+    # Each hypothesis has its own shape coefficients and texture codes (Multiplex.coef, .tex_code), refined by its
+    # own loss like its camera; the shared model learns from them under the softmin weights, and the instance's
+    # codes are its best hypothesis's. Shared codes are fitted under the current winner and so favour it: a wrong
+    # side chosen early grows the shape and texture that keep it winning.
+    hypothesis_codes: bool = False
     uv_size: tuple[int, int] = (16, 32)  # (H, W) of the UV textures
     texels: int = 3                  # texels per face edge T
     texture: bool = True             # False: U-CMR noTex (mask loss only)

@@ -42,6 +42,9 @@ class Multiplex:
         poor_rounds: (N, K) consecutive checks a hypothesis has been poor (for restarts).
         light: (N, K, 3) each hypothesis's light in its camera frame (:mod:`deformable.shading`; used with
             ``FitConfig.shading``); zeros (a frontal light) when not given.
+        coef: (N, K, M) each hypothesis's own shape coefficients, or None: the hypotheses share the instance's
+            (``FitConfig.hypothesis_codes``).
+        tex_code: (N, K, Mt) each hypothesis's own texture codes, or None (as ``coef``).
     """
 
     s: torch.Tensor
@@ -52,6 +55,8 @@ class Multiplex:
     weights: torch.Tensor
     poor_rounds: torch.Tensor
     light: torch.Tensor | None = None
+    coef: torch.Tensor | None = None
+    tex_code: torch.Tensor | None = None
 
     def __post_init__(self):
         if self.light is None:
@@ -88,7 +93,13 @@ class Multiplex:
         return NDCCameras(self.s, self.t, self.q)
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+    def start_own_codes(self, coef: torch.Tensor, tex_code: torch.Tensor) -> None:
+        """Give every hypothesis its own copy of its instance's (N, M) shape coefficients and (N, Mt) texture codes
+        (``FitConfig.hypothesis_codes``)."""
+        self.coef = coef[:, None].expand(-1, self.k, -1).clone()
+        self.tex_code = tex_code[:, None].expand(-1, self.k, -1).clone()
 
     def best(self) -> torch.Tensor:
         """(N,) index of the highest-weight hypothesis per instance."""
@@ -135,15 +146,15 @@ class Multiplex:
             ix = idx.view(idx.shape + (1,) * (x.dim() - 2)).expand(idx.shape + x.shape[2:])
             return x.gather(1, ix)
 
-        w = take(self.weights)
-        return Multiplex(s=take(self.s), t=take(self.t), q=take(self.q), mask_loss=take(self.mask_loss),
-                         pixel_loss=take(self.pixel_loss), weights=w / w.sum(1, keepdim=True),
-                         poor_rounds=take(self.poor_rounds), light=take(self.light))
+        kept = {name: take(x) for name, x in self.tensors().items()}
+        kept["weights"] = kept["weights"] / kept["weights"].sum(1, keepdim=True)
+        return Multiplex(**kept)
 
     @staticmethod
     def cat(multiplexes: list["Multiplex"]) -> "Multiplex":
         """The hypotheses of several multiplexes of the same N instances side by side, weights uniform."""
-        cat = {f.name: torch.cat([getattr(m, f.name) for m in multiplexes], dim=1) for f in fields(Multiplex)}
+        names = set.intersection(*(set(m.tensors()) for m in multiplexes))
+        cat = {name: torch.cat([m.tensors()[name] for m in multiplexes], dim=1) for name in names}
         cat["weights"] = torch.full_like(cat["weights"], 1.0 / cat["weights"].shape[1])
         return Multiplex(**cat)
 
@@ -164,6 +175,19 @@ def softmin_weights(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None, pe
         (..., K) weights summing to 1.
     """
     return torch.softmax(-peakiness * normalised_losses(mask_loss, pixel_loss), dim=-1)
+
+
+def split_gradient(own: torch.Tensor, shared: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The value of ``own`` (equal to ``shared``'s) with ``own``'s gradient plus ``weights`` times ``shared``'s.
+
+    Each hypothesis's own unknowns are refined by its own loss while the quantities the hypotheses share learn
+    from their softmin-weighted mixture: ``own`` is computed with the shared quantities detached, ``shared`` with
+    the hypothesis's own detached.
+
+    Args:
+        own, shared: (B K, ...) the same values; weights: broadcastable to them, e.g. (B K, 1, 1).
+    """
+    return own + weights * (shared - shared.detach())
 
 
 def range_normalise(x: torch.Tensor, eps: float) -> torch.Tensor:
@@ -236,8 +260,9 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
             (``learn.decoder.MeshDecoder.settings``).
         face_textures: (B, F, T*T, 3), (B, K, F, T*T, 3) or None.
         flip: render with the reflection cameras of docs/conventions.md#reflection (the mirrored image of the mirrored object).
-        lighting: each hypothesis's light (mirrored with ``flip``) and the normals: the face textures are shaded
-            (:mod:`deformable.shading`; without normals, ``verts`` must be (B, V, 3)). None: unshaded (albedo).
+        lighting: each hypothesis's light (mirrored with ``flip``) and the normals, (B, F, T*T, 3) or (B, K, F, T*T, 3)
+            one per hypothesis: the face textures are shaded (:mod:`deformable.shading`; without normals, ``verts``
+            must be (B, V, 3)). None: unshaded (albedo).
     Returns:
         alpha (B, K, S, S) and rgb (B, K, S, S, 3) or None.
     """
@@ -259,7 +284,12 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
                     raise ValueError("shading per-hypothesis shapes needs their normals (Lighting.normals)")
                 normals = texel_normals(verts, faces, texels_per_edge(tex.shape[2]))
             light = mirror_lights(lighting.light) if flip else lighting.light
-            shade = lambertian_shading(normals, cams.rotations().reshape(B, K, 3, 3), light, lighting.normal_weights)
+            rotations = cams.rotations().reshape(B, K, 3, 3)
+            weights = lighting.normal_weights
+            if normals.dim() == 5:              # (B, K, F, TT, 3): each hypothesis its own shape
+                normals, rotations, light = normals.flatten(0, 1), rotations.reshape(B * K, 1, 3, 3), light.reshape(B * K, 1, 3)
+                weights = None if weights is None else weights.reshape(B * K, 1)
+            shade = lambertian_shading(normals, rotations, light, weights)
             tex = tex * shade.reshape(B * K, *shade.shape[2:], 1)
     S = settings.image_size
     out = soft_rasterize(proj, faces, S, sigma=settings.sigma, gamma=settings.gamma, face_textures=tex,

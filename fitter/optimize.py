@@ -13,6 +13,9 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
        collection fits in one batch).
    (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
    unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
+   With ``hypothesis_codes`` the coefficients and texture codes of (b) are each hypothesis's own and descend
+   its own loss with its camera (:func:`fitter.multiplex.split_gradient`); the residual and the shared model
+   still take the weighted one.
    The shape basis starts from smooth random symmetric fields (:func:`fitter.model.smooth_modes`) and is learned
    by gradient like the rest of the shared model; with ``initial_modes < n_modes`` it grows by one mode every
    ``grow_every`` rounds (the residuals' principal direction once residuals are on, see ``residual_round``).
@@ -31,6 +34,7 @@ import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 
 import torch
 
@@ -45,6 +49,7 @@ from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
+                              split_gradient,
                               silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
@@ -54,6 +59,35 @@ from fitter.state import FitState
 log = logging.getLogger(__name__)
 
 __all__ = ["FitState", "CollectionFitter", "stratified_batches"]
+
+
+@dataclass
+class BatchObjective:
+    """One mini-batch's loss (:meth:`CollectionFitter._batch_objective`) and the leaves it differentiates.
+
+    Attributes:
+        total: () the batch's share of the collection loss.
+        coef, code: (B, M), (B, Mt) the instances' codes, or (B, K, M), (B, K, Mt) the hypotheses' own
+            (``codes`` says which state they are rows of: the ``InstanceState`` or the ``Multiplex``).
+        residual: (B, P+L, 3); tex_free: (B, 3, H, W) or None; light: (B, K, 3) or None (unshaded).
+        offsets: the cameras' (B, K, 3) rotation, (B, K, 2) translation and (B, K) scale offsets.
+        mask_loss, pixel_loss: (B, K) each hypothesis's; weighing_pixel_loss: (B, K) the detached pixel loss the
+            softmin weighs (``category_texture_weights``: under the mean texture).
+        alpha: (B, K, S, S) the silhouettes.
+    """
+
+    total: torch.Tensor
+    coef: torch.Tensor
+    residual: torch.Tensor
+    code: torch.Tensor
+    tex_free: torch.Tensor | None
+    light: torch.Tensor | None
+    offsets: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    mask_loss: torch.Tensor
+    pixel_loss: torch.Tensor
+    weighing_pixel_loss: torch.Tensor
+    alpha: torch.Tensor
+    codes: InstanceState | Multiplex
 
 
 def _progress(iterable, enabled: bool, **kw):
@@ -148,14 +182,19 @@ class CollectionFitter:
             mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
         return FitState(round=0, model=model, instances=inst, multiplex=mp)
 
-    def _camera_optimisers(self, K: int, lr_rot: float) -> dict[str, RowAdam]:
+    def _camera_optimisers(self, K: int, lr_rot: float, mp: Multiplex | None = None) -> dict[str, RowAdam]:
+        """Per-hypothesis optimisers: the camera offsets, the light and (when ``mp`` has them) its own codes."""
         cfg, kw = self.cfg, dict(dtype=self.dtype, device=self.device)
-        return {
+        opt = {
             "rot": RowAdam((self.n, K, 3), lr_rot, **kw),
             "trans": RowAdam((self.n, K, 2), cfg.lr_cam_trans, **kw),
             "scale": RowAdam((self.n, K), cfg.lr_cam_scale, **kw),
             "light": RowAdam((self.n, K, 3), cfg.lr_light, **kw),
         }
+        if mp is not None and mp.coef is not None:
+            opt["coef"] = RowAdam(tuple(mp.coef.shape), cfg.lr_coef, **kw)
+            opt["tex_code"] = RowAdam(tuple(mp.tex_code.shape), cfg.lr_tex_code, **kw)
+        return opt
 
     def _instance_optimisers(self, state: FitState) -> dict[str, RowAdam]:
         cfg, kw = self.cfg, dict(dtype=self.dtype, device=self.device)
@@ -263,32 +302,48 @@ class CollectionFitter:
             self.dist.all_reduce_(sums)
         return sums[:3] / sums[3].clamp_min(1e-12)
 
-    def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
-              weigh_pixels: bool = True) -> dict:
+    def _batch_objective(self, state: FitState, rows: torch.Tensor, size: int, flip: bool, weigh_pixels: bool,
+                         mean_light: torch.Tensor | None) -> "BatchObjective":
+        """The loss of one mini-batch (this rank's ``rows``) and the leaves its gradient reaches (module doc)."""
         cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
-        mean_light = self._mean_light(mp) if cfg.shading and cfg.w_light_prior > 0 else None
         d = self.at_size(size)
-        K = mp.k
-        per_batch = max(1, cfg.batch_renders // (K * (2 if flip else 1)))
-        use_tex = cfg.texture
-        sums = {"mask": 0.0, "pixel": 0.0, "iou": 0.0}
-        nA = model.n_active
-        for rows, B_global in self._batches(per_batch, pass_seed):
-            B = len(rows)
-            if B == 0:  # none of this global batch is here: the shared step still takes the other ranks' gradient
-                self._shared_step(model, shared_opt, B_global / self.n_global)
-                continue
-            coef = inst.coef[rows].clone().requires_grad_(True)
-            residual = inst.residual[rows].clone().requires_grad_(True)
-            code = inst.tex_code[rows].clone().requires_grad_(True)
-            tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
-            d_rot, d_trans, d_scale = zero_offsets(B, K, self.dtype, self.device)
-            light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
-
+        B, K, nA, use_tex = len(rows), mp.k, model.n_active, cfg.texture
+        own_codes = mp.coef is not None
+        codes = mp if own_codes else inst                                       # (B, K, .) or (B, .) rows
+        coef = codes.coef[rows].clone().requires_grad_(True)
+        residual = inst.residual[rows].clone().requires_grad_(True)
+        code = codes.tex_code[rows].clone().requires_grad_(True)
+        tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
+        d_rot, d_trans, d_scale = zero_offsets(B, K, self.dtype, self.device)
+        light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
+        p = mp.weights[rows]                                                    # (B, K), last pass's, detached
+        cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
+        if own_codes:
+            # each hypothesis's codes take its own loss's gradient, the shared model and the residual the
+            # softmin-weighted one (module doc), through every term below
+            w = p.reshape(B * K, 1, 1)
+            flat = coef.flatten(0, 1)[:, :nA]
+            res = residual.repeat_interleave(K, 0)
+            res_mix = split_gradient(res.detach(), res, w)
+            free = split_gradient(instance_shapes(model.mean.detach(), model.basis[:nA].detach(), flat, res.detach()),
+                                  instance_shapes(model.mean, model.basis[:nA], flat.detach(), res), w)
+            mean_mix = split_gradient(model.mean.detach(), model.mean, w)
+            verts = self.full_verts(free)                                       # (B K, V, 3)
+            v_mix = verts.reshape(B, K, *verts.shape[1:])
+            face_tex = None
+            if use_tex:
+                flat_code = code.flatten(0, 1)
+                ft = split_gradient(
+                    sample_face_textures(instance_textures(model.tex_mean.detach(), model.tex_basis.detach(),
+                                                           flat_code, None), self.texel_uv),
+                    sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, flat_code.detach(),
+                                                           None), self.texel_uv), w[..., None])
+                face_tex = ft.reshape(B, K, *ft.shape[1:])                      # (B, K, F, TT, 3)
+            normals = None if light is None else self.normals.texel_normals(verts)
+            lighting = None if light is None else Lighting(light, normals.reshape(B, K, *normals.shape[1:]))
+        else:
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
-            verts = self.full_verts(free)                                           # (B, V, 3)
-            p = mp.weights[rows]                                                    # (B, K), last pass's, detached
-            cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
+            verts = self.full_verts(free)                                       # (B, V, 3)
             # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
             V = verts.shape[1]
             v_cam = verts.detach()[:, None].expand(B, K, V, 3)
@@ -297,45 +352,69 @@ class CollectionFitter:
             face_tex = None
             if use_tex:
                 uv = instance_textures(model.tex_mean, model.tex_basis, code, tex_free)
-                ft = sample_face_textures(uv, self.texel_uv)                          # (B, F, TT, 3)
+                ft = sample_face_textures(uv, self.texel_uv)                      # (B, F, TT, 3)
                 ft = ft[:, None].expand(B, K, *ft.shape[1:])
                 face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
             lighting = None if light is None else Lighting(light, self.normals.texel_normals(verts), p)
-            lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
-            lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
-            lp_weigh = lp.detach()
-            if use_tex and weigh_pixels and cfg.category_texture_weights:
-                with torch.no_grad():
-                    uv0 = instance_textures(model.tex_mean, model.tex_basis, torch.zeros_like(code), None)
-                    ft0 = sample_face_textures(uv0, self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
-                    _, lp_weigh, _ = self._hypothesis_losses(v_cam, cams.detach(), ft0, d, rows, size, flip,
-                                                             None if lighting is None else lighting.detach())
-            reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
-            if light is not None and mean_light is not None:
-                lk = lk + cfg.w_light_prior * (light - mean_light).pow(2).sum(-1)
-            total = (lk.sum() + reg * B) / self.n_global
-            total.backward()
+        lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
+        lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
+        lp_weigh = lp.detach()
+        if use_tex and weigh_pixels and cfg.category_texture_weights:
             with torch.no_grad():
+                uv0 = instance_textures(model.tex_mean, model.tex_basis, torch.zeros_like(code), None)
+                ft0 = sample_face_textures(uv0, self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
+                _, lp_weigh, _ = self._hypothesis_losses(v_mix.detach(), cams.detach(), ft0, d, rows, size, flip,
+                                                         None if lighting is None else lighting.detach())
+        if own_codes:   # every hypothesis pays its own shape's priors
+            reg = self._instance_regularisers(verts, free, flat, res_mix, code.flatten(0, 1), model, mean_mix) * K
+        else:
+            reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
+        if light is not None and mean_light is not None:
+            lk = lk + cfg.w_light_prior * (light - mean_light).pow(2).sum(-1)
+        total = (lk.sum() + reg * B) / self.n_global
+        return BatchObjective(total, coef, residual, code, tex_free, light, (d_rot, d_trans, d_scale), lm, lp,
+                              lp_weigh, alpha, codes)
+
+    def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
+              weigh_pixels: bool = True) -> dict:
+        cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
+        mean_light = self._mean_light(mp) if cfg.shading and cfg.w_light_prior > 0 else None
+        d = self.at_size(size)
+        per_batch = max(1, cfg.batch_renders // (mp.k * (2 if flip else 1)))
+        code_opt = cam_opt if mp.coef is not None else inst_opt
+        sums = {"mask": 0.0, "pixel": 0.0, "iou": 0.0}
+        for rows, B_global in self._batches(per_batch, pass_seed):
+            B = len(rows)
+            if B == 0:  # none of this global batch is here: the shared step still takes the other ranks' gradient
+                self._shared_step(model, shared_opt, B_global / self.n_global)
+                continue
+            obj = self._batch_objective(state, rows, size, flip, weigh_pixels, mean_light)
+            obj.total.backward()
+            with torch.no_grad():
+                d_rot, d_trans, d_scale = obj.offsets
                 self._apply_camera_update(mp, rows, cam_opt["rot"].update(rows, d_rot.grad),
                                           cam_opt["trans"].update(rows, d_trans.grad),
                                           cam_opt["scale"].update(rows, d_scale.grad))
-                if light is not None:
-                    mp.light[rows] += cam_opt["light"].update(rows, light.grad)
-                inst.coef[rows] += inst_opt["coef"].update(rows, coef.grad)
-                inst.residual[rows] += inst_opt["residual"].update(rows, residual.grad)
-                if use_tex and tex_free is None:
-                    inst.tex_code[rows] += inst_opt["tex_code"].update(rows, code.grad)
-                if tex_free is not None:
-                    inst.tex_free[rows] += inst_opt["tex_free"].update(rows, tex_free.grad)
-                mp.mask_loss[rows] = lm.detach()
-                mp.pixel_loss[rows] = lp_weigh
-                mp.weights[rows] = softmin_weights(lm.detach(), lp_weigh if use_tex and weigh_pixels else None,
-                                                   cfg.softmin_peakiness)
+                if obj.light is not None:
+                    mp.light[rows] += cam_opt["light"].update(rows, obj.light.grad)
+                obj.codes.coef[rows] += code_opt["coef"].update(rows, obj.coef.grad)
+                inst.residual[rows] += inst_opt["residual"].update(rows, obj.residual.grad)
+                if cfg.texture and obj.tex_free is None:
+                    obj.codes.tex_code[rows] += code_opt["tex_code"].update(rows, obj.code.grad)
+                if obj.tex_free is not None:
+                    inst.tex_free[rows] += inst_opt["tex_free"].update(rows, obj.tex_free.grad)
+                lm, lp = obj.mask_loss.detach(), obj.pixel_loss.detach()
+                mp.mask_loss[rows] = lm
+                mp.pixel_loss[rows] = obj.weighing_pixel_loss
+                mp.weights[rows] = softmin_weights(lm, obj.weighing_pixel_loss if cfg.texture and weigh_pixels
+                                                   else None, cfg.softmin_peakiness)
                 best = mp.weights[rows].argmax(1)
                 i = torch.arange(B, device=self.device)
-                sums["mask"] += float(lm.detach()[i, best].sum())
-                sums["pixel"] += float(lp.detach()[i, best].sum())
-                sums["iou"] += float(soft_iou(alpha.detach()[i, best], d.masks[rows]).sum())
+                if mp.coef is not None:     # the instance's codes are its best hypothesis's (outputs, restarts)
+                    inst.coef[rows], inst.tex_code[rows] = mp.coef[rows, best], mp.tex_code[rows, best]
+                sums["mask"] += float(lm[i, best].sum())
+                sums["pixel"] += float(lp[i, best].sum())
+                sums["iou"] += float(soft_iou(obj.alpha.detach()[i, best], d.masks[rows]).sum())
             self._shared_step(model, shared_opt, B_global / self.n_global)
         if self.dist is not None:
             sums = dict(zip(sums, self.dist.all_reduce_floats(list(sums.values()))))
@@ -403,10 +482,12 @@ class CollectionFitter:
             lp = 0.5 * (lp + lp_f)
         return lm, lp, alpha
 
-    def _instance_regularisers(self, verts, free, coef, residual, code, model: MorphableModel) -> torch.Tensor:
-        """Per-instance mean of the shape and code priors (docs/conventions.md#losses)."""
+    def _instance_regularisers(self, verts, free, coef, residual, code, model: MorphableModel,
+                               mean: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-instance mean of the shape and code priors (docs/conventions.md#losses); ``mean``: the mean shape
+        the deformation is taken from (default the model's)."""
         cfg = self.cfg
-        delta = self.full_verts(free - model.mean)
+        delta = self.full_verts(free - (model.mean if mean is None else mean))
         reg = cfg.w_glap * laplacian_loss(self.L, verts) + cfg.w_def * deformation_loss(delta) \
             + cfg.w_residual * deformation_loss(self.full_verts(residual))
         if coef.shape[1] > 0:
@@ -425,12 +506,16 @@ class CollectionFitter:
         cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr, cam_opt["light"].lr = \
             f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale, f * cfg.lr_light
         base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex}
-        for name, o in inst_opt.items():
-            o.lr = f * base[name]
+        for opt in (inst_opt, cam_opt):
+            for name, o in opt.items():
+                if name in base:
+                    o.lr = f * base[name]
         if r < cfg.residual_round:
             inst_opt["residual"].lr = 0.0
         if r < cfg.tex_code_round:
-            inst_opt["tex_code"].lr = 0.0
+            for opt in (inst_opt, cam_opt):
+                if "tex_code" in opt:
+                    opt["tex_code"].lr = 0.0
         for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex)):
             group["lr"] = f * lr
 
@@ -460,8 +545,13 @@ class CollectionFitter:
             state.history.append(self._log_entry(state, -1, cfg.init_sizes[-1], info, time.time() - t0))
             if on_round is not None:
                 on_round(state)
+        mp = state.multiplex
+        if cfg.hypothesis_codes and mp.coef is None:     # every hypothesis starts from the instance's codes
+            if state.instances.tex_free is not None:
+                raise ValueError("hypothesis_codes needs the texture basis (free_texture off)")
+            mp.start_own_codes(state.instances.coef, state.instances.tex_code)
         shared_opt = self._shared_optimiser(state.model)
-        cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot)
+        cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot, state.multiplex)
         inst_opt = self._instance_optimisers(state)
         if state.optim:
             shared_opt.load_state_dict(state.optim["shared"])
@@ -474,7 +564,7 @@ class CollectionFitter:
             t0 = time.time()
             if r == cfg.prune_round and state.multiplex.k > cfg.prune_to:
                 state.multiplex = state.multiplex.prune(cfg.prune_to, cfg.prune_min_angle)
-                cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot)
+                cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot, state.multiplex)
             size = self.round_size(r)
             self._set_learning_rates(r, cam_opt, inst_opt, shared_opt)
             flip = cfg.texture and cfg.flip_texture and r >= cfg.prune_round
@@ -497,8 +587,9 @@ class CollectionFitter:
                 for e in events:
                     n = e["instance"] - self.offset
                     if 0 <= n < self.n:
-                        cam_opt["rot"].reset(torch.tensor([n]), torch.tensor([e["hypothesis"]]))
-                        cam_opt["light"].reset(torch.tensor([n]), torch.tensor([e["hypothesis"]]))
+                        for name in ("rot", "light", "coef", "tex_code"):
+                            if name in cam_opt:
+                                cam_opt[name].reset(torch.tensor([n]), torch.tensor([e["hypothesis"]]))
             state.round = r + 1
             state.optim = {"shared": shared_opt.state_dict(),
                            "cam": {k: o.state_dict() for k, o in cam_opt.items()},
@@ -515,17 +606,21 @@ class CollectionFitter:
     def _grow_basis(self, state: FitState) -> float:
         """:func:`fitter.model.grow_basis` over the whole collection: a distributed run all-gathers the coefficients
         and residuals, grows the basis on every rank from the same full matrices (the same SVD), keeps its own rows
-        and takes rank 0's new mode so that the shared model stays identical on every rank."""
+        and takes rank 0's new mode so that the shared model stays identical on every rank. With
+        ``hypothesis_codes`` every hypothesis takes the new mode's coefficient the instance's residual gave."""
+        inst, m = state.instances, state.model.n_active
         if self.dist is None:
-            return grow_basis(state.model, state.instances)
-        inst = state.instances
-        full = InstanceState(coef=self.dist.gather_rows(inst.coef), residual=self.dist.gather_rows(inst.residual),
-                             tex_code=inst.tex_code)
-        explained = grow_basis(state.model, full)
-        self.dist.broadcast_(state.model.basis.data)
-        rows = slice(self.offset, self.offset + self.n)
-        inst.coef.copy_(full.coef[rows])
-        inst.residual.copy_(full.residual[rows])
+            explained = grow_basis(state.model, inst)
+        else:
+            full = InstanceState(coef=self.dist.gather_rows(inst.coef), residual=self.dist.gather_rows(inst.residual),
+                                 tex_code=inst.tex_code)
+            explained = grow_basis(state.model, full)
+            self.dist.broadcast_(state.model.basis.data)
+            rows = slice(self.offset, self.offset + self.n)
+            inst.coef.copy_(full.coef[rows])
+            inst.residual.copy_(full.residual[rows])
+        if state.multiplex.coef is not None and state.model.n_active > m:
+            state.multiplex.coef[:, :, m] = inst.coef[:, None, m]
         return explained
 
     def _log_entry(self, state: FitState, r: int, size: int, info: dict, seconds: float) -> dict:

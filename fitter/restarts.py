@@ -193,6 +193,8 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
             cam = best["cam"]
             mp.q[n, k], mp.s[n, k], mp.t[n, k] = cam.q[0, 0], cam.s[0, 0], cam.t[0, 0]
             mp.light[n, k] = mp.light[n, b]
+            if mp.coef is not None:         # the search used the best hypothesis's shape and texture
+                mp.coef[n, k], mp.tex_code[n, k] = mp.coef[n, b], mp.tex_code[n, b]
         mp.poor_rounds[n, k] = 0
         events.append({"_pos": pos, "instance": n_global, "hypothesis": k, "reason": reason, "loss_before": round(before, 6),
                        "loss_after": round(best["val"], 6), "instance_best_before": round(best_before, 6),

@@ -69,8 +69,9 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
 
 
 @pytest.mark.slow
-def test_resume_gives_the_uninterrupted_result(collection, tmp_path):
-    cfg = dict(rounds=3, prune_round=1, restart_every=1)
+@pytest.mark.parametrize("hypothesis_codes", [False, True])
+def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes):
+    cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes)
     full = tmp_path / "full"
     fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
                    write_instances=False)
@@ -84,6 +85,12 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path):
     for i in a:
         for ha, hb in zip(a[i], b[i]):
             assert np.allclose(ha["R"], hb["R"], atol=1e-6) and abs(ha["weight"] - hb["weight"]) < 1e-6
+    if hypothesis_codes:    # each hypothesis's own codes went through the checkpoint; the instance's are the best's
+        from fitter.checkpoint import read_checkpoint
+        ckpt, _ = read_checkpoint(part / "checkpoint.pt", "fit")
+        coef, best = ckpt["multiplex"]["coef"], ckpt["multiplex"]["weights"].argmax(1)
+        assert torch.equal(ckpt["instances"]["coef"], coef[torch.arange(len(best)), best])
+        assert (coef[:, :, None] - coef[:, None]).abs().amax(-1).amax((1, 2)).min() > 0
 
 
 def test_shared_model_steps_once_per_mini_batch(collection, tmp_path):
@@ -243,6 +250,56 @@ def test_each_hypothesis_refines_its_own_light_when_shading(collection, shading)
     # every light took Adam steps of about lr_light from zero, each on its own hypothesis's loss
     assert light.abs().amax(-1).min() > 0.5 * cfg.lr_light
     assert (light[:, :, None] - light[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-3
+
+
+@pytest.mark.parametrize("shading", [False, True])
+def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_gradient_split(collection, shading):
+    """With every hypothesis holding its instance's codes, ``hypothesis_codes`` changes no render: the losses, the
+    cameras', lights' and shared model's gradients are the shared codes' objective's, and the softmin-weighted
+    sum of the hypotheses' own code gradients is the instance codes' gradient (each hypothesis's is its own
+    loss's). Only the total differs: every hypothesis pays its own shape's priors."""
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(4, 2), shading=shading, n_modes=3, initial_modes=3)
+    data, _ = prepare(col, col.subset("all")[:4], size=32, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    g = torch.Generator().manual_seed(0)
+    mp, inst = state.multiplex, state.instances
+    mp.weights = torch.softmax(torch.randn(mp.weights.shape, generator=g), dim=1)
+    mp.light.normal_(0.0, 0.3, generator=g)
+    inst.coef.normal_(0.0, 0.5, generator=g)
+    inst.tex_code.normal_(0.0, 0.5, generator=g)
+    fitter._shared_optimiser(state.model)              # the shared tensors require their gradient
+    rows = torch.arange(4)
+
+    def objective():
+        for x in state.model.tensors().values():
+            x.grad = None
+        obj = fitter._batch_objective(state, rows, 32, True, True, None)
+        obj.total.backward()
+        return obj, {k: x.grad.clone() for k, x in state.model.tensors().items()}
+
+    shared, shared_grads = objective()
+    mp.start_own_codes(inst.coef, inst.tex_code)
+    own, own_grads = objective()
+    p = mp.weights[..., None]
+    assert torch.allclose(own.mask_loss, shared.mask_loss, rtol=1e-5)
+    assert torch.allclose(own.pixel_loss, shared.pixel_loss, rtol=1e-5)
+    assert torch.allclose((p * own.coef.grad).sum(1), shared.coef.grad, rtol=1e-4, atol=1e-7)
+    assert torch.allclose((p * own.code.grad).sum(1), shared.code.grad, rtol=1e-4, atol=1e-7)
+    for name, x in shared_grads.items():
+        assert torch.allclose(own_grads[name], x, rtol=1e-4, atol=1e-7), name
+    for a, b in zip(own.offsets, shared.offsets):
+        assert torch.allclose(a.grad, b.grad, rtol=1e-4, atol=1e-7)
+    if shading:
+        assert torch.allclose(own.light.grad, shared.light.grad, rtol=1e-4, atol=1e-7)
+    # the hypotheses' own gradients differ: each is its own loss's, not a share of the mixture
+    assert (own.coef.grad[:, :, None] - own.coef.grad[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-6
 
 
 def test_the_light_prior_pulls_every_hypothesis_light_towards_the_collections(collection):

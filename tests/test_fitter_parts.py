@@ -7,7 +7,7 @@ import torch
 from deformable.cameras import quat_from_axis_angle, rotation_error_deg
 from fitter.losses import mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes
-from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
+from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights, split_gradient
 from fitter.row_adam import RowAdam
 
 
@@ -129,6 +129,31 @@ def test_prune_keeps_the_highest_weights():
     kept = rotation_error_deg(pr.q[0, 0], mp.q[0, 1])
     assert kept < 1e-3
     assert math.isclose(float(pr.weights[0, 0]), 0.5 / 0.7, rel_tol=1e-5)
+
+
+def test_prune_carries_each_hypothesis_its_own_codes_and_light():
+    mp = Multiplex.from_grid(2, 3, 2, None, torch.ones(2, 6), torch.zeros(2, 6, 2))
+    assert "coef" not in mp.tensors()                  # shared codes: nothing per hypothesis to carry
+    mp.start_own_codes(torch.tensor([[1.0, 2.0], [3.0, 4.0]]), torch.tensor([[5.0], [6.0]]))
+    mp.coef += torch.arange(6.0)[None, :, None]        # tell the hypotheses apart
+    mp.light = torch.arange(36.0).reshape(2, 6, 3)
+    mp.weights = torch.tensor([[0.1, 0.5, 0.05, 0.2, 0.1, 0.05], [0.3, 0.0, 0.1, 0.4, 0.1, 0.1]])
+    pr = mp.prune(2)
+    assert pr.coef.shape == (2, 2, 2) and pr.tex_code.shape == (2, 2, 1)
+    assert pr.coef[0].tolist() == [[2.0, 3.0], [4.0, 5.0]]          # hypotheses 1 and 3 of instance 0
+    assert pr.coef[1].tolist() == [[6.0, 7.0], [3.0, 4.0]]          # 3 and 0 of instance 1
+    assert pr.light[1, 0].tolist() == mp.light[1, 3].tolist()
+    assert pr.tex_code[:, :, 0].tolist() == [[5.0, 5.0], [6.0, 6.0]]
+
+
+def test_split_gradient_has_the_own_value_and_gradient_plus_the_weighted_shared_one():
+    a, b = torch.tensor(2.0, requires_grad=True), torch.tensor(3.0, requires_grad=True)
+    w = torch.tensor(0.25)
+    y = split_gradient(a.detach() * b, a * b.detach(), w)       # a is shared, b is the hypothesis's own
+    assert float(y.detach()) == 6.0
+    (y ** 2).backward()
+    assert math.isclose(float(b.grad), 2 * 6.0 * 2.0)           # d(ab)^2/db, unweighted
+    assert math.isclose(float(a.grad), 0.25 * 2 * 6.0 * 3.0)    # d(ab)^2/da, weighted
 
 
 def test_prune_with_suppression_keeps_distinct_hypotheses():
