@@ -74,7 +74,7 @@ def analyse(work: Path, category: str) -> None:
     verts = template.symmetry.to_full(instance_shapes(model.mean, model.basis[:nA], inst.coef[:, :nA], inst.residual))
     cams = NDCCameras.cat([mp.cameras, mp.cameras.depth_reversed()], dim=1)      # (N, 2K): hypotheses, then twins
     err = rotation_error_deg(cams.q, gt_q[:, None].expand_as(cams.q)).numpy()
-    light = torch.cat((mp.light, mp.light), dim=1) if cfg.shading else None    # a twin under its hypothesis's light
+    light = model.lights(torch.cat((mp.light, mp.light), dim=1)) if cfg.shading else None   # a twin: its hypothesis's light
     terms = {}
     for name, codes in (("instance", inst.tex_code), ("mean", torch.zeros_like(inst.tex_code))):
         ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, codes), texel_uv)

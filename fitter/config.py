@@ -61,6 +61,10 @@ class FitConfig:
     # texture no longer bakes the shading in, and the shading tells a camera from its depth-reversed twin.
     # False: unshaded renders (the reference's).
     shading: bool = True
+    # One ambient fraction for the whole collection (MorphableModel.ambient), learned like the shared model, in
+    # place of each hypothesis's own: a wrong hypothesis's own ambient can flatten the shading that tells it from
+    # the right one, and photos of one data set share their lighting's character.
+    collection_ambient: bool = False
     # --- camera-multiplex -----------------------------------------------------------------------------------
     grid: tuple[int, int] = (8, 5)   # (n_az, n_el); 8x5 = 40 hypotheses
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
@@ -143,6 +147,7 @@ class FitConfig:
     lr_cam_scale: float = 0.01
     lr_init_rot: float = 0.06
     lr_light: float = 0.05           # each hypothesis's light (ambient logit, l_x, l_y)
+    lr_ambient: float = 0.05         # the collection's ambient logit (collection_ambient)
     # Per-round factor on every learning rate after pruning. The shared model is still learning at the last
     # round, so decay only slows it.
     lr_decay: float = 1.0

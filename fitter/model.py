@@ -31,6 +31,8 @@ class MorphableModel:
         n_active: modes grown so far.
         tex_mean: (3, H, W) mean UV texture in logit space.
         tex_basis: (Mt, 3, H, W) texture basis in logit space.
+        ambient: () logit of the collection's ambient fraction of the shading, or None: each hypothesis's light
+            has its own (``FitConfig.collection_ambient``, :meth:`lights`).
     """
 
     mean: torch.Tensor
@@ -38,6 +40,7 @@ class MorphableModel:
     n_active: int
     tex_mean: torch.Tensor
     tex_basis: torch.Tensor
+    ambient: torch.Tensor | None = None
 
     @classmethod
     def from_template(cls, free_verts: torch.Tensor, n_modes: int, uv_size: tuple[int, int], n_tex_modes: int,
@@ -68,7 +71,20 @@ class MorphableModel:
 
     def to(self, device) -> "MorphableModel":
         return MorphableModel(self.mean.to(device), self.basis.to(device), self.n_active, self.tex_mean.to(device),
-                              self.tex_basis.to(device))
+                              self.tex_basis.to(device), None if self.ambient is None else self.ambient.to(device))
+
+    def frozen_copy(self, device) -> "MorphableModel":
+        """A detached copy with every basis mode active: a learned model for test-time fitting and refinement."""
+        copy = {name: x.detach().clone() for name, x in self.tensors().items()}
+        return MorphableModel(n_active=self.basis.shape[0], **copy).to(device)
+
+    def lights(self, light: torch.Tensor) -> torch.Tensor:
+        """(..., 3) hypotheses' lights ``(a, l_x, l_y)`` (:mod:`deformable.shading`) with the collection's ambient
+        logit in place of their own when the model has one (the value; :meth:`CollectionFitter._batch_objective`
+        also routes its gradient)."""
+        if self.ambient is None:
+            return light
+        return torch.cat((self.ambient.detach().expand(light.shape[:-1]).unsqueeze(-1), light[..., 1:]), dim=-1)
 
 
 @dataclass

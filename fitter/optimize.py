@@ -170,6 +170,8 @@ class CollectionFitter:
             model = MorphableModel.from_template(self.template_free.cpu(), cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
                                                  mean_colour.cpu(), generator=g, basis=basis).to(self.device)
             model.n_active = min(cfg.initial_modes, cfg.n_modes)
+        if cfg.shading and cfg.collection_ambient and model.ambient is None:
+            model.ambient = torch.zeros((), dtype=self.dtype, device=self.device)   # half ambient, as a light's
         inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
         n_az, n_el = cfg.grid
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
@@ -211,11 +213,14 @@ class CollectionFitter:
         cfg = self.cfg
         for x in model.tensors().values():
             x.requires_grad_(True)
-        return torch.optim.Adam([
+        groups = [
             {"params": [model.mean], "lr": cfg.lr_mean},
             {"params": [model.basis], "lr": cfg.lr_basis},
             {"params": [model.tex_mean, model.tex_basis], "lr": cfg.lr_tex},
-        ])
+        ]
+        if model.ambient is not None:
+            groups.append({"params": [model.ambient], "lr": cfg.lr_ambient})
+        return torch.optim.Adam(groups)
 
     # ------------------------------------------------------------------------------------------------------------
     # camera steps
@@ -318,6 +323,11 @@ class CollectionFitter:
         light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
         p = mp.weights[rows]                                                    # (B, K), last pass's, detached
         cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
+        render_light = light
+        if light is not None and model.ambient is not None:
+            # the collection's ambient learns from the softmin-weighted loss, as the rest of the shared model
+            a = model.ambient.expand(B, K)
+            render_light = torch.cat((split_gradient(a.detach(), a, p)[..., None], light[..., 1:]), dim=-1)
         if own_codes:
             # each hypothesis's codes take its own loss's gradient, the shared model and the residual the
             # softmin-weighted one (module doc), through every term below
@@ -340,7 +350,7 @@ class CollectionFitter:
                                                            None), self.texel_uv), w[..., None])
                 face_tex = ft.reshape(B, K, *ft.shape[1:])                      # (B, K, F, TT, 3)
             normals = None if light is None else self.normals.texel_normals(verts)
-            lighting = None if light is None else Lighting(light, normals.reshape(B, K, *normals.shape[1:]))
+            lighting = None if light is None else Lighting(render_light, normals.reshape(B, K, *normals.shape[1:]))
         else:
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             verts = self.full_verts(free)                                       # (B, V, 3)
@@ -355,7 +365,7 @@ class CollectionFitter:
                 ft = sample_face_textures(uv, self.texel_uv)                      # (B, F, TT, 3)
                 ft = ft[:, None].expand(B, K, *ft.shape[1:])
                 face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
-            lighting = None if light is None else Lighting(light, self.normals.texel_normals(verts), p)
+            lighting = None if light is None else Lighting(render_light, self.normals.texel_normals(verts), p)
         lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
         lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
         lp_weigh = lp.detach()
@@ -516,7 +526,7 @@ class CollectionFitter:
             for opt in (inst_opt, cam_opt):
                 if "tex_code" in opt:
                     opt["tex_code"].lr = 0.0
-        for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex)):
+        for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex, cfg.lr_ambient)):
             group["lr"] = f * lr
 
     def round_size(self, r: int) -> int:

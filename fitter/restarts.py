@@ -116,7 +116,7 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
         lighting = None
         if cfg.shading and face_tex is not None:      # the shape is fixed during the search: its normals once
             normals = texel_normals(verts, faces, texels_per_edge(face_tex.shape[2]))
-            lighting = Lighting(mp.light[n:n + 1, b:b + 1], normals)
+            lighting = Lighting(model.lights(mp.light[n:n + 1, b:b + 1]), normals)
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
         mask, dt, image = data.masks[n], data.dts[n], data.images[n].permute(1, 2, 0)
 

@@ -34,7 +34,7 @@ import torch
 from deformable import atomic
 from deformable.io import save_obj
 from fitter.inputs.collection import load_collection, write_cameras_json
-from fitter.model import InstanceState, MorphableModel
+from fitter.model import InstanceState
 from fitter.optimize import CollectionFitter
 from fitter.results.outputs import camera_to_file, finite_json, read_run_json, write_run
 from fitter.inputs.preprocess import prepare
@@ -85,9 +85,6 @@ class CompareConfig:
     render_size: int | None = None
 
 
-def _clone(model: MorphableModel, device) -> MorphableModel:
-    return MorphableModel(model.mean.detach().clone(), model.basis.detach().clone(), model.basis.shape[0],
-                          model.tex_mean.detach().clone(), model.tex_basis.detach().clone()).to(device)
 
 
 def _amortized(predictor: Predictor, col, ids: list[str], out: Path, progress: bool):
@@ -175,7 +172,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
         tcfg = test_time_config(fit_cfg, **cfg.optimize_overrides)
         fitter = CollectionFitter(template, data, tcfg, device=device, progress=progress, gt_q=gt_q)
         torch.manual_seed(tcfg.seed)
-        state = fitter.initial_state(model=_clone(model, device))
+        state = fitter.initial_state(model=model.frozen_copy(device))
         t0 = time.perf_counter()
         state = fitter.fit(state)
         seconds["optimized"] = (time.perf_counter() - t0) / n

@@ -174,8 +174,7 @@ def refine_instances(template, model: MorphableModel, data, base_config: FitConf
         raise ValueError(f"at least one hypothesis must come from the prediction, got {refinement.predicted}")
     predicted = min(int(refinement.predicted), hypotheses)
     cfg = refine_config(base_config, refinement)
-    frozen = MorphableModel(model.mean.detach().clone(), model.basis.detach().clone(), model.basis.shape[0],
-                            model.tex_mean.detach().clone(), model.tex_basis.detach().clone()).to(device)
+    frozen = model.frozen_copy(device)
     fitter = CollectionFitter(template, data, cfg, device=device, progress=progress, gt_q=gt_q)
     state = fit_state_from_cameras(fitter, frozen, [hypotheses_around(c, predicted, refinement.spread) for c in cameras],
                                    instances)

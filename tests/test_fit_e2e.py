@@ -302,6 +302,24 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
     assert (own.coef.grad[:, :, None] - own.coef.grad[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-6
 
 
+def test_the_collection_ambient_is_learned_for_all_hypotheses_and_saved(collection, tmp_path):
+    """The small collection's images are unshaded albedo, so the collection's ambient fraction must rise from a
+    half towards 1 within a few rounds; the hypotheses' own ambient logits stay unused (0); the run's model keeps it."""
+    from fitter.results.outputs import load_run_model
+
+    run = tmp_path / "run"
+    cfg = small_config(rounds=3, prune_round=1, restarts=False, collection_ambient=True)
+    fit_collection(collection, run, cfg, progress=False, report=False, evaluate=False, write_instances=False)
+    model, _, _ = load_run_model(run)
+    assert float(torch.sigmoid(model.ambient)) > 0.6
+    from fitter.checkpoint import read_checkpoint
+    ckpt, _ = read_checkpoint(run / "checkpoint.pt", "fit")
+    assert ckpt["multiplex"]["light"][..., 0].abs().max() == 0
+    assert ckpt["multiplex"]["light"][..., 1:].abs().max() > 0
+    assert torch.equal(ckpt["model"]["ambient"], model.ambient)
+    assert torch.equal(model.frozen_copy("cpu").ambient, model.ambient)
+
+
 def test_the_light_prior_pulls_every_hypothesis_light_towards_the_collections(collection):
     from deformable.template import load_template
     from fitter.inputs.collection import load_collection

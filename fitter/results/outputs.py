@@ -4,7 +4,7 @@
     RUN/multiplex.json        every hypothesis per instance with its softmin weight and losses
     RUN/model/template.obj    the template as fitted: centred, scaled and symmetrised (the frame of every mesh here)
     RUN/model/mean.obj|.png   the mean shape with the mean texture
-    RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry
+    RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry, ambient
     RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
     RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, and notes
     RUN/model/mean_file.obj, RUN/instances_file/<id>.obj
@@ -112,7 +112,7 @@ def _read_resumable(path: Path, kind: str, config, ids: list[str], device, finge
 def _model_of(d: dict) -> MorphableModel:
     """The morphable model saved in a checkpoint payload."""
     m = d["model"]
-    return MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"])
+    return MorphableModel(m["mean"], m["basis"], d["n_active"], m["tex_mean"], m["tex_basis"], m.get("ambient"))
 
 
 def load_checkpoint(path: Path, config, ids: list[str], device="cpu", fingerprint: dict | None = None):
@@ -489,6 +489,8 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
         tex_mean=model.tex_mean.detach().cpu().numpy(), tex_basis=model.tex_basis.detach().cpu().numpy(),
         tex_code=inst.tex_code.cpu().numpy(), frame_rotation=frame.rotation,
     )
+    if model.ambient is not None:
+        arrays["ambient"] = model.ambient.detach().cpu().numpy()
     atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
     wrap = template.shrinkwrap
     atomic.write_json(out / "template.json", {
@@ -542,7 +544,7 @@ def load_run_model(run_dir: str | Path, device="cpu"):
         ids = [str(i) for i in z["ids"]]
         basis, coef = t("basis"), t("coef")
         model = MorphableModel(mean=t("mean"), basis=basis, n_active=basis.shape[0], tex_mean=t("tex_mean"),
-                               tex_basis=t("tex_basis"))
+                               tex_basis=t("tex_basis"), ambient=t("ambient") if "ambient" in z.files else None)
         inst = InstanceState(coef=coef, residual=t("residual"), tex_code=t("tex_code"))
     if coef.dim() != 2 or coef.shape != (len(ids), basis.shape[0]):
         raise ValueError(f"{path}: coefficients {tuple(coef.shape)} for {len(ids)} ids and {basis.shape[0]} modes")
