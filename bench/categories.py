@@ -9,7 +9,10 @@ seconds; and for every instance off by more than 45 degrees the reason (``failur
 * ``lost``: one was, but none of the kept hypotheses is at the end;
 * ``beaten``: a kept hypothesis is within 30 degrees, yet another one has the higher softmin weight;
 * ``twin`` (across the three): the chosen camera is within 30 degrees of the true camera's depth-reversed twin
-  (``D R M``, the same silhouette for a mirror-symmetric shape; docs/conventions.md#reflection).
+  (``D R M``, the same silhouette for a mirror-symmetric shape; docs/conventions.md#reflection);
+* ``front_back`` (across the three): within 30 degrees of the truth turned 180 degrees about the template's up
+  axis (``R Rz(180)`` in cmfit's frame: the object seen facing the other way; near a front or back view it
+  has almost the same silhouette).
 
     .venv/bin/python bench/categories.py --quick            # 32 images of 112 px per category
     .venv/bin/python bench/categories.py                    # 100 images of 160 px (the full suite)
@@ -51,13 +54,17 @@ def _rotation_errors(pred: dict, gt: dict, ids: list[str]) -> np.ndarray:
 
 
 def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: np.ndarray,
-                    twin_err: np.ndarray | None = None, far: float = 45.0, near: float = 30.0) -> dict:
+                    twin_err: np.ndarray | None = None, far: float = 45.0, near: float = 30.0,
+                    front_back_err: np.ndarray | None = None) -> dict:
     """Counts of the instances off by more than ``far`` degrees, by cause (module docstring), and of those whose
-    camera is within ``near`` of the truth's depth-reversed twin (``twin_err``: each instance's error to it)."""
+    camera is within ``near`` of the truth's depth-reversed twin (``twin_err``: each instance's error to it) or
+    of the truth facing the other way (``front_back_err``)."""
     grid = next((e.get("rot_err_oracle_grid_each") for e in log_rows if e.get("round") == -1), None)
     out = {"never_found": 0, "lost": 0, "beaten": 0, "unknown": 0}
     if twin_err is not None:
         out["twin"] = int(((final_err > far) & (twin_err <= near)).sum())
+    if front_back_err is not None:
+        out["front_back"] = int(((final_err > far) & (front_back_err <= near)).sum())
     for n in np.nonzero(final_err > far)[0]:
         if final_oracle[n] <= near:
             out["beaten"] += 1
@@ -98,11 +105,15 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     err = _rotation_errors(pred, gt, ids)
     # each true camera's depth-reversed twin, taken in cmfit's frame (where the mirror is x), back in the file's
     frame = cat.frame
-    twins = {}
+    twins, turned = {}, {}
+    half_turn = np.diag([-1.0, -1.0, 1.0])                     # 180 degrees about cmfit's up axis (z)
     for i in ids:
-        twin = PixelCamera(frame.rotation_from_file(gt[i].R), gt[i].s, gt[i].t).depth_reversed()
+        R = frame.rotation_from_file(gt[i].R)
+        twin = PixelCamera(R, gt[i].s, gt[i].t).depth_reversed()
         twins[i] = PixelCamera(frame.rotation_to_file(twin.R), twin.s, twin.t)
+        turned[i] = PixelCamera(frame.rotation_to_file(R @ half_turn), gt[i].s, gt[i].t)
     twin_err = _rotation_errors(pred, twins, ids)
+    front_back_err = _rotation_errors(pred, turned, ids)
     mp_json = json.loads((run / "multiplex.json").read_text())
     oracle = np.array([min(float(_rotation_errors({0: PixelCamera.from_json(h)}, {0: gt[i]}, [0])[0])
                            for h in mp_json[i]) for i in ids])
@@ -115,7 +126,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
         "w_az": cams.get("w_az"), "w_el": cams.get("w_el"), "iou": masks.get("soft"),
         "shape": shape.get("mean"), "shape_template": shape.get("template_mean"),
         "seconds": summary.get("seconds"), "fit_seconds_this_call": round(time.time() - t0, 1),
-        "failures": failure_classes(rows, err, oracle, twin_err),
+        "failures": failure_classes(rows, err, oracle, twin_err, front_back_err=front_back_err),
         "errors": {i: round(float(e), 2) for i, e in zip(ids, err)},
     }
 
