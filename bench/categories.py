@@ -17,6 +17,7 @@ seconds; and for every instance off by more than 45 degrees the reason (``failur
     .venv/bin/python bench/categories.py --quick            # 32 images of 112 px per category
     .venv/bin/python bench/categories.py                    # 100 images of 160 px (the full suite)
     .venv/bin/python bench/categories.py --only cow,car --jobs 2
+    .venv/bin/python bench/categories.py --seeds 0,1              # two fits per category: the chance spread
 
 Collections and RUNs go under ``--work`` (default ``/tmp/cmfit_categories``); a finished RUN is reused unless
 ``--refit``. Results: ``bench/results/categories-<date>-<mode>.json`` (``-<date>-<HHMM>-<mode>`` when the day's
@@ -77,8 +78,9 @@ def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: n
     return out
 
 
-def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, overrides: dict | None = None) -> dict:
-    """Build (or reuse) the collection of one category, fit it with the defaults and score it."""
+def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, overrides: dict | None = None,
+            seed: int = 0) -> dict:
+    """Build (or reuse) the collection of one category, fit it with the defaults (and ``seed``) and score it."""
     import torch
 
     torch.set_num_threads(threads)
@@ -90,12 +92,12 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     cat = next(c for c in SUITE if c.name == name)
     settings = QUICK if mode == "quick" else FULL
     col = Path(work) / mode / name
-    run = Path(work) / mode / f"{name}_run"
+    run = Path(work) / mode / (f"{name}_run" if seed == 0 else f"{name}_run_seed{seed}")
     if not (col / "meta.json").is_file():
         make_category_collection(cat, col, settings)
     t0 = time.time()
     if refit or not (run / "summary.json").is_file():
-        cfg = FitConfig.from_json({**(overrides or {}), "up": cat.up, "forward": cat.forward})
+        cfg = FitConfig.from_json({**(overrides or {}), "seed": seed, "up": cat.up, "forward": cat.forward})
         fit_collection(col, run, cfg, progress=False, report=False)
     summary = json.loads((run / "summary.json").read_text())
     m = summary.get("metrics") or {}
@@ -120,7 +122,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     cams, masks, shape = m.get("cameras") or {}, m.get("masks") or {}, m.get("shape") or {}
     return {
-        "category": name, "template": cat.template, "frame": {"up": cat.up, "forward": cat.forward},
+        "category": name, "seed": seed, "template": cat.template, "frame": {"up": cat.up, "forward": cat.forward},
         "n": len(ids), "rotation_mean": float(err.mean()), "rotation_median": float(np.median(err)),
         "beyond_45": float((err > 45).mean()), "oracle_mean": float(oracle.mean()),
         "w_az": cams.get("w_az"), "w_el": cams.get("w_el"), "iou": masks.get("soft"),
@@ -140,11 +142,29 @@ def format_table(results: list[dict]) -> str:
     lines = []
     for r in results:
         fc = r["failures"]
-        lines.append(f"| {r['category']} | {f(r['rotation_mean'])} | {f(r['rotation_median'])} | "
+        name = r["category"] if not r.get("seed") else f"{r['category']} (seed {r['seed']})"
+        lines.append(f"| {name} | {f(r['rotation_mean'])} | {f(r['rotation_median'])} | "
                      f"{100 * r['beyond_45']:.0f}% | {f(r['oracle_mean'])} | {f(r['w_az'])} | {f(r['w_el'])} | "
                      f"{f(r['iou'], '.3f')} | {f(r['shape'], '.4f')} ({f(r['shape_template'], '.4f')}) | "
                      f"{f(r['seconds'], '.0f')} | {fc['never_found']} / {fc['lost']} / {fc['beaten']} |")
     return head + "\n".join(lines) + "\n"
+
+
+def seed_summary(results: list[dict]) -> str:
+    """Per category over its seeds: the mean of the rotation means, medians and fractions beyond 45 degrees, and
+    the range of the means (how far one fit's mean lies from another's by chance). Empty with one seed each."""
+    by: dict[str, list[dict]] = {}
+    for r in results:
+        by.setdefault(r["category"], []).append(r)
+    if all(len(rs) < 2 for rs in by.values()):
+        return ""
+    lines = ["| category | seeds | mean (range) | median | > 45 |", "|---|---|---|---|---|"]
+    for name, rs in by.items():
+        m = [r["rotation_mean"] for r in rs]
+        lines.append(f"| {name} | {len(rs)} | {np.mean(m):.1f} ({min(m):.1f} to {max(m):.1f}) | "
+                     f"{np.mean([r['rotation_median'] for r in rs]):.1f} | "
+                     f"{100 * np.mean([r['beyond_45'] for r in rs]):.0f}% |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
@@ -157,6 +177,8 @@ def main(argv=None) -> int:
     p.add_argument("--refit", action="store_true", help="fit again even where a finished RUN exists")
     p.add_argument("--config", default=None, help="JSON of FitConfig fields for an experiment (the suite's "
                    "measurements use the defaults: leave this out)")
+    p.add_argument("--seeds", default="0", help="comma-separated fit seeds (FitConfig.seed); several measure how "
+                   "much a category's numbers move by chance (RUN folders <category>_run_seed<k> for k > 0)")
     p.add_argument("--no-save", action="store_true", help="print only; write nothing to bench/results")
     a = p.parse_args(argv)
     if find_data_dir() is None:
@@ -171,15 +193,20 @@ def main(argv=None) -> int:
     threads = a.threads or max(1, mp.cpu_count() // max(1, a.jobs))
     with cf.ProcessPoolExecutor(max_workers=max(1, a.jobs), mp_context=mp.get_context("spawn")) as ex:
         overrides = json.loads(Path(a.config).read_text()) if a.config else None
-        futs = {n: ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides) for n in names}
+        seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
+        futs = {(n, k): ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides, k)
+                for k in seeds for n in names}
         results = []
-        for n in names:
-            r = futs[n].result()
-            print(f"{n}: {r['rotation_mean']:.1f} / {r['rotation_median']:.1f} degrees, oracle "
+        for n, k in futs:
+            r = futs[(n, k)].result()
+            print(f"{n}{f' (seed {k})' if k else ''}: {r['rotation_mean']:.1f} / {r['rotation_median']:.1f} degrees, oracle "
                   f"{r['oracle_mean']:.1f}, {100 * r['beyond_45']:.0f}% beyond 45, failures {r['failures']}",
                   flush=True)
             results.append(r)
     table = format_table(results)
+    summary = seed_summary(results)
+    if summary:
+        table += "\nOver the seeds:\n\n" + summary
     print(table)
     if not a.no_save:
         RESULTS.mkdir(parents=True, exist_ok=True)
