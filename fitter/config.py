@@ -173,6 +173,11 @@ class FitConfig:
     def n_cameras(self) -> int:
         return self.grid[0] * self.grid[1]
 
+    def __post_init__(self):
+        if self.hypothesis_codes and self.free_texture:
+            raise ValueError("hypothesis_codes gives each hypothesis its own texture-basis codes, which the "
+                             "free_texture ablation does not have: set one of them false")
+
     def render_settings(self, size: int) -> RenderSettings:
         """The fit's renders at ``size`` pixels: the blur scaled to stay fixed in pixels (:func:`blur_sigma`)."""
         return RenderSettings(size, blur_sigma(self.sigma, size), self.gamma, self.cull_backfaces)
