@@ -18,7 +18,20 @@ from dataclasses import dataclass, fields
 import torch
 
 __all__ = ["MorphableModel", "InstanceState", "instance_shapes", "texture_logits", "instance_textures", "grow_basis",
-           "smooth_modes"]
+           "smooth_modes", "split_gradient"]
+
+
+def split_gradient(own: torch.Tensor, shared: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The value of ``own`` (equal to ``shared``'s) with ``own``'s gradient plus ``weights`` times ``shared``'s.
+
+    Each hypothesis's own unknowns are refined by its own loss while the quantities the hypotheses share learn
+    from their softmin-weighted mixture: ``own`` is computed with the shared quantities detached, ``shared`` with
+    the hypothesis's own detached.
+
+    Args:
+        own, shared: (B K, ...) the same values; weights: broadcastable to them, e.g. (B K, 1, 1).
+    """
+    return own + weights * (shared - shared.detach())
 
 
 @dataclass
@@ -78,13 +91,19 @@ class MorphableModel:
         copy = {name: x.detach().clone() for name, x in self.tensors().items()}
         return MorphableModel(n_active=self.basis.shape[0], **copy).to(device)
 
-    def lights(self, light: torch.Tensor) -> torch.Tensor:
+    def lights(self, light: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
         """(..., 3) hypotheses' lights ``(a, l_x, l_y)`` (:mod:`deformable.shading`) with the collection's ambient
-        logit in place of their own when the model has one (the value; :meth:`CollectionFitter._batch_objective`
-        also routes its gradient)."""
+        logit in place of their own when the model has one.
+
+        Args:
+            light: (..., 3); weights: (...) the hypotheses' softmin weights, by which the ambient's gradient is
+                scaled (:func:`split_gradient`), or None: the ambient is detached.
+        """
         if self.ambient is None:
             return light
-        return torch.cat((self.ambient.detach().expand(light.shape[:-1]).unsqueeze(-1), light[..., 1:]), dim=-1)
+        a = self.ambient.expand(light.shape[:-1])
+        a = a.detach() if weights is None else split_gradient(a.detach(), a, weights)
+        return torch.cat((a[..., None], light[..., 1:]), dim=-1)
 
 
 @dataclass

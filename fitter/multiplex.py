@@ -177,19 +177,6 @@ def softmin_weights(mask_loss: torch.Tensor, pixel_loss: torch.Tensor | None, pe
     return torch.softmax(-peakiness * normalised_losses(mask_loss, pixel_loss), dim=-1)
 
 
-def split_gradient(own: torch.Tensor, shared: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """The value of ``own`` (equal to ``shared``'s) with ``own``'s gradient plus ``weights`` times ``shared``'s.
-
-    Each hypothesis's own unknowns are refined by its own loss while the quantities the hypotheses share learn
-    from their softmin-weighted mixture: ``own`` is computed with the shared quantities detached, ``shared`` with
-    the hypothesis's own detached.
-
-    Args:
-        own, shared: (B K, ...) the same values; weights: broadcastable to them, e.g. (B K, 1, 1).
-    """
-    return own + weights * (shared - shared.detach())
-
-
 def range_normalise(x: torch.Tensor, eps: float) -> torch.Tensor:
     """``(x - min) / (max - min + eps)`` over the last dimension."""
     lo = x.min(dim=-1, keepdim=True).values

@@ -14,7 +14,7 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
    (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
    unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
    With ``hypothesis_codes`` the coefficients and texture codes of (b) are each hypothesis's own and descend
-   its own loss with its camera (:func:`fitter.multiplex.split_gradient`); the residual and the shared model
+   its own loss with its camera (:func:`fitter.model.split_gradient`); the residual and the shared model
    still take the weighted one.
    The shape basis starts from smooth random symmetric fields (:func:`fitter.model.smooth_modes`) and is learned
    by gradient like the rest of the shared model; with ``initial_modes < n_modes`` it grows by one mode every
@@ -47,9 +47,8 @@ from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          smooth_modes)
+                          smooth_modes, split_gradient, texture_logits)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
-                              split_gradient,
                               silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
@@ -68,7 +67,7 @@ class BatchObjective:
     Attributes:
         total: () the batch's share of the collection loss.
         coef, code: (B, M), (B, Mt) the instances' codes, or (B, K, M), (B, K, Mt) the hypotheses' own
-            (``codes`` says which state they are rows of: the ``InstanceState`` or the ``Multiplex``).
+            (``hypothesis_codes``: rows of the ``Multiplex``'s).
         residual: (B, P+L, 3); tex_free: (B, 3, H, W) or None; light: (B, K, 3) or None (unshaded).
         offsets: the cameras' (B, K, 3) rotation, (B, K, 2) translation and (B, K) scale offsets.
         mask_loss, pixel_loss: (B, K) each hypothesis's; weighing_pixel_loss: (B, K) the detached pixel loss the
@@ -87,7 +86,6 @@ class BatchObjective:
     pixel_loss: torch.Tensor
     weighing_pixel_loss: torch.Tensor
     alpha: torch.Tensor
-    codes: InstanceState | Multiplex
 
 
 def _progress(iterable, enabled: bool, **kw):
@@ -323,11 +321,8 @@ class CollectionFitter:
         light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
         p = mp.weights[rows]                                                    # (B, K), last pass's, detached
         cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
-        render_light = light
-        if light is not None and model.ambient is not None:
-            # the collection's ambient learns from the softmin-weighted loss, as the rest of the shared model
-            a = model.ambient.expand(B, K)
-            render_light = torch.cat((split_gradient(a.detach(), a, p)[..., None], light[..., 1:]), dim=-1)
+        # a collection ambient learns from the softmin-weighted loss, as the rest of the shared model
+        render_light = None if light is None else model.lights(light, p)
         if own_codes:
             # each hypothesis's codes take its own loss's gradient, the shared model and the residual the
             # softmin-weighted one (module doc), through every term below
@@ -341,16 +336,18 @@ class CollectionFitter:
             verts = self.full_verts(free)                                       # (B K, V, 3)
             v_mix = verts.reshape(B, K, *verts.shape[1:])
             face_tex = None
-            if use_tex:
+            if use_tex:   # the split logits stand in for the low-rank model's
                 flat_code = code.flatten(0, 1)
-                ft = split_gradient(
-                    sample_face_textures(instance_textures(model.tex_mean.detach(), model.tex_basis.detach(),
-                                                           flat_code, None), self.texel_uv),
-                    sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, flat_code.detach(),
-                                                           None), self.texel_uv), w[..., None])
+                logits = split_gradient(texture_logits(model.tex_mean.detach(), model.tex_basis.detach(), flat_code),
+                                        texture_logits(model.tex_mean, model.tex_basis, flat_code.detach()),
+                                        w[..., None])
+                ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, flat_code, logits),
+                                          self.texel_uv)
                 face_tex = ft.reshape(B, K, *ft.shape[1:])                      # (B, K, F, TT, 3)
-            normals = None if light is None else self.normals.texel_normals(verts)
-            lighting = None if light is None else Lighting(render_light, normals.reshape(B, K, *normals.shape[1:]))
+            lighting = None
+            if light is not None:
+                normals = self.normals.texel_normals(verts)
+                lighting = Lighting(render_light, normals.reshape(B, K, *normals.shape[1:]))
         else:
             free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             verts = self.full_verts(free)                                       # (B, V, 3)
@@ -371,7 +368,7 @@ class CollectionFitter:
         lp_weigh = lp.detach()
         if use_tex and weigh_pixels and cfg.category_texture_weights:
             with torch.no_grad():
-                uv0 = instance_textures(model.tex_mean, model.tex_basis, torch.zeros_like(code), None)
+                uv0 = instance_textures(model.tex_mean, model.tex_basis, code.new_zeros(B, code.shape[-1]), None)
                 ft0 = sample_face_textures(uv0, self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
                 _, lp_weigh, _ = self._hypothesis_losses(v_mix.detach(), cams.detach(), ft0, d, rows, size, flip,
                                                          None if lighting is None else lighting.detach())
@@ -383,7 +380,7 @@ class CollectionFitter:
             lk = lk + cfg.w_light_prior * (light - mean_light).pow(2).sum(-1)
         total = (lk.sum() + reg * B) / self.n_global
         return BatchObjective(total, coef, residual, code, tex_free, light, (d_rot, d_trans, d_scale), lm, lp,
-                              lp_weigh, alpha, codes)
+                              lp_weigh, alpha)
 
     def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
               weigh_pixels: bool = True) -> dict:
@@ -391,7 +388,7 @@ class CollectionFitter:
         mean_light = self._mean_light(mp) if cfg.shading and cfg.w_light_prior > 0 else None
         d = self.at_size(size)
         per_batch = max(1, cfg.batch_renders // (mp.k * (2 if flip else 1)))
-        code_opt = cam_opt if mp.coef is not None else inst_opt
+        codes, code_opt = (mp, cam_opt) if mp.coef is not None else (inst, inst_opt)     # whose codes are fitted
         sums = {"mask": 0.0, "pixel": 0.0, "iou": 0.0}
         for rows, B_global in self._batches(per_batch, pass_seed):
             B = len(rows)
@@ -407,10 +404,10 @@ class CollectionFitter:
                                           cam_opt["scale"].update(rows, d_scale.grad))
                 if obj.light is not None:
                     mp.light[rows] += cam_opt["light"].update(rows, obj.light.grad)
-                obj.codes.coef[rows] += code_opt["coef"].update(rows, obj.coef.grad)
+                codes.coef[rows] += code_opt["coef"].update(rows, obj.coef.grad)
                 inst.residual[rows] += inst_opt["residual"].update(rows, obj.residual.grad)
                 if cfg.texture and obj.tex_free is None:
-                    obj.codes.tex_code[rows] += code_opt["tex_code"].update(rows, obj.code.grad)
+                    codes.tex_code[rows] += code_opt["tex_code"].update(rows, obj.code.grad)
                 if obj.tex_free is not None:
                     inst.tex_free[rows] += inst_opt["tex_free"].update(rows, obj.tex_free.grad)
                 lm, lp = obj.mask_loss.detach(), obj.pixel_loss.detach()
@@ -557,8 +554,6 @@ class CollectionFitter:
                 on_round(state)
         mp = state.multiplex
         if cfg.hypothesis_codes and mp.coef is None:     # every hypothesis starts from the instance's codes
-            if state.instances.tex_free is not None:
-                raise ValueError("hypothesis_codes needs the texture basis (free_texture off)")
             mp.start_own_codes(state.instances.coef, state.instances.tex_code)
         shared_opt = self._shared_optimiser(state.model)
         cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot, state.multiplex)

@@ -302,6 +302,29 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
     assert (own.coef.grad[:, :, None] - own.coef.grad[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-6
 
 
+def test_own_codes_are_weighed_by_the_category_texture_when_asked(collection):
+    """With ``hypothesis_codes`` and ``category_texture_weights`` the softmin's pixel loss renders the mean texture,
+    whatever each hypothesis's own texture codes: the shared codes' objective weighs the same."""
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(4, 2), category_texture_weights=True, flip_texture=False)
+    data, _ = prepare(col, col.subset("all")[:4], size=32, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    fitter._shared_optimiser(state.model)
+    rows = torch.arange(4)
+    shared = fitter._batch_objective(state, rows, 32, False, True, None)
+    state.multiplex.start_own_codes(state.instances.coef, state.instances.tex_code)
+    state.multiplex.tex_code.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(0))
+    own = fitter._batch_objective(state, rows, 32, False, True, None)
+    torch.testing.assert_close(own.weighing_pixel_loss, shared.weighing_pixel_loss, atol=1e-6, rtol=1e-5)
+    assert (own.pixel_loss - shared.pixel_loss).abs().max() > 1e-4     # the codes do change the fitted render
+
+
 def test_the_collection_ambient_is_learned_for_all_hypotheses_and_saved(collection, tmp_path):
     """The small collection's images are unshaded albedo, so the collection's ambient fraction must rise from a
     half towards 1 within a few rounds; the hypotheses' own ambient logits stay unused (0); the run's model keeps it."""

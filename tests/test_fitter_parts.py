@@ -6,8 +6,8 @@ import torch
 
 from deformable.cameras import quat_from_axis_angle, rotation_error_deg
 from fitter.losses import mask_loss, pixel_l1_loss, soft_iou, ssim_loss
-from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes
-from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights, split_gradient
+from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes, split_gradient
+from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
 from fitter.row_adam import RowAdam
 
 
