@@ -177,8 +177,9 @@ def main(argv=None) -> int:
     p.add_argument("--refit", action="store_true", help="fit again even where a finished RUN exists")
     p.add_argument("--config", default=None, help="JSON of FitConfig fields for an experiment (the suite's "
                    "measurements use the defaults: leave this out)")
-    p.add_argument("--seeds", default="0", help="comma-separated fit seeds (FitConfig.seed); several measure how "
-                   "much a category's numbers move by chance (RUN folders <category>_run_seed<k> for k > 0)")
+    p.add_argument("--seeds", default=None, help="comma-separated fit seeds (FitConfig.seed); several measure how "
+                   "much a category's numbers move by chance (RUN folders <category>_run_seed<k> for k > 0; default: "
+                   "the --config's seed, else 0)")
     p.add_argument("--no-save", action="store_true", help="print only; write nothing to bench/results")
     a = p.parse_args(argv)
     if find_data_dir() is None:
@@ -193,7 +194,10 @@ def main(argv=None) -> int:
     threads = a.threads or max(1, mp.cpu_count() // max(1, a.jobs))
     with cf.ProcessPoolExecutor(max_workers=max(1, a.jobs), mp_context=mp.get_context("spawn")) as ex:
         overrides = json.loads(Path(a.config).read_text()) if a.config else None
-        seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
+        if a.seeds is not None and "seed" in (overrides or {}):
+            p.error("give the fit seeds with --seeds or in --config, not both")
+        seeds = ([int(x) for x in a.seeds.split(",") if x.strip()] if a.seeds is not None
+                 else [int((overrides or {}).get("seed", 0))])
         futs = {(n, k): ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides, k)
                 for k in seeds for n in names}
         results = []

@@ -85,8 +85,6 @@ class CompareConfig:
     render_size: int | None = None
 
 
-
-
 def _amortized(predictor: Predictor, col, ids: list[str], out: Path, progress: bool):
     """Batch-1 predictions; writes ``out/cameras.json`` and ``out/instances``. Returns (cameras, codes, seconds)."""
     from tqdm.auto import tqdm
