@@ -79,8 +79,9 @@ def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: n
 
 
 def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, overrides: dict | None = None,
-            seed: int = 0) -> dict:
-    """Build (or reuse) the collection of one category, fit it with the defaults (and ``seed``) and score it."""
+            seed: int = 0, rescore: bool = False) -> dict:
+    """Build (or reuse) the collection of one category, fit it with the defaults (and ``seed``) and score it
+    (a reused RUN with its summary's metrics, or with ``rescore`` with today's :func:`evaluate_run`)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -96,11 +97,16 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     if not (col / "meta.json").is_file():
         make_category_collection(cat, col, settings)
     t0 = time.time()
-    if refit or not (run / "summary.json").is_file():
+    fitted = refit or not (run / "summary.json").is_file()
+    if fitted:
         cfg = FitConfig.from_json({**(overrides or {}), "seed": seed, "up": cat.up, "forward": cat.forward})
         fit_collection(col, run, cfg, progress=False, report=False)
     summary = json.loads((run / "summary.json").read_text())
     m = summary.get("metrics") or {}
+    if rescore and not fitted:
+        from fitter.results.evaluate import evaluate_run
+
+        m = evaluate_run(run, col, progress=False)
     pred = read_cameras_json(run / "cameras.json")
     gt = read_cameras_json(col / "cameras.json")
     ids = sorted(set(pred) & set(gt))
@@ -175,6 +181,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch threads per fit (default: cores / jobs)")
     p.add_argument("--work", default="/tmp/cmfit_categories", help="collections and RUNs")
     p.add_argument("--refit", action="store_true", help="fit again even where a finished RUN exists")
+    p.add_argument("--rescore", action="store_true",
+                   help="score reused RUNs with the current metrics, not the ones their fit recorded")
     p.add_argument("--config", default=None, help="JSON of FitConfig fields for an experiment (the suite's "
                    "measurements use the defaults: leave this out)")
     p.add_argument("--seeds", default=None, help="comma-separated fit seeds (FitConfig.seed); several measure how "
@@ -198,7 +206,7 @@ def main(argv=None) -> int:
             p.error("give the fit seeds with --seeds or in --config, not both")
         seeds = ([int(x) for x in a.seeds.split(",") if x.strip()] if a.seeds is not None
                  else [int((overrides or {}).get("seed", 0))])
-        futs = {(n, k): ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides, k)
+        futs = {(n, k): ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides, k, a.rescore)
                 for k in seeds for n in names}
         results = []
         for n, k in futs:

@@ -9,7 +9,10 @@ one-to-one mirror pairing of its vertices (:func:`deformable.symmetry.find_symme
 *homogenised* as the paper does: an icosphere (642 vertices / 1280 faces for 3 subdivisions) is shrink-wrapped
 onto it (:func:`shrink_wrap`). The icosphere is exactly symmetric about the three coordinate planes, so the wrap
 inherits an exact pairing, its sphere points are the icosphere's own vertices and its topology is genus 0 whatever
-the input's (a genus-12 boot comes out as a genus-0 hull that closes the lace holes).
+the input's (a genus-12 boot comes out as a genus-0 hull that closes the lace holes). A wrap cannot enter narrow
+concavities, though (it webs a quadruped's legs together), so a closed genus-0 mesh whose only fault is the missing
+pairing (a nearly symmetric shape with an asymmetric triangulation, as the CSM templates are) is instead replaced by
+its :func:`mirror_weld`: one half, reflected and welded on the plane.
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ __all__ = [
     "icosphere",
     "homogenise",
     "shrink_wrap",
+    "mirror_weld",
     "mesh_stats",
     "symmetry_plane_offset",
     "sample_surface",
@@ -88,7 +92,7 @@ class Template:
         sphere: (V, 3) unit vectors, each vertex's point for the spherical UV map; exactly symmetric too
             (see :func:`load_template` for where it comes from).
         source: the file it came from.
-        homogenised: whether the file's mesh was replaced by an icosphere shrink-wrap.
+        homogenised: whether the file's mesh was replaced (by its :func:`mirror_weld` or an icosphere shrink-wrap).
         scale: factor applied to the file's coordinates after centring:
             ``verts ~ scale * (P @ file_verts - centre)`` with ``P = frame.rotation`` (exactly so for a kept,
             already-symmetric mesh).
@@ -489,6 +493,98 @@ def homogenise(
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# Mirror weld: one half of a nearly symmetric closed mesh, reflected
+# ----------------------------------------------------------------------------------------------------------------
+def mirror_weld(
+    verts: np.ndarray, faces: np.ndarray, *, axis: int = 0, side: int = -1, snap: float = 0.15
+) -> tuple[np.ndarray, np.ndarray]:
+    """An exactly symmetric mesh made of one half of the input and its reflection, welded on the mirror plane.
+
+    A shrink-wrap cannot enter a concavity narrower than its smoothing (it webs a quadruped's legs together and
+    fills the gap under an aeroplane's wing), while most nearly symmetric closed meshes only lack a one-to-one
+    vertex pairing because their triangulation is not symmetric. Cutting such a mesh at ``x[axis] = 0`` and
+    reflecting the kept half keeps every concavity of that half.
+
+    Steps: vertices within ``snap`` median edge lengths of the plane are moved onto it (no sliver triangles
+    where the plane passes near a vertex); faces are clipped to the kept side (the edges the plane crosses are
+    split at the crossing, shared between the two faces of each edge); the kept half is reflected with reversed
+    winding and glued along its on-plane vertices.
+
+    Args:
+        verts: (V, 3) vertices, the mirror plane at ``verts[:, axis] = 0``.
+        faces: (F, 3) a closed, consistently oriented surface.
+        axis: mirror axis.
+        side: -1 keeps ``x[axis] <= 0``, +1 keeps ``x[axis] >= 0``.
+        snap: the on-plane snapping distance, in median edge lengths.
+    Returns:
+        verts (V', 3), exactly mirror-symmetric (on-plane vertices at exactly 0, pairs exact reflections), and
+        faces (F', 3) with the input's orientation. Whether the result is closed and genus 0 depends on how the
+        plane cuts the input (one loop for a body): the caller checks (:func:`mesh_stats`).
+    Raises:
+        ValueError when nothing of the mesh lies on the kept side.
+    """
+    if side not in (-1, 1):
+        raise ValueError(f"mirror_weld: side must be -1 or +1, got {side!r}")
+    v = np.array(verts, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    tol = snap * float(np.median(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)))
+    x = -side * v[:, axis]  # the kept side at x <= 0
+    x[np.abs(x) <= tol] = 0.0
+    v[:, axis] = -side * x
+    sgn = np.sign(x).astype(np.int64)
+    # faces lying in the plane would be doubled by the reflection: the kept half is only what lies off it
+    f = f[~np.all(sgn[f] == 0, axis=1)]
+    new_pts: list[np.ndarray] = []
+    cut: dict[tuple[int, int], int] = {}
+
+    def crossing(i: int, j: int) -> int:
+        key = (min(i, j), max(i, j))
+        if key not in cut:
+            t = x[i] / (x[i] - x[j])
+            p = v[i] + t * (v[j] - v[i])
+            p[axis] = 0.0
+            cut[key] = len(v) + len(new_pts)
+            new_pts.append(p)
+        return cut[key]
+
+    kept: list[list[int]] = []
+    for tri in f:
+        s = sgn[tri]
+        if np.all(s <= 0):
+            kept.append(list(tri))
+            continue
+        if np.all(s >= 0):
+            continue
+        poly = []
+        for k in range(3):
+            a, b = int(tri[k]), int(tri[(k + 1) % 3])
+            if sgn[a] <= 0:
+                poly.append(a)
+            if sgn[a] * sgn[b] < 0:
+                poly.append(crossing(a, b))
+        kept.extend([poly[0], poly[m], poly[m + 1]] for m in range(1, len(poly) - 1))
+    if not kept:
+        raise ValueError("mirror_weld: no face lies on the kept side of the plane")
+    v = np.concatenate([v, np.asarray(new_pts).reshape(-1, 3)])
+    half = np.asarray(kept, dtype=np.int64)
+    used = np.unique(half)
+    on_plane = used[v[used, axis] == 0.0]
+    off = used[v[used, axis] != 0.0]
+    # new order: on-plane vertices, the kept half's others, their reflections
+    index = np.full(len(v), -1, dtype=np.int64)
+    index[on_plane] = np.arange(len(on_plane))
+    index[off] = len(on_plane) + np.arange(len(off))
+    mirror = index.copy()
+    mirror[off] = len(on_plane) + len(off) + np.arange(len(off))
+    reflected = v[off].copy()
+    reflected[:, axis] = -reflected[:, axis]
+    out_v = np.concatenate([v[on_plane], v[off], reflected])
+    out_f = np.concatenate([index[half], mirror[half][:, ::-1]])
+    return out_v, np.ascontiguousarray(out_f)
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # Loading
 # ----------------------------------------------------------------------------------------------------------------
 def symmetry_plane_offset(verts: np.ndarray, faces: np.ndarray, axis: int = 0, n_samples: int = 6000) -> float:
@@ -546,6 +642,27 @@ def _valid_file_sphere(sphere: np.ndarray, faces: np.ndarray, sym: Symmetry, tol
     if abs(2.0 * np.arctan2(det, den).sum() - 4.0 * np.pi) > 1e-6:
         return None
     return s
+
+
+def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int
+                   ) -> tuple[np.ndarray, np.ndarray, Symmetry, int] | None:
+    """:func:`mirror_weld` of a closed genus-0 mesh without a vertex pairing, on the first side whose result is
+    closed, genus 0, paired and within ``max_verts`` (where the plane touches the surface at a single vertex, one
+    side's cut can leave a non-manifold point); None when neither is."""
+    for side in (-1, 1):
+        try:
+            W, G = mirror_weld(X, faces, axis=axis, side=side)
+        except ValueError:
+            continue
+        st = mesh_stats(W, G)
+        if not (st["watertight"] and st["components"] == 1 and st["euler"] == 2 and st["consistent"]):
+            continue
+        if W.shape[0] > max_verts:
+            return None
+        sym = find_symmetry(W, axis=axis, tol=1e-9 * float(np.ptp(W, axis=0).max()), faces=G, require_topology=True)
+        if sym is not None:
+            return W, G, sym, side
+    return None
 
 
 _MODES = ("auto", "always", "never")
@@ -660,7 +777,7 @@ def load_template(
             raise TemplateError(f'{src}: cannot be used with homogenise="never": ' + "; ".join(fatal))
         reasons = []
 
-    wrap = None
+    wrap, welded = None, None
     if reasons:
         # the plane of a mesh without an exact pairing: where the surface best matches its mirror image
         centre = centre.copy()
@@ -675,15 +792,23 @@ def load_template(
             notes.append("warning: " + msg)
             warnings.warn(msg, stacklevel=2)
         X = verts - centre
-        try:
-            wrap = shrink_wrap(X, faces, subdivisions=subdivisions, axis=axis)
-        except Exception as exc:  # a failure here must still name the file
-            raise TemplateError(f"{src}: homogenising failed ({type(exc).__name__}: {exc})") from exc
-        X, faces, sym, sphere = wrap.verts, wrap.faces, wrap.symmetry, wrap.sphere
-        notes.append("homogenised (icosphere shrink-wrap, %d V / %d F): %s; distance to the file's surface "
-                     "mean %.3g max %.3g, back %.3g / %.3g, face-area CV %.3f (file units)"
-                     % (X.shape[0], faces.shape[0], "; ".join(reasons), wrap.mean_dist, wrap.max_dist,
-                        wrap.mean_dist_back, wrap.max_dist_back, wrap.area_cv))
+        welded = _mirror_welded(X, faces, axis, max_verts) if closed_g0 and len(reasons) == 1 and sym is None else None
+        if welded is not None:
+            X, faces, sym, side = welded
+            sphere, file_sphere = None, None
+            notes.append("mirror-welded (%d V / %d F): %s; the half x[%d] %s 0 of the file's mesh, reflected, keeps "
+                         "its concavities (a shrink-wrap webs legs and wings)"
+                         % (X.shape[0], faces.shape[0], reasons[0], axis, "<=" if side < 0 else ">="))
+        else:
+            try:
+                wrap = shrink_wrap(X, faces, subdivisions=subdivisions, axis=axis)
+            except Exception as exc:  # a failure here must still name the file
+                raise TemplateError(f"{src}: homogenising failed ({type(exc).__name__}: {exc})") from exc
+            X, faces, sym, sphere = wrap.verts, wrap.faces, wrap.symmetry, wrap.sphere
+            notes.append("homogenised (icosphere shrink-wrap, %d V / %d F): %s; distance to the file's surface "
+                         "mean %.3g max %.3g, back %.3g / %.3g, face-area CV %.3f (file units)"
+                         % (X.shape[0], faces.shape[0], "; ".join(reasons), wrap.mean_dist, wrap.max_dist,
+                            wrap.mean_dist_back, wrap.max_dist_back, wrap.area_cv))
     else:
         sphere = None
 
@@ -717,5 +842,5 @@ def load_template(
         sphere = X / r
     return Template(verts=X, faces=np.ascontiguousarray(faces, dtype=np.int64), symmetry=sym,
                     sphere=np.ascontiguousarray(sphere, dtype=np.float64), source=src,
-                    homogenised=wrap is not None, scale=scale, centre=centre, shrinkwrap=wrap, notes=tuple(notes),
+                    homogenised=wrap is not None or welded is not None, scale=scale, centre=centre, shrinkwrap=wrap, notes=tuple(notes),
                     frame=frame)

@@ -121,6 +121,24 @@ def test_perfect_run(tiny):
     json.dumps(r)  # JSON-serialisable
 
 
+def test_shape_error_moves_the_fitted_meshes_into_the_file_units(tiny, tmp_path):
+    """A RUN's meshes are in the template's units about its centre (RUN/template.json): the shape error puts them
+    back where the ground truth is, and without template.json compares them as they are."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny["run"], run)
+    scale, centre = 1.7, np.array([0.05, -0.2, 0.3])
+    for i, (v, f) in tiny["meshes"].items():
+        _write_obj(run / "instances" / f"{i}.obj", scale * (v - centre), f)
+    (run / "template.json").write_text(json.dumps({"scale": scale, "centre": centre.tolist()}))
+    s = E.evaluate_run(run, tiny["coll"], "all", progress=False, n_samples=1000)["shape"]
+    assert s["file_units"] and s["mean"] < 1e-9
+    (run / "template.json").unlink()
+    s = E.evaluate_run(run, tiny["coll"], "all", progress=False, n_samples=1000)["shape"]
+    assert not s["file_units"] and s["mean"] > 0.05
+
+
 def test_reduced_render_size(tiny):
     r = E.evaluate_run(tiny["run"], tiny["coll"], "all", render_size=48, progress=False, n_samples=1000)
     assert r["masks"]["soft"] > 0.85 and r["masks"]["hard"] > 0.85

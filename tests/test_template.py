@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 
 import deformable.template as template_module
 from deformable.io import save_obj
@@ -14,6 +15,7 @@ from deformable.template import (
     load_template,
     _signed_volume,
     mesh_stats,
+    mirror_weld,
     shrink_wrap,
 )
 from fitter.synthetic.category_suite import find_data_dir
@@ -145,7 +147,10 @@ def test_homogenise_triggers(tmp_path, case):
         kw["homogenise"] = "always"
     save_obj(tmp_path / f"{case}.obj", w, f)
     t = load_template(tmp_path / f"{case}.obj", **kw)
-    assert t.homogenised and t.n_verts == 162 and t.shrinkwrap is not None
+    if case == "asymmetric":  # closed genus 0 without a pairing: one half reflected, not a wrap
+        assert t.homogenised and t.shrinkwrap is None and "mirror-welded" in t.notes[-1]
+    else:
+        assert t.homogenised and t.n_verts == 162 and t.shrinkwrap is not None
     _check_template(t)
     # close to the file's surface, in the template's units
     fv = t.scale * (w - t.centre)
@@ -244,23 +249,27 @@ def test_real_templates_load(name, need_data):
         t = load_template(need_data("templates", name))
     msg = _report(name, t)
     assert t.n_verts <= 3000
-    if t.homogenised:
+    if t.shrinkwrap is not None:
         assert t.n_verts == 642
         if not expect_warning:
             _check_wrap_quality(t, msg)
+    elif t.homogenised:  # mirror-welded: one half of the file's own mesh, reflected
+        assert "mirror-welded" in t.notes[-1] and t.n_verts < 1.2 * 642
     print(msg)
     if name == "bird_ucmr555.obj":
         assert not t.homogenised and t.n_verts == 555
         # its texture coordinates are a chart unwrap, not a spherical map: the vertex directions are used
         np.testing.assert_allclose(t.sphere, t.verts / np.linalg.norm(t.verts, axis=1, keepdims=True), atol=1e-15)
-    if name in ("penguin.obj", "boot_genus12.obj"):
-        assert t.homogenised
+    if name in ("penguin.obj", "boot_genus12.obj"):  # too dense / genus 12: wrapped
+        assert t.shrinkwrap is not None
+    if name.startswith("csm_") or name == "car_ners_642.obj":  # closed genus 0, no vertex pairing: welded
+        assert t.homogenised and t.shrinkwrap is None
 
 
 def _report(name, t):
     st = _check_template(t)
     msg = f"{name}: {t.n_verts} V / {t.n_faces} F, homogenised={t.homogenised}, area CV {st['area_cv']:.3f}"
-    if t.homogenised:
+    if t.shrinkwrap is not None:
         w, rel = t.shrinkwrap, t.scale / 2.0  # distances as fractions of the template's extent
         msg += (f", dist to file surface mean {w.mean_dist * rel:.4f} max {w.max_dist * rel:.4f}, back mean "
                 f"{w.mean_dist_back * rel:.4f} max {w.max_dist_back * rel:.4f} (x extent)")
@@ -274,6 +283,63 @@ def _check_wrap_quality(t, msg):
     # quadruped's legs, under an aeroplane's wings)
     assert w.mean_dist_back * rel < 0.03, msg
     assert w.area_cv < 3.5, msg
+
+
+def _tilted_ellipsoid(radii=(0.7, 1.6, 0.5)):
+    """An ellipsoid symmetric about x = 0 whose triangulation is not: an icosphere turned before it is scaled."""
+    v, f = icosphere(3)
+    a, b = 0.31, 0.17
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    Ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    return (v @ (Ry @ Rz).T) * np.array(radii), f
+
+
+@pytest.mark.parametrize("side", [-1, 1])
+def test_mirror_weld_makes_an_exactly_paired_closed_surface(side):
+    v, f = _tilted_ellipsoid()
+    assert find_symmetry(v, axis=0, faces=f) is None  # the triangulation has no mirror pairing
+    w, g = mirror_weld(v, f, axis=0, side=side)
+    st = mesh_stats(w, g)
+    assert st["watertight"] and st["consistent"] and st["euler"] == 2 and st["components"] == 1
+    s = find_symmetry(w, axis=0, tol=0.0, faces=g, require_topology=True)
+    assert s is not None and s.max_asymmetry(w) == 0.0
+    # every vertex lies on the input surface (up to the on-plane snap), the volume is the ellipsoid's
+    assert _distance_to(w, v, f).max() < 0.05
+    assert abs(st["volume"] / mesh_stats(v, f)["volume"] - 1.0) < 0.01
+    # the kept side's vertices are the input's own, unmoved
+    kept = v[side * v[:, 0] > 0.05]
+    assert cKDTree(w).query(kept)[0].max() < 1e-12
+
+
+def test_mirror_weld_refuses_an_empty_side():
+    v, f = icosphere(1)
+    with pytest.raises(ValueError, match="kept side"):
+        mirror_weld(v + np.array([2.0, 0, 0]), f, side=-1)
+
+
+def test_a_closed_mesh_without_a_pairing_is_mirror_welded_not_wrapped(tmp_path):
+    v, f = _tilted_ellipsoid()
+    save_obj(tmp_path / "e.obj", v, f)
+    t = load_template(tmp_path / "e.obj")
+    assert t.homogenised and t.shrinkwrap is None and "mirror-welded" in t.notes[-1]
+    _check_template(t)
+
+
+def test_real_quadruped_keeps_its_legs_apart(need_data):
+    """The CSM horse has no vertex pairing: its mirror weld keeps the gap between the legs that a shrink-wrap
+    webs over (the file's surface lies on the template's; the wrap's misses it by 7% of the extent)."""
+    path = need_data("templates", "csm_horse_2.off")
+    t = load_template(path)
+    assert t.homogenised and t.shrinkwrap is None
+    _check_template(t)
+    from deformable.io import load_mesh
+
+    fv, ff = load_mesh(path)
+    pts = t.points_from_file(trimesh.Trimesh(fv, ff, process=False).sample(3000, seed=0))
+    back = _distance_to(pts, t.verts, t.faces) / 2.0  # as a fraction of the extent
+    assert back.mean() < 0.005 and back.max() < 0.03
+    wrap = load_template(path, homogenise="always")
+    assert wrap.shrinkwrap.max_dist_back * wrap.scale / 2.0 > 0.05
 
 
 def test_real_boot_homogenises_about_its_own_axis(need_data):

@@ -50,7 +50,7 @@ from fitter.results import metrics
 from deformable.io import load_mesh as _load
 from deformable.rasterizer import soft_rasterize
 from fitter.inputs.collection import CollectionError, load_collection, read_cameras_json, read_mask
-from fitter.results.outputs import load_run_frame
+from fitter.results.outputs import load_run_frame, load_run_placement
 from fitter.inputs.keypoints import keypoint_transfer_pck, mask_box_size
 
 __all__ = ["EvaluationError", "load_evaluated_mesh", "render_silhouette", "resample_mask",
@@ -194,7 +194,8 @@ def evaluate_run(
         fitted camera), ``cameras`` (:func:`fitter.results.metrics.evaluate_cameras`, or None without GT cameras),
         ``masks`` (soft / hard mean IoU, ``n``, ``missing_mesh``, ``failed``; None without instance meshes),
         ``shape`` (``mean``, ``median``, ``n``; ``template_mean`` the undeformed template's error over the same
-        instances (over every GT mesh when none was fitted), ``template_n``, ``extent``, ``extent_from``; None
+        instances (over every GT mesh when none was fitted), ``template_n``, ``extent``, ``extent_from``, ``file_units``
+        (whether the fitted meshes were moved into the file's units and position by RUN/template.json); None
         without ``gt/`` meshes), ``keypoints`` (:func:`fitter.inputs.keypoints.keypoint_transfer_pck`'s dict; None
         without collection keypoints or instance meshes) with its PCK also as ``pck@<alpha>`` (e.g. ``pck@0.1``),
         ``n_run_outside_split``, ``skipped`` (id -> reason for instances a metric could not use).
@@ -249,7 +250,7 @@ def evaluate_run(
                                      pck_alpha, skipped)
     out[f"pck@{pck_alpha:g}"] = out["keypoints"]["pck"] if out["keypoints"] else None
 
-    # Shapes against gt/<id>.obj, in units of the template extent
+    # Shapes against gt/<id>.obj, in units of the template file's extent
     gt_dir = collection_dir / "gt"
     gt_ids = [i for i in ids if (gt_dir / f"{i}.obj").is_file()]
     shape = None
@@ -262,6 +263,10 @@ def evaluate_run(
             except EvaluationError as e:
                 log.warning("%s; shape errors use each ground-truth mesh's extent", e)
         extent = _extent(*template) if template is not None else None
+        # the fitted meshes back in the file's units and position, where the ground truth is
+        placement = load_run_placement(run_dir)
+        offset = frame.points_to_file(placement[1]) if placement is not None else np.zeros(3)
+        unit = placement[0] if placement is not None else 1.0
         errs: dict[str, float] = {}
         base: dict[str, float] = {}
         for i in _progress(gt_ids, "shape error", progress):
@@ -278,14 +283,15 @@ def evaluate_run(
                 except EvaluationError as e:
                     skipped[i] = str(e)
                     continue
-                errs[i] = metrics.shape_error(fv, ff, gv, gf, n_samples=n_samples, extent=extent)
+                errs[i] = metrics.shape_error(fv / unit + offset, ff, gv, gf, n_samples=n_samples, extent=extent)
         summary = metrics.summarize_errors(np.asarray(list(errs.values())))
         # The baseline over the same instances as the fit when there are any, so the two compare directly.
         base_ids = [i for i in errs if i in base] or list(base)
         shape = {"mean": summary["mean"], "median": summary["median"], "n": summary["n"],
                  "template_mean": float(np.mean([base[i] for i in base_ids])) if base_ids else None,
                  "template_n": len(base_ids),
-                 "extent": extent, "extent_from": "template" if extent is not None else "each ground-truth mesh"}
+                 "extent": extent, "extent_from": "template" if extent is not None else "each ground-truth mesh",
+                 "file_units": placement is not None}
     out["shape"] = shape
     out["skipped"] = skipped
     return out

@@ -56,7 +56,7 @@ __all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "lo
            "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state", "gather_state", "fit_fingerprint",
            "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run", "load_run_model",
            "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file",
-           "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes"]
+           "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes", "load_run_placement"]
 
 log = logging.getLogger(__name__)
 
@@ -573,6 +573,20 @@ def load_run_frame(run_dir: str | Path) -> TemplateFrame:
         return TemplateFrame.from_json(cfg if isinstance(cfg, dict) else None)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
+
+
+def load_run_placement(run_dir: str | Path) -> tuple[float, np.ndarray] | None:
+    """``(scale, centre)`` from ``RUN/template.json``: the RUN's meshes are in the file's frame but in the template's
+    units about its centre, ``v = scale * (x - R^T centre)`` for a point ``x`` of the template file (``R`` the
+    frame's rotation, ``centre`` in cmfit's axes). None for a RUN without them."""
+    try:
+        meta = json.loads((Path(run_dir) / "template.json").read_text())
+        scale, centre = float(meta["scale"]), np.asarray(meta["centre"], dtype=np.float64).reshape(3)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not (np.isfinite(scale) and scale > 0 and np.all(np.isfinite(centre))):
+        return None
+    return scale, centre
 
 
 def read_run_cameras(run_dir: str | Path, frame: str = "model") -> dict[str, PixelCamera]:
