@@ -842,5 +842,6 @@ def load_template(
         sphere = X / r
     return Template(verts=X, faces=np.ascontiguousarray(faces, dtype=np.int64), symmetry=sym,
                     sphere=np.ascontiguousarray(sphere, dtype=np.float64), source=src,
-                    homogenised=wrap is not None or welded is not None, scale=scale, centre=centre, shrinkwrap=wrap, notes=tuple(notes),
+                    homogenised=wrap is not None or welded is not None, scale=scale, centre=centre,
+                    shrinkwrap=wrap, notes=tuple(notes),
                     frame=frame)
