@@ -36,7 +36,7 @@ from deformable.io import save_obj
 from fitter.inputs.collection import load_collection, write_cameras_json
 from fitter.model import InstanceState
 from fitter.optimize import CollectionFitter
-from fitter.results.outputs import camera_to_file, finite_json, read_run_json, write_run
+from fitter.results.outputs import camera_to_file, finite_json, read_run_json, write_run, write_template_json
 from fitter.inputs.preprocess import prepare
 from fitter.run import ground_truth_quats
 
@@ -165,6 +165,7 @@ def compare(collection_dir: str | Path, run_dir: str | Path, out_dir: str | Path
     if "amortized" in cfg.methods or "refined" in cfg.methods:
         cams, preds, t_amortized = _amortized(predictor, col, ids, out / "amortized", progress)
         atomic.write_json(out / "amortized" / "config.json", fit_cfg.to_json(), indent=2)  # the frame of its outputs
+        write_template_json(out / "amortized", template, fit_cfg.template_frame)  # ... and their placement
         seconds["amortized"] = t_amortized / n
     if "optimized" in cfg.methods:
         tcfg = test_time_config(fit_cfg, **cfg.optimize_overrides)

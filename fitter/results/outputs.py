@@ -6,7 +6,8 @@
     RUN/model/mean.obj|.png   the mean shape with the mean texture
     RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry, ambient
     RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
-    RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, and notes
+    RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, notes, and the
+                              placement of the meshes (scale, centre: a file point is mesh / scale + R^T centre)
     RUN/model/mean_file.obj, RUN/instances_file/<id>.obj
                               optional (``fit_collection(file_meshes=True)``, ``--file-meshes``): the template
                               file's own mesh carried by each fitted deformation (:func:`write_file_meshes`)
@@ -56,7 +57,8 @@ __all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "lo
            "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state", "gather_state", "fit_fingerprint",
            "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run", "load_run_model",
            "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file",
-           "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes", "load_run_placement"]
+           "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes", "write_template_json",
+           "load_run_placement"]
 
 log = logging.getLogger(__name__)
 
@@ -492,17 +494,7 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
     if model.ambient is not None:
         arrays["ambient"] = model.ambient.detach().cpu().numpy()
     atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
-    wrap = template.shrinkwrap
-    atomic.write_json(out / "template.json", {
-        "source": template.source, "frame": frame.to_json(), "homogenised": bool(template.homogenised),
-        "vertices": template.n_verts, "faces": template.n_faces, "scale": float(template.scale),
-        "centre": [float(c) for c in template.centre],
-        "shrink_wrap": None if wrap is None else {
-            "mean_dist": wrap.mean_dist, "max_dist": wrap.max_dist, "mean_dist_back": wrap.mean_dist_back,
-            "max_dist_back": wrap.max_dist_back, "area_cv": wrap.area_cv},
-        "notes": list(template.notes),
-        "outputs_at": "working mesh" + (" (the file's mesh is not kept: see notes)" if template.homogenised else "")},
-        indent=1)
+    write_template_json(out, template, frame)
     if write_instances:
         (out / "instances").mkdir(exist_ok=True)
         for r, verts, uv in iter_instance_meshes(template, state):
@@ -573,6 +565,22 @@ def load_run_frame(run_dir: str | Path) -> TemplateFrame:
         return TemplateFrame.from_json(cfg if isinstance(cfg, dict) else None)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
+
+
+def write_template_json(out: Path, template, frame) -> None:
+    """``out/template.json``: the template's source, frame, how it was made from the file (homogenised, notes)
+    and its placement (``scale``, ``centre``: how the meshes written beside it map to the file's units)."""
+    wrap = template.shrinkwrap
+    atomic.write_json(Path(out) / "template.json", {
+        "source": template.source, "frame": frame.to_json(), "homogenised": bool(template.homogenised),
+        "vertices": template.n_verts, "faces": template.n_faces, "scale": float(template.scale),
+        "centre": [float(c) for c in template.centre],
+        "shrink_wrap": None if wrap is None else {
+            "mean_dist": wrap.mean_dist, "max_dist": wrap.max_dist, "mean_dist_back": wrap.mean_dist_back,
+            "max_dist_back": wrap.max_dist_back, "area_cv": wrap.area_cv},
+        "notes": list(template.notes),
+        "outputs_at": "working mesh" + (" (the file's mesh is not kept: see notes)" if template.homogenised else "")},
+        indent=1)
 
 
 def load_run_placement(run_dir: str | Path) -> tuple[float, np.ndarray] | None:
