@@ -644,6 +644,9 @@ def _valid_file_sphere(sphere: np.ndarray, faces: np.ndarray, sym: Symmetry, tol
     return s
 
 
+MAX_WELD_ASYMMETRY = 0.03  # mean distance of the surface to its reflection, as a fraction of the extent
+
+
 def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int
                    ) -> tuple[np.ndarray, np.ndarray, Symmetry, int] | None:
     """:func:`mirror_weld` of a closed genus-0 mesh without a vertex pairing, on the first side whose result is
@@ -792,7 +795,14 @@ def load_template(
             notes.append("warning: " + msg)
             warnings.warn(msg, stacklevel=2)
         X = verts - centre
-        welded = _mirror_welded(X, faces, axis, max_verts) if closed_g0 and len(reasons) == 1 and sym is None else None
+        # a weld copies one half onto the other, so only for a shape that is symmetric but for its triangulation
+        # (the residual of an exactly symmetric surface is about 0.006, the sampling's); an asymmetric one gets
+        # the symmetric wrap nearest to it, which splits the difference
+        weldable = closed_g0 and len(reasons) == 1 and sym is None and scores[axis][1] <= MAX_WELD_ASYMMETRY
+        welded = _mirror_welded(X, faces, axis, max_verts) if weldable else None
+        if closed_g0 and len(reasons) == 1 and sym is None and not weldable:
+            notes.append(f"not mirror-welded: the surface is asymmetric ({scores[axis][1]:.4f} of the extent > "
+                         f"{MAX_WELD_ASYMMETRY}), so one half would not stand for the other")
         if welded is not None:
             X, faces, sym, side = welded
             sphere, file_sphere = None, None

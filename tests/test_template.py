@@ -325,6 +325,16 @@ def test_a_closed_mesh_without_a_pairing_is_mirror_welded_not_wrapped(tmp_path):
     _check_template(t)
 
 
+def test_an_asymmetric_closed_mesh_is_wrapped_not_welded(tmp_path):
+    """A horn on one side only: a weld would copy or drop it, the wrap splits the difference."""
+    v, f = _tilted_ellipsoid(radii=(1.0, 1.0, 1.0))
+    d = v @ np.array([0.6, -0.48, 0.64])
+    save_obj(tmp_path / "horn.obj", v * (1 + 1.2 * np.exp(-(1 - d) / 0.05))[:, None], f)
+    t = load_template(tmp_path / "horn.obj")
+    assert t.shrinkwrap is not None and any("not mirror-welded" in n for n in t.notes)
+    _check_template(t)
+
+
 def test_real_quadruped_keeps_its_legs_apart(need_data):
     """The CSM horse has no vertex pairing: its mirror weld keeps the gap between the legs that a shrink-wrap
     webs over (the file's surface lies on the template's; the wrap's misses it by 7% of the extent)."""
