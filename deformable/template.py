@@ -647,11 +647,23 @@ def _valid_file_sphere(sphere: np.ndarray, faces: np.ndarray, sym: Symmetry, tol
 MAX_WELD_ASYMMETRY = 0.03  # mean distance of the surface to its reflection, as a fraction of the extent
 
 
-def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int
-                   ) -> tuple[np.ndarray, np.ndarray, Symmetry, int] | None:
-    """:func:`mirror_weld` of a closed genus-0 mesh without a vertex pairing, on the first side whose result is
-    closed, genus 0, paired and within ``max_verts`` (where the plane touches the surface at a single vertex, one
-    side's cut can leave a non-manifold point); None when neither is."""
+def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int, n_faces: int
+                   ) -> tuple[np.ndarray, np.ndarray, Symmetry, int, int | None] | None:
+    """:func:`mirror_weld` of a closed genus-0 mesh without a usable vertex pairing, on the first side whose result
+    is closed, genus 0, paired and within ``max_verts`` (where the plane touches the surface at a single vertex, one
+    side's cut can leave a non-manifold point); None when neither is. A mesh denser than ``max_verts`` is first
+    decimated to ``n_faces`` faces (quadric error, trimesh with fast-simplification), the wrap's resolution; the
+    last element says to how many faces (None: not decimated)."""
+    decimated = None
+    if X.shape[0] > max_verts:
+        import trimesh
+
+        m = trimesh.Trimesh(X, faces, process=False).simplify_quadric_decimation(face_count=n_faces)
+        X, faces = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+        st = mesh_stats(X, faces)
+        if not (st["watertight"] and st["components"] == 1 and st["euler"] == 2 and st["consistent"]):
+            return None
+        decimated = int(faces.shape[0])
     for side in (-1, 1):
         try:
             W, G = mirror_weld(X, faces, axis=axis, side=side)
@@ -664,7 +676,7 @@ def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int
             return None
         sym = find_symmetry(W, axis=axis, tol=1e-9 * float(np.ptp(W, axis=0).max()), faces=G, require_topology=True)
         if sym is not None:
-            return W, G, sym, side
+            return W, G, sym, side, decimated
     return None
 
 
@@ -798,17 +810,20 @@ def load_template(
         # a weld copies one half onto the other, so only for a shape that is symmetric but for its triangulation
         # (the residual of an exactly symmetric surface is about 0.006, the sampling's); an asymmetric one gets
         # the symmetric wrap nearest to it, which splits the difference
-        weldable = closed_g0 and len(reasons) == 1 and sym is None and scores[axis][1] <= MAX_WELD_ASYMMETRY
-        welded = _mirror_welded(X, faces, axis, max_verts) if weldable else None
-        if closed_g0 and len(reasons) == 1 and sym is None and not weldable:
+        candidate = closed_g0 and homogenise == "auto"
+        weldable = candidate and scores[axis][1] <= MAX_WELD_ASYMMETRY
+        welded = _mirror_welded(X, faces, axis, max_verts, 20 * 4 ** int(subdivisions)) if weldable else None
+        if candidate and not weldable:
             notes.append(f"not mirror-welded: the surface is asymmetric ({scores[axis][1]:.4f} of the extent > "
                          f"{MAX_WELD_ASYMMETRY}), so one half would not stand for the other")
         if welded is not None:
-            X, faces, sym, side = welded
+            X, faces, sym, side, decimated = welded
             sphere, file_sphere = None, None
-            notes.append("mirror-welded (%d V / %d F): %s; the half x[%d] %s 0 of the file's mesh, reflected, keeps "
-                         "its concavities (a shrink-wrap webs legs and wings)"
-                         % (X.shape[0], faces.shape[0], reasons[0], axis, "<=" if side < 0 else ">="))
+            notes.append("mirror-welded (%d V / %d F): %s; %sthe half x[%d] %s 0 of the file's mesh, reflected, "
+                         "keeps its concavities (a shrink-wrap webs legs and wings)"
+                         % (X.shape[0], faces.shape[0], "; ".join(reasons),
+                            f"decimated to {decimated} faces (quadric error), " if decimated else "", axis,
+                            "<=" if side < 0 else ">="))
         else:
             try:
                 wrap = shrink_wrap(X, faces, subdivisions=subdivisions, axis=axis)

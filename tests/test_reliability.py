@@ -557,14 +557,16 @@ def test_a_replaced_template_is_said_in_run_template_json_and_the_report(col, tm
 
 
 def test_a_dense_template_is_fitted_at_the_working_resolution_and_carried_back_to_the_file(col, tmp_path):
-    # a closed, symmetric ellipsoid denser than template_max_verts: fitted on its wrap, then its own mesh written
+    # a closed, symmetric ellipsoid denser than template_max_verts: fitted on its decimated mirror weld at the
+    # wrap's resolution (80 faces at tiny_config's level 1), then its own mesh written
     v, f = icosphere(3)                                       # 642 vertices
     save_obj(tmp_path / "dense.obj", v * np.asarray((1.0, 1.6, 0.8)), f)
     run = tmp_path / "run"
     _fit(col, run, tiny_config(template_max_verts=200), template=tmp_path / "dense.obj", write_instances=True,
          file_meshes=True)
     info = json.loads((run / "template.json").read_text())
-    assert info["homogenised"] and info["vertices"] == 42          # level-1 wrap of tiny_config
+    assert info["homogenised"] and info["shrink_wrap"] is None and 42 <= info["vertices"] <= 60
+    assert any("decimated to 80 faces" in n for n in info["notes"])
     assert any("642 vertices > max_verts=200" in n for n in info["notes"])
     assert info["file_meshes"]["vertices"] == 642 and info["file_meshes"]["max_offset"] < 0.2
     from deformable.io import load_mesh

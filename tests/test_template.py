@@ -260,10 +260,12 @@ def test_real_templates_load(name, need_data):
         assert not t.homogenised and t.n_verts == 555
         # its texture coordinates are a chart unwrap, not a spherical map: the vertex directions are used
         np.testing.assert_allclose(t.sphere, t.verts / np.linalg.norm(t.verts, axis=1, keepdims=True), atol=1e-15)
-    if name in ("penguin.obj", "boot_genus12.obj"):  # too dense / genus 12: wrapped
+    if name == "boot_genus12.obj":  # genus 12: wrapped
         assert t.shrinkwrap is not None
-    if name.startswith("csm_") or name == "car_ners_642.obj":  # closed genus 0, no vertex pairing: welded
+    if name.startswith("csm_") or name in ("car_ners_642.obj", "penguin.obj"):  # closed genus 0, no pairing: welded
         assert t.homogenised and t.shrinkwrap is None
+    if name == "penguin.obj":  # 3362 vertices: decimated first
+        assert "decimated to 1280 faces" in t.notes[-1]
 
 
 def _report(name, t):
