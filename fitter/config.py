@@ -73,8 +73,9 @@ class FitConfig:
     # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: finding the
     # right view more often did not lower the final errors.
     init_max_roll: float = 0.0
-    # The initialisation renders a homogenised template's coarser icosphere level where its faces would be
+    # The initialisation renders a shrink-wrapped template's coarser icosphere level where its faces would be
     # sub-pixel (CollectionFitter.init_faces): the same silhouettes within the blur, at a fraction of the cost.
+    # A kept or mirror-welded mesh has no such levels and is rendered whole.
     init_level_of_detail: bool = False
     prune_to: int = 4
     prune_round: int = 4             # rounds at the coarse resolution before pruning
