@@ -644,6 +644,11 @@ def _valid_file_sphere(sphere: np.ndarray, faces: np.ndarray, sym: Symmetry, tol
     return s
 
 
+def _closed_genus0(st: dict) -> bool:
+    """Whether :func:`mesh_stats` describes one closed genus-0 surface (winding aside)."""
+    return bool(st["watertight"] and st["components"] == 1 and st["euler"] == 2)
+
+
 MAX_WELD_ASYMMETRY = 0.03  # mean distance of the surface to its reflection, as a fraction of the extent
 
 
@@ -661,7 +666,7 @@ def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int, 
         m = trimesh.Trimesh(X, faces, process=False).simplify_quadric_decimation(face_count=n_faces)
         X, faces = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
         st = mesh_stats(X, faces)
-        if not (st["watertight"] and st["components"] == 1 and st["euler"] == 2 and st["consistent"]):
+        if not (_closed_genus0(st) and st["consistent"]):
             return None
         decimated = int(faces.shape[0])
     for side in (-1, 1):
@@ -670,7 +675,7 @@ def _mirror_welded(X: np.ndarray, faces: np.ndarray, axis: int, max_verts: int, 
         except ValueError:
             continue
         st = mesh_stats(W, G)
-        if not (st["watertight"] and st["components"] == 1 and st["euler"] == 2 and st["consistent"]):
+        if not (_closed_genus0(st) and st["consistent"]):
             continue
         if W.shape[0] > max_verts:
             return None
@@ -752,7 +757,7 @@ def load_template(
         notes.append(f"rotated from the file's frame (up {frame.up}, forward {frame.forward}) into cmfit's "
                      f"(up z, forward -y)")
     st = mesh_stats(verts, faces)
-    closed_g0 = st["watertight"] and st["components"] == 1 and st["euler"] == 2
+    closed_g0 = _closed_genus0(st)
     if closed_g0 and not st["consistent"]:
         import trimesh
 

@@ -587,10 +587,10 @@ def load_run_placement(run_dir: str | Path) -> tuple[float, np.ndarray] | None:
     """``(scale, centre)`` from ``RUN/template.json``: the RUN's meshes are in the file's frame but in the template's
     units about its centre, ``v = scale * (x - R^T centre)`` for a point ``x`` of the template file (``R`` the
     frame's rotation, ``centre`` in cmfit's axes). None for a RUN without them."""
+    meta = read_run_json(run_dir, "template.json")
     try:
-        meta = json.loads((Path(run_dir) / "template.json").read_text())
         scale, centre = float(meta["scale"]), np.asarray(meta["centre"], dtype=np.float64).reshape(3)
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError):
         return None
     if not (np.isfinite(scale) and scale > 0 and np.all(np.isfinite(centre))):
         return None
