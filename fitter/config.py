@@ -48,6 +48,10 @@ class FitConfig:
     # category's mean texture). A code fitted under an instance's current best camera favours that camera, so
     # early codes turn an arbitrary pick between two silhouette twins into a lasting one.
     tex_code_round: int = 0
+    # Instance shape coefficients are learned from this round on (before: frozen at 0, every instance has the
+    # mean shape). Coefficients fitted under the current winner grow the outline that keeps it winning, so a
+    # front-back or twin pick made while the texture is still flat becomes a lasting one.
+    shape_code_round: int = 0
     # Each hypothesis has its own shape coefficients and texture codes (Multiplex.coef, .tex_code), refined by its
     # own loss like its camera; the shared model learns from them under the softmin weights, and the instance's
     # codes are its best hypothesis's. Shared codes are fitted under the current winner and so favour it: a wrong

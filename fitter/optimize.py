@@ -519,6 +519,10 @@ class CollectionFitter:
                     o.lr = f * base[name]
         if r < cfg.residual_round:
             inst_opt["residual"].lr = 0.0
+        if r < cfg.shape_code_round:
+            for opt in (inst_opt, cam_opt):
+                if "coef" in opt:
+                    opt["coef"].lr = 0.0
         if r < cfg.tex_code_round:
             for opt in (inst_opt, cam_opt):
                 if "tex_code" in opt:

@@ -149,6 +149,32 @@ def test_softmin_weights_take_the_pixel_loss_from_pixel_weights_round_on(collect
     assert torch.allclose(mp["weights"], mask_only if pixel_round > 0 else both, atol=1e-6)
 
 
+@pytest.mark.parametrize("codes", ["shape", "tex"])
+def test_instance_codes_stay_at_zero_before_their_round(collection, codes):
+    """``shape_code_round`` / ``tex_code_round``: every instance keeps the mean shape (texture) before the round,
+    and its codes move from it on, while the other codes move from the start."""
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.optimize import CollectionFitter
+    from fitter.inputs.preprocess import prepare
+
+    col = load_collection(collection)
+    cfg = small_config(rounds=2, prune_round=2, passes_per_round=1, restarts=False, init_steps=(2,),
+                       **{f"{codes}_code_round": 1})
+    data, _ = prepare(col, col.subset("all")[:6], size=48, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    norms = []
+
+    def on_round(state):
+        inst = state.instances
+        norms.append((float(inst.coef.abs().max()), float(inst.tex_code.abs().max())))
+
+    fitter.fit(on_round=on_round)
+    held, free = (0, 1) if codes == "shape" else (1, 0)
+    assert [n[held] for n in norms[:2]] == [0.0, 0.0], norms     # the initialisation and round 0
+    assert norms[2][held] > 0.0 and norms[1][free] > 0.0, norms
+
+
 @pytest.mark.parametrize("category", [False, True])
 def test_hypotheses_are_weighed_by_the_category_texture_when_asked(collection, category):
     """``category_texture_weights``: the pixel loss in the softmin renders the mean texture (codes zero)."""
