@@ -8,7 +8,11 @@ beyond 45 degrees whose winner is the truth's twin while a kept hypothesis is ri
 right hypothesis and the winner's twin, their mean differences, and how often the pixel loss prefers each correctly
 posed winner to its twin (whether the texture simply agrees with whatever was chosen).
 
+``--pair front_back`` does the same for the front-back turn (``R Rz(180)``: the object facing the other way, the
+car's failure) in place of the twin.
+
     .venv/bin/python bench/twin_losses.py WORK/quick bird cow       # WORK: a bench/categories.py --work folder
+    .venv/bin/python bench/twin_losses.py WORK/full car --pair front_back
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
+from deformable.cameras import NDCCameras, quat_mul, rotation_error_deg  # noqa: E402
 from deformable.shading import Lighting, texel_normals  # noqa: E402
 from deformable.template import load_template  # noqa: E402
 from deformable.uv import face_texel_uv, sample_face_textures  # noqa: E402
@@ -54,8 +58,17 @@ def loss_terms(cfg: FitConfig, verts, faces, cams: NDCCameras, face_tex, data, s
     return {k: x.numpy() for k, x in out.items()}
 
 
+def partner(cams: NDCCameras, pair: str) -> NDCCameras:
+    """The cameras' depth-reversed twins (``pair="twin"``) or front-back turns (``"front_back"``: ``R Rz(180)``, a
+    half-turn about cmfit's up axis z before the camera's rotation)."""
+    if pair == "twin":
+        return cams.depth_reversed()
+    half_turn_z = cams.q.new_tensor([0.0, 0.0, 0.0, 1.0]).expand_as(cams.q)
+    return NDCCameras(cams.s, cams.t, quat_mul(cams.q, half_turn_z))
+
+
 @torch.no_grad()
-def analyse(work: Path, category: str) -> None:
+def analyse(work: Path, category: str, pair: str = "twin") -> None:
     col_dir, run_dir = work / category, work / f"{category}_run"
     cfg = FitConfig.load(run_dir / "config.json")
     col = load_collection(col_dir, ground_truth="warn")
@@ -72,9 +85,9 @@ def analyse(work: Path, category: str) -> None:
     texel_uv = face_texel_uv(torch.as_tensor(template.sphere, dtype=torch.float32), faces, cfg.texels)
     nA = model.n_active
     verts = template.symmetry.to_full(instance_shapes(model.mean, model.basis[:nA], inst.coef[:, :nA], inst.residual))
-    cams = NDCCameras.cat([mp.cameras, mp.cameras.depth_reversed()], dim=1)      # (N, 2K): hypotheses, then twins
+    cams = NDCCameras.cat([mp.cameras, partner(mp.cameras, pair)], dim=1)      # (N, 2K): hypotheses, then partners
     err = rotation_error_deg(cams.q, gt_q[:, None].expand_as(cams.q)).numpy()
-    light = model.lights(torch.cat((mp.light, mp.light), dim=1)) if cfg.shading else None   # a twin: its hypothesis's light
+    light = model.lights(torch.cat((mp.light, mp.light), dim=1)) if cfg.shading else None   # a partner: its hypothesis's light
     terms = {}
     for name, codes in (("instance", inst.tex_code), ("mean", torch.zeros_like(inst.tex_code))):
         ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, codes), texel_uv)
@@ -82,19 +95,19 @@ def analyse(work: Path, category: str) -> None:
     w = mp.weights.numpy()
     best = w.argmax(1)
     rows = torch.arange(N)
-    twin_of_truth = rotation_error_deg(mp.q[rows, best], NDCCameras(mp.s[rows, best], mp.t[rows, best],
-                                                                    gt_q).depth_reversed().q).numpy()
+    twin_of_truth = rotation_error_deg(mp.q[rows, best], partner(NDCCameras(mp.s[rows, best], mp.t[rows, best],
+                                                                            gt_q), pair).q).numpy()
     beaten = [n for n in range(N) if err[n, best[n]] > 45 and twin_of_truth[n] < 30 and (err[n, :K] < 30).any()]
     far = int((err[rows, best] > 45).sum())
-    print(f"\n=== {category}: {far} of {N} beyond 45 degrees; the winner is the truth's twin while a kept hypothesis "
-          f"is right: {len(beaten)}")
+    print(f"\n=== {category}: {far} of {N} beyond 45 degrees; the winner is the truth's {pair} while a kept "
+          f"hypothesis is right: {len(beaten)}")
     diffs = {tex: {k: [] for k in TERMS} for tex in terms}
     for n in beaten:
         r = int(np.argmin(np.where(err[n, :K] < 30, err[n, :K], np.inf)))
         b = int(best[n])
         print(f" {ids[n]}: winner {b} ({err[n, b]:.0f} deg), right {r} ({err[n, r]:.0f} deg), weights {w[n].round(2)}")
         for tex, R in terms.items():
-            print(f"   {tex} texture, winner / right / winner's twin: "
+            print(f"   {tex} texture, winner / right / winner's {pair}: "
                   + "  ".join(f"{k} {R[k][n, b]:.4f}/{R[k][n, r]:.4f}/{R[k][n, K + b]:.4f}" for k in TERMS))
             for k in TERMS:
                 diffs[tex][k].append(R[k][n, r] - R[k][n, b])
@@ -105,17 +118,19 @@ def analyse(work: Path, category: str) -> None:
                   + f"; the right one has the lower pixel loss in {wins} of {len(beaten)}")
         posed = [n for n in range(N) if err[n, best[n]] < 30]
         prefers = sum(int(R["pixel"][n, best[n]] < R["pixel"][n, K + best[n]]) for n in posed)
-        print(f" correctly posed winners preferred to their twin under the {tex} texture: {prefers} of {len(posed)}")
+        print(f" correctly posed winners preferred to their {pair} under the {tex} texture: {prefers} of {len(posed)}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("work", type=Path, help="a bench/categories.py --work folder (CATEGORY and CATEGORY_run inside)")
     ap.add_argument("categories", nargs="+")
+    ap.add_argument("--pair", choices=("twin", "front_back"), default="twin",
+                    help="the rival of each hypothesis: its depth-reversed twin or its front-back turn")
     a = ap.parse_args()
     torch.set_num_threads(1)
     for category in a.categories:
-        analyse(a.work, category)
+        analyse(a.work, category, a.pair)
 
 
 if __name__ == "__main__":

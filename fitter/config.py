@@ -50,7 +50,8 @@ class FitConfig:
     tex_code_round: int = 0
     # Instance shape coefficients are learned from this round on (before: frozen at 0, every instance has the
     # mean shape). Coefficients fitted under the current winner grow the outline that keeps it winning, so a
-    # front-back or twin pick made while the texture is still flat becomes a lasting one.
+    # front-back or twin pick made while the texture is still flat becomes a lasting one. 0: holding them (4)
+    # did not beat the suite's seed spread and cost the demo half a degree (bench/results/defaults.md).
     shape_code_round: int = 0
     # Each hypothesis has its own shape coefficients and texture codes (Multiplex.coef, .tex_code), refined by its
     # own loss like its camera; the shared model learns from them under the softmin weights, and the instance's
