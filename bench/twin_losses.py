@@ -95,9 +95,9 @@ def analyse(work: Path, category: str, pair: str = "twin") -> None:
     w = mp.weights.numpy()
     best = w.argmax(1)
     rows = torch.arange(N)
-    twin_of_truth = rotation_error_deg(mp.q[rows, best], partner(NDCCameras(mp.s[rows, best], mp.t[rows, best],
+    partner_of_truth = rotation_error_deg(mp.q[rows, best], partner(NDCCameras(mp.s[rows, best], mp.t[rows, best],
                                                                             gt_q), pair).q).numpy()
-    beaten = [n for n in range(N) if err[n, best[n]] > 45 and twin_of_truth[n] < 30 and (err[n, :K] < 30).any()]
+    beaten = [n for n in range(N) if err[n, best[n]] > 45 and partner_of_truth[n] < 30 and (err[n, :K] < 30).any()]
     far = int((err[rows, best] > 45).sum())
     print(f"\n=== {category}: {far} of {N} beyond 45 degrees; the winner is the truth's {pair} while a kept "
           f"hypothesis is right: {len(beaten)}")

@@ -513,20 +513,11 @@ class CollectionFitter:
         cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr, cam_opt["light"].lr = \
             f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale, f * cfg.lr_light
         base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex}
+        held_before = {"coef": cfg.shape_code_round, "residual": cfg.residual_round, "tex_code": cfg.tex_code_round}
         for opt in (inst_opt, cam_opt):
             for name, o in opt.items():
                 if name in base:
-                    o.lr = f * base[name]
-        if r < cfg.residual_round:
-            inst_opt["residual"].lr = 0.0
-        if r < cfg.shape_code_round:
-            for opt in (inst_opt, cam_opt):
-                if "coef" in opt:
-                    opt["coef"].lr = 0.0
-        if r < cfg.tex_code_round:
-            for opt in (inst_opt, cam_opt):
-                if "tex_code" in opt:
-                    opt["tex_code"].lr = 0.0
+                    o.lr = 0.0 if r < held_before.get(name, 0) else f * base[name]
         for group, lr in zip(shared_opt.param_groups, (cfg.lr_mean, cfg.lr_basis, cfg.lr_tex, cfg.lr_ambient)):
             group["lr"] = f * lr
 
