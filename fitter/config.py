@@ -56,8 +56,9 @@ class FitConfig:
     # Each hypothesis has its own shape coefficients and texture codes (Multiplex.coef, .tex_code), refined by its
     # own loss like its camera; the shared model learns from them under the softmin weights, and the instance's
     # codes are its best hypothesis's. Shared codes are fitted under the current winner and so favour it: a wrong
-    # side chosen early grows the shape and texture that keep it winning.
-    hypothesis_codes: bool = False
+    # side chosen early grows the shape and texture that keep it winning (on: the suite's car, 35 -> 25 degrees).
+    # With free_texture only the shape coefficients are the hypothesis's: the free UV images stay the instance's.
+    hypothesis_codes: bool = True
     uv_size: tuple[int, int] = (16, 32)  # (H, W) of the UV textures
     texels: int = 3                  # texels per face edge T
     texture: bool = True             # False: U-CMR noTex (mask loss only)
@@ -178,11 +179,6 @@ class FitConfig:
     @property
     def n_cameras(self) -> int:
         return self.grid[0] * self.grid[1]
-
-    def __post_init__(self):
-        if self.hypothesis_codes and self.free_texture:
-            raise ValueError("hypothesis_codes gives each hypothesis its own texture-basis codes, which the "
-                             "free_texture ablation does not have: set one of them false")
 
     def render_settings(self, size: int) -> RenderSettings:
         """The fit's renders at ``size`` pixels: the blur scaled to stay fixed in pixels (:func:`blur_sigma`)."""

@@ -13,8 +13,8 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
        collection fits in one batch).
    (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
    unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
-   With ``hypothesis_codes`` the coefficients and texture codes of (b) are each hypothesis's own and descend
-   its own loss with its camera (:func:`fitter.model.split_gradient`); the residual and the shared model
+   With ``hypothesis_codes`` (the default) the coefficients and texture codes of (b) are each hypothesis's own and
+   descend its own loss with its camera (:func:`fitter.model.split_gradient`); the residual and the shared model
    still take the weighted one.
    The shape basis starts from smooth random symmetric fields (:func:`fitter.model.smooth_modes`) and is learned
    by gradient like the rest of the shared model; with ``initial_modes < n_modes`` it grows by one mode every
@@ -336,7 +336,12 @@ class CollectionFitter:
             verts = self.full_verts(free)                                       # (B K, V, 3)
             v_mix = verts.reshape(B, K, *verts.shape[1:])
             face_tex = None
-            if use_tex:   # the split logits stand in for the low-rank model's
+            if use_tex and tex_free is not None:
+                # the free_texture ablation's UV images have no codes: they stay the instance's, weighted by p_k
+                ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, code[:, 0], tex_free),
+                                          self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
+                face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())
+            elif use_tex:   # the split logits stand in for the low-rank model's
                 flat_code = code.flatten(0, 1)
                 logits = split_gradient(texture_logits(model.tex_mean.detach(), model.tex_basis.detach(), flat_code),
                                         texture_logits(model.tex_mean, model.tex_basis, flat_code.detach()),

@@ -278,19 +278,21 @@ def test_each_hypothesis_refines_its_own_light_when_shading(collection, shading)
     assert (light[:, :, None] - light[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-3
 
 
-@pytest.mark.parametrize("shading", [False, True])
-def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_gradient_split(collection, shading):
+@pytest.mark.parametrize("shading,free_texture", [(False, False), (True, False), (True, True)])
+def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_gradient_split(collection, shading,
+                                                                                           free_texture):
     """With every hypothesis holding its instance's codes, ``hypothesis_codes`` changes no render: the losses, the
     cameras', lights' and shared model's gradients are the shared codes' objective's, and the softmin-weighted
     sum of the hypotheses' own code gradients is the instance codes' gradient (each hypothesis's is its own
-    loss's). Only the total differs: every hypothesis pays its own shape's priors."""
+    loss's). Only the total differs: every hypothesis pays its own shape's priors. The free_texture ablation's UV
+    images stay the instance's and take the same gradient either way."""
     from deformable.template import load_template
     from fitter.inputs.collection import load_collection
     from fitter.inputs.preprocess import prepare
     from fitter.optimize import CollectionFitter
 
     col = load_collection(collection)
-    cfg = small_config(grid=(4, 2), shading=shading, n_modes=3, initial_modes=3)
+    cfg = small_config(grid=(4, 2), shading=shading, n_modes=3, initial_modes=3, free_texture=free_texture)
     data, _ = prepare(col, col.subset("all")[:4], size=32, padding=cfg.padding, progress=False)
     fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
     state = fitter.initial_state()
@@ -300,6 +302,8 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
     mp.light.normal_(0.0, 0.3, generator=g)
     inst.coef.normal_(0.0, 0.5, generator=g)
     inst.tex_code.normal_(0.0, 0.5, generator=g)
+    if free_texture:
+        inst.tex_free.normal_(0.0, 1.0, generator=g)
     fitter._shared_optimiser(state.model)              # the shared tensors require their gradient
     rows = torch.arange(4)
 
@@ -308,7 +312,7 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
             x.grad = None
         obj = fitter._batch_objective(state, rows, 32, True, True, None)
         obj.total.backward()
-        return obj, {k: x.grad.clone() for k, x in state.model.tensors().items()}
+        return obj, {k: x.grad.clone() for k, x in state.model.tensors().items() if x.grad is not None}
 
     shared, shared_grads = objective()
     mp.start_own_codes(inst.coef, inst.tex_code)
@@ -318,12 +322,16 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
     assert torch.allclose(own.pixel_loss, shared.pixel_loss, rtol=1e-5)
     assert torch.allclose((p * own.coef.grad).sum(1), shared.coef.grad, rtol=1e-4, atol=1e-7)
     assert torch.allclose((p * own.code.grad).sum(1), shared.code.grad, rtol=1e-4, atol=1e-7)
+    assert own_grads.keys() == shared_grads.keys()      # the free texture's basis takes no gradient
     for name, x in shared_grads.items():
         assert torch.allclose(own_grads[name], x, rtol=1e-4, atol=1e-7), name
     for a, b in zip(own.offsets, shared.offsets):
         assert torch.allclose(a.grad, b.grad, rtol=1e-4, atol=1e-7)
     if shading:
         assert torch.allclose(own.light.grad, shared.light.grad, rtol=1e-4, atol=1e-7)
+    if free_texture:
+        assert own.tex_free.grad.abs().max() > 0
+        assert torch.allclose(own.tex_free.grad, shared.tex_free.grad, rtol=1e-4, atol=1e-7)
     # the hypotheses' own gradients differ: each is its own loss's, not a share of the mixture
     assert (own.coef.grad[:, :, None] - own.coef.grad[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-6
 

@@ -265,13 +265,3 @@ def test_silhouette_matched_cameras_recover_the_roll_scale_and_translation_of_a_
     assert torch.allclose(t[rows, k], t_true, atol=0.03)
     # without the roll search the same views are 30 to 60 degrees off
     assert float(rotation_error_deg(q[k], q_true).min()) > 29.0
-
-
-def test_own_codes_without_a_texture_basis_are_refused_when_configured():
-    import pytest
-
-    from fitter.config import FitConfig
-
-    with pytest.raises(ValueError, match="free_texture"):
-        FitConfig.from_json({"hypothesis_codes": True, "free_texture": True})
-
