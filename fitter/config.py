@@ -56,9 +56,10 @@ class FitConfig:
     # Each hypothesis has its own shape coefficients and texture codes (Multiplex.coef, .tex_code), refined by its
     # own loss like its camera; the shared model learns from them under the softmin weights, and the instance's
     # codes are its best hypothesis's. Shared codes are fitted under the current winner and so favour it: a wrong
-    # side chosen early grows the shape and texture that keep it winning (on: the suite's car, 35 -> 25 degrees).
+    # side chosen early grows the shape and texture that keep it winning. Off: on helps the suite's car and bird
+    # but turns the SoftRas airplane renders, a wider shape family (bench/results/defaults.md).
     # With free_texture only the shape coefficients are the hypothesis's: the free UV images stay the instance's.
-    hypothesis_codes: bool = True
+    hypothesis_codes: bool = False
     uv_size: tuple[int, int] = (16, 32)  # (H, W) of the UV textures
     texels: int = 3                  # texels per face edge T
     texture: bool = True             # False: U-CMR noTex (mask loss only)

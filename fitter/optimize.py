@@ -13,7 +13,7 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
        collection fits in one batch).
    (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
    unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
-   With ``hypothesis_codes`` (the default) the coefficients and texture codes of (b) are each hypothesis's own and
+   With ``hypothesis_codes`` the coefficients and texture codes of (b) are each hypothesis's own and
    descend its own loss with its camera (:func:`fitter.model.split_gradient`); the residual and the shared model
    still take the weighted one.
    The shape basis starts from smooth random symmetric fields (:func:`fitter.model.smooth_modes`) and is learned
