@@ -13,8 +13,8 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
        collection fits in one batch).
    (a) and (b) come from one backward pass: the projected vertices and textures carry the camera gradient
    unweighted and the shape/texture gradient weighted by p_k (the weights of the previous pass, detached).
-   With ``hypothesis_codes`` the coefficients and texture codes of (b) are each hypothesis's own and
-   descend its own loss with its camera (:func:`fitter.model.split_gradient`); the residual and the shared model
+   With ``hypothesis_codes`` the coefficients and texture codes of (b) are each hypothesis's own and descend
+   its own loss with its camera (:func:`fitter.model.split_gradient`); the residual and the shared model
    still take the weighted one.
    The shape basis starts from smooth random symmetric fields (:func:`fitter.model.smooth_modes`) and is learned
    by gradient like the rest of the shared model; with ``initial_modes < n_modes`` it grows by one mode every
@@ -338,9 +338,7 @@ class CollectionFitter:
             face_tex = None
             if use_tex and tex_free is not None:
                 # the free_texture ablation's UV images have no codes: they stay the instance's, weighted by p_k
-                ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, code[:, 0], tex_free),
-                                          self.texel_uv)[:, None].expand(B, K, -1, -1, -1)
-                face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())
+                face_tex = self._weighted_instance_textures(model, None, tex_free, p)
             elif use_tex:   # the split logits stand in for the low-rank model's
                 flat_code = code.flatten(0, 1)
                 logits = split_gradient(texture_logits(model.tex_mean.detach(), model.tex_basis.detach(), flat_code),
@@ -363,10 +361,7 @@ class CollectionFitter:
             v_mix = v_cam + p[..., None, None] * (v_shape - v_shape.detach())
             face_tex = None
             if use_tex:
-                uv = instance_textures(model.tex_mean, model.tex_basis, code, tex_free)
-                ft = sample_face_textures(uv, self.texel_uv)                      # (B, F, TT, 3)
-                ft = ft[:, None].expand(B, K, *ft.shape[1:])
-                face_tex = ft.detach() + p[..., None, None, None] * (ft - ft.detach())   # (B, K, F, TT, 3)
+                face_tex = self._weighted_instance_textures(model, code, tex_free, p)
             lighting = None if light is None else Lighting(render_light, self.normals.texel_normals(verts), p)
         lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
         lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
@@ -469,6 +464,20 @@ class CollectionFitter:
             g = flat[i:i + x.numel()].view_as(x)
             i += x.numel()
             x.grad = g.clone() if float(have[j]) > 0 else None
+
+    def _weighted_instance_textures(self, model: MorphableModel, code: torch.Tensor | None,
+                                    tex_free: torch.Tensor | None, p: torch.Tensor) -> torch.Tensor:
+        """The instances' face textures, one per hypothesis: unweighted values, gradient weighted by p_k.
+
+        Args:
+            code: (B, Mt) texture codes (unused where ``tex_free`` is given); tex_free: (B, 3, H, W) or None.
+            p: (B, K) softmin weights.
+        Returns:
+            (B, K, F, TT, 3)
+        """
+        ft = sample_face_textures(instance_textures(model.tex_mean, model.tex_basis, code, tex_free), self.texel_uv)
+        ft = ft[:, None].expand(-1, p.shape[1], *ft.shape[1:])
+        return ft.detach() + p[..., None, None, None] * (ft - ft.detach())
 
     def _hypothesis_losses(self, verts, cameras: NDCCameras, face_tex, d: PreparedBatch, rows, size: int,
                            flip: bool, lighting: Lighting | None = None):
