@@ -1,0 +1,131 @@
+"""How precise a camera can be under a given shape (not a test): the category suite's "right side but imprecise" class.
+
+For the instances of a finished category-suite RUN (``bench/categories.py``), the camera is refined from the true
+rotation by the mask loss alone (Adam on the rotation, translation and log-scale offsets the fitter uses, starting
+from the fitted winner's scale and translation), under four shapes of each instance:
+
+* ``gt``: the generator's own mesh of the instance (the renderers differ, so this is the measurement's own floor);
+* ``gt_sym``: that mesh averaged with its mirror image, the best a bilaterally symmetric model could do;
+* ``template``: the category's template as it is, the floor of a fit that learns no shape at all;
+* ``template_stretched``: the template stretched along its three axes by the least-squares factors that best match
+  the instance's mesh (vertex to vertex), the floor of a model whose only shape variation is an aspect ratio.
+
+It prints, per shape, the median and mean angle between the refined and the true rotation, beside the fitted
+winner's own error for the same instances: a winner far above ``gt_sym`` and near ``template`` has learned no
+shape that helps its camera.
+
+    .venv/bin/python bench/precision_floor.py WORK/full cow horse --limit 60   # WORK: a bench/categories.py --work
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
+from deformable.template import load_template  # noqa: E402
+from fitter.config import FitConfig  # noqa: E402
+from fitter.inputs.collection import load_collection  # noqa: E402
+from fitter.inputs.preprocess import PreparedBatch, prepare  # noqa: E402
+from fitter.losses import mask_loss  # noqa: E402
+from fitter.multiplex import offset_cameras, render_hypotheses  # noqa: E402
+from fitter.results.outputs import fit_fingerprint, load_checkpoint  # noqa: E402
+from fitter.run import default_split, ground_truth_quats  # noqa: E402
+
+SHAPES = ("gt", "gt_sym", "template", "template_stretched")
+
+
+def instance_shapes_of_collection(col_dir: Path, ids: list[str], template, frame) -> dict[str, np.ndarray]:
+    """(N, V, 3) each instance's four shapes (module doc) in the fit's normalised frame, on the file mesh's vertices.
+
+    Args:
+        col_dir: the suite collection (``template.obj`` and ``gt/<id>.obj`` share their faces).
+        template: the fit's :class:`deformable.template.Template` (its centre and scale normalise the meshes).
+    """
+    X = frame.points_from_file(np.asarray(trimesh.load(col_dir / "template.obj", process=False).vertices))
+    X = (X - template.centre) * template.scale
+    mirror = cKDTree(X).query(X * np.array([-1.0, 1.0, 1.0]))[1]      # vertex pairing of the undeformed template
+    out = {k: [] for k in SHAPES}
+    for i in ids:
+        V = frame.points_from_file(np.asarray(trimesh.load(col_dir / "gt" / f"{i}.obj", process=False).vertices))
+        V = (V - template.centre) * template.scale
+        out["gt"].append(V)
+        out["gt_sym"].append(0.5 * (V + V[mirror] * np.array([-1.0, 1.0, 1.0])))
+        out["template"].append(X)
+        Xc, Vc = X - X.mean(0), V - V.mean(0)
+        out["template_stretched"].append(Xc * ((Xc * Vc).sum(0) / (Xc * Xc).sum(0)) + V.mean(0))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def refine_from_truth(verts: torch.Tensor, faces: torch.Tensor, start: NDCCameras, data, cfg: FitConfig,
+                      steps: int, lr: float) -> torch.Tensor:
+    """(N, 4) the rotations the mask loss descends to from ``start`` (N, 1) under shapes ``verts`` (N, V, 3)."""
+    settings = cfg.render_settings(cfg.size)
+    masks, dts = data.masks[:, None], data.dts[:, None]
+    n = verts.shape[0]
+    offsets = [torch.zeros(n, 1, 3, requires_grad=True), torch.zeros(n, 1, 2, requires_grad=True),
+               torch.zeros(n, 1, requires_grad=True)]
+    opt = torch.optim.Adam(offsets, lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        alpha, _ = render_hypotheses(verts, faces, offset_cameras(start, *offsets), settings, None)
+        mask_loss(alpha, masks, dts).sum().backward()
+        opt.step()
+    with torch.no_grad():
+        q = offset_cameras(start, *offsets).q[:, 0]
+        return q / q.norm(dim=-1, keepdim=True)
+
+
+def analyse(work: Path, category: str, limit: int, steps: int, lr: float) -> None:
+    col_dir, run_dir = work / category, work / f"{category}_run"
+    cfg = FitConfig.load(run_dir / "config.json")
+    frame = cfg.template_frame
+    col = load_collection(col_dir, ground_truth="warn")
+    ids = col.subset(default_split(col, None))
+    template = load_template(col.template_path, subdivisions=cfg.template_subdivisions,
+                             max_verts=cfg.template_max_verts, frame=frame)
+    data, _ = prepare(col, ids, size=cfg.size, padding=cfg.padding, progress=False, plausibility="skip")
+    fitted = list(data.ids)
+    state = load_checkpoint(run_dir / "checkpoint.pt", cfg, fitted, fingerprint=fit_fingerprint(cfg, fitted,
+                                                                                                 col.template_path))
+    n = min(limit, len(fitted))
+    ids = fitted[:n]
+    data = PreparedBatch(ids, data.images[:n], data.masks[:n], data.dts[:n], data.crops[:n])
+    gt_q = ground_truth_quats(col, ids, frame)
+    mp = state.multiplex
+    rows = torch.arange(n)
+    best = mp.weights.argmax(1)[:n]
+    start = NDCCameras(mp.s[rows, best][:, None], mp.t[rows, best][:, None], gt_q[:, None])
+    winner = rotation_error_deg(mp.q[rows, best], gt_q).numpy()
+    faces = torch.as_tensor(np.asarray(trimesh.load(col_dir / "template.obj", process=False).faces), dtype=torch.long)
+    shapes = instance_shapes_of_collection(col_dir, ids, template, frame)
+    line = [f"{category:10s} winner {np.median(winner):5.2f} / {winner.mean():5.2f}"]
+    for name in SHAPES:
+        verts = torch.as_tensor(shapes[name], dtype=torch.float32)
+        err = rotation_error_deg(refine_from_truth(verts, faces, start, data, cfg, steps, lr), gt_q).numpy()
+        line.append(f"{name} {np.median(err):5.2f} / {err.mean():5.2f}")
+    print(" | ".join(line) + f"  (median / mean degrees, {n} instances)", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("work", type=Path, help="a bench/categories.py --work folder (CATEGORY and CATEGORY_run inside)")
+    ap.add_argument("categories", nargs="+")
+    ap.add_argument("--limit", type=int, default=60, help="the first LIMIT fitted instances of each category")
+    ap.add_argument("--steps", type=int, default=80, help="Adam steps of the camera refinement")
+    ap.add_argument("--lr", type=float, default=0.01)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    for category in a.categories:
+        analyse(a.work, category, a.limit, a.steps, a.lr)
+
+
+if __name__ == "__main__":
+    main()
