@@ -30,32 +30,29 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
-from deformable.template import load_template  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
-from fitter.inputs.collection import load_collection  # noqa: E402
-from fitter.inputs.preprocess import PreparedBatch, prepare  # noqa: E402
+from fitter.inputs.preprocess import PreparedBatch  # noqa: E402
 from fitter.losses import mask_loss  # noqa: E402
 from fitter.multiplex import offset_cameras, render_hypotheses  # noqa: E402
-from fitter.results.outputs import fit_fingerprint, load_checkpoint  # noqa: E402
-from fitter.run import default_split, ground_truth_quats  # noqa: E402
+from bench.suite_run import load_suite_run  # noqa: E402
 
 SHAPES = ("gt", "gt_sym", "template", "template_stretched")
 
 
-def instance_shapes_of_collection(col_dir: Path, ids: list[str], template, frame) -> dict[str, np.ndarray]:
+def instance_shapes_of_collection(col_dir: Path, ids: list[str], template, template_file_verts: np.ndarray
+                                  ) -> dict[str, np.ndarray]:
     """(N, V, 3) each instance's four shapes (module doc) in the fit's normalised frame, on the file mesh's vertices.
 
     Args:
-        col_dir: the suite collection (``template.obj`` and ``gt/<id>.obj`` share their faces).
-        template: the fit's :class:`deformable.template.Template` (its centre and scale normalise the meshes).
+        col_dir: the suite collection (its ``gt/<id>.obj`` share ``template.obj``'s faces).
+        template: the fit's :class:`deformable.template.Template` (normalises the meshes as it did its file's).
+        template_file_verts: (V, 3) the vertices of the collection's ``template.obj``.
     """
-    X = frame.points_from_file(np.asarray(trimesh.load(col_dir / "template.obj", process=False).vertices))
-    X = (X - template.centre) * template.scale
+    X = template.points_from_file(template_file_verts)
     mirror = cKDTree(X).query(X * np.array([-1.0, 1.0, 1.0]))[1]      # vertex pairing of the undeformed template
     out = {k: [] for k in SHAPES}
     for i in ids:
-        V = frame.points_from_file(np.asarray(trimesh.load(col_dir / "gt" / f"{i}.obj", process=False).vertices))
-        V = (V - template.centre) * template.scale
+        V = template.points_from_file(np.asarray(trimesh.load(col_dir / "gt" / f"{i}.obj", process=False).vertices))
         out["gt"].append(V)
         out["gt_sym"].append(0.5 * (V + V[mirror] * np.array([-1.0, 1.0, 1.0])))
         out["template"].append(X)
@@ -84,32 +81,21 @@ def refine_from_truth(verts: torch.Tensor, faces: torch.Tensor, start: NDCCamera
 
 
 def analyse(work: Path, category: str, limit: int, steps: int, lr: float) -> None:
-    col_dir, run_dir = work / category, work / f"{category}_run"
-    cfg = FitConfig.load(run_dir / "config.json")
-    frame = cfg.template_frame
-    col = load_collection(col_dir, ground_truth="warn")
-    ids = col.subset(default_split(col, None))
-    template = load_template(col.template_path, subdivisions=cfg.template_subdivisions,
-                             max_verts=cfg.template_max_verts, frame=frame)
-    data, _ = prepare(col, ids, size=cfg.size, padding=cfg.padding, progress=False, plausibility="skip")
-    fitted = list(data.ids)
-    state = load_checkpoint(run_dir / "checkpoint.pt", cfg, fitted, fingerprint=fit_fingerprint(cfg, fitted,
-                                                                                                 col.template_path))
-    n = min(limit, len(fitted))
-    ids = fitted[:n]
-    data = PreparedBatch(ids, data.images[:n], data.masks[:n], data.dts[:n], data.crops[:n])
-    gt_q = ground_truth_quats(col, ids, frame)
-    mp = state.multiplex
+    run = load_suite_run(work, category)
+    n = min(limit, len(run.ids))
+    ids, gt_q, mp = run.ids[:n], run.gt_q[:n], run.state.multiplex
+    data = PreparedBatch(ids, run.data.images[:n], run.data.masks[:n], run.data.dts[:n], run.data.crops[:n])
     rows = torch.arange(n)
     best = mp.weights.argmax(1)[:n]
     start = NDCCameras(mp.s[rows, best][:, None], mp.t[rows, best][:, None], gt_q[:, None])
     winner = rotation_error_deg(mp.q[rows, best], gt_q).numpy()
-    faces = torch.as_tensor(np.asarray(trimesh.load(col_dir / "template.obj", process=False).faces), dtype=torch.long)
-    shapes = instance_shapes_of_collection(col_dir, ids, template, frame)
+    mesh = trimesh.load(run.col_dir / "template.obj", process=False)
+    faces = torch.as_tensor(np.asarray(mesh.faces), dtype=torch.long)
+    shapes = instance_shapes_of_collection(run.col_dir, ids, run.template, np.asarray(mesh.vertices))
     line = [f"{category:10s} winner {np.median(winner):5.2f} / {winner.mean():5.2f}"]
     for name in SHAPES:
         verts = torch.as_tensor(shapes[name], dtype=torch.float32)
-        err = rotation_error_deg(refine_from_truth(verts, faces, start, data, cfg, steps, lr), gt_q).numpy()
+        err = rotation_error_deg(refine_from_truth(verts, faces, start, data, run.cfg, steps, lr), gt_q).numpy()
         line.append(f"{name} {np.median(err):5.2f} / {err.mean():5.2f}")
     print(" | ".join(line) + f"  (median / mean degrees, {n} instances)", flush=True)
 

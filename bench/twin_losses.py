@@ -27,16 +27,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.cameras import NDCCameras, quat_mul, rotation_error_deg  # noqa: E402
 from deformable.shading import Lighting, texel_normals  # noqa: E402
-from deformable.template import load_template  # noqa: E402
 from deformable.uv import face_texel_uv, sample_face_textures  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
-from fitter.inputs.collection import load_collection  # noqa: E402
-from fitter.inputs.preprocess import prepare  # noqa: E402
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss  # noqa: E402
 from fitter.model import instance_shapes, instance_textures  # noqa: E402
 from fitter.multiplex import render_hypotheses  # noqa: E402
-from fitter.results.outputs import fit_fingerprint, load_checkpoint  # noqa: E402
-from fitter.run import default_split, ground_truth_quats  # noqa: E402
+from bench.suite_run import load_suite_run  # noqa: E402
 
 TERMS = ("mask", "l1", "ssim", "l1_flip", "ssim_flip", "pixel")
 
@@ -69,17 +65,9 @@ def partner(cams: NDCCameras, pair: str) -> NDCCameras:
 
 @torch.no_grad()
 def analyse(work: Path, category: str, pair: str = "twin") -> None:
-    col_dir, run_dir = work / category, work / f"{category}_run"
-    cfg = FitConfig.load(run_dir / "config.json")
-    col = load_collection(col_dir, ground_truth="warn")
-    ids = col.subset(default_split(col, None))
-    template = load_template(col.template_path, subdivisions=cfg.template_subdivisions,
-                             max_verts=cfg.template_max_verts, frame=cfg.template_frame)
-    data, _ = prepare(col, ids, size=cfg.size, padding=cfg.padding, progress=False, plausibility="skip")
-    ids = list(data.ids)
-    gt_q = ground_truth_quats(col, ids, cfg.template_frame)
-    state = load_checkpoint(run_dir / "checkpoint.pt", cfg, ids, fingerprint=fit_fingerprint(cfg, ids, col.template_path))
-    mp, model, inst = state.multiplex, state.model, state.instances
+    run = load_suite_run(work, category)
+    cfg, template, data, ids, gt_q = run.cfg, run.template, run.data, run.ids, run.gt_q
+    mp, model, inst = run.state.multiplex, run.state.model, run.state.instances
     N, K = mp.s.shape
     faces = torch.as_tensor(template.faces, dtype=torch.long)
     texel_uv = face_texel_uv(torch.as_tensor(template.sphere, dtype=torch.float32), faces, cfg.texels)

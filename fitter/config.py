@@ -57,7 +57,7 @@ class FitConfig:
     # own loss like its camera; the shared model learns from them under the softmin weights, and the instance's
     # codes are its best hypothesis's. Shared codes are fitted under the current winner and so favour it: a wrong
     # side chosen early grows the shape and texture that keep it winning. Off: on helps the suite's car and bird
-    # but turns the SoftRas airplane renders, a wider shape family (bench/results/defaults.md).
+    # but loses the SoftRas airplane renders, a wider shape family (bench/results/defaults.md).
     # With free_texture only the shape coefficients are the hypothesis's: the free UV images stay the instance's.
     hypothesis_codes: bool = False
     uv_size: tuple[int, int] = (16, 32)  # (H, W) of the UV textures
