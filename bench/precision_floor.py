@@ -2,13 +2,15 @@
 
 For the instances of a finished category-suite RUN (``bench/categories.py``), the camera is refined from the true
 rotation by the mask loss alone (Adam on the rotation, translation and log-scale offsets the fitter uses, starting
-from the fitted winner's scale and translation), under four shapes of each instance:
+from the fitted winner's scale and translation), under five shapes of each instance:
 
 * ``gt``: the generator's own mesh of the instance (the renderers differ, so this is the measurement's own floor);
 * ``gt_sym``: that mesh averaged with its mirror image, the best a bilaterally symmetric model could do;
 * ``template``: the category's template as it is, the floor of a fit that learns no shape at all;
 * ``template_stretched``: the template stretched along its three axes by the least-squares factors that best match
-  the instance's mesh (vertex to vertex), the floor of a model whose only shape variation is an aspect ratio.
+  the instance's mesh (vertex to vertex), the floor of a model whose only shape variation is an aspect ratio;
+* ``fitted``: the fit's own mesh of the instance (mean shape, basis coefficients and residual): whether the learned
+  shape holds the true camera (a shape fitted under a wrong camera holds the wrong one instead).
 
 It prints, per shape, the median and mean angle between the refined and the true rotation, beside the fitted
 winner's own error for the same instances: a winner far above ``gt_sym`` and near ``template`` has learned no
@@ -33,6 +35,7 @@ from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.inputs.preprocess import PreparedBatch  # noqa: E402
 from fitter.losses import mask_loss  # noqa: E402
+from fitter.model import instance_shapes  # noqa: E402
 from fitter.multiplex import offset_cameras, render_hypotheses  # noqa: E402
 from bench.suite_run import load_suite_run  # noqa: E402
 
@@ -59,6 +62,14 @@ def instance_shapes_of_collection(col_dir: Path, ids: list[str], template, templ
         Xc, Vc = X - X.mean(0), V - V.mean(0)
         out["template_stretched"].append(Xc * ((Xc * Vc).sum(0) / (Xc * Xc).sum(0)) + V.mean(0))
     return {k: np.stack(v) for k, v in out.items()}
+
+
+def fitted_meshes(run, n: int) -> torch.Tensor:
+    """(n, V, 3) the first ``n`` instances' fitted meshes (on the fit's template mesh, not the file's)."""
+    model, inst = run.state.model, run.state.instances
+    m = model.n_active
+    free = instance_shapes(model.mean, model.basis[:m], inst.coef[:n, :m], inst.residual[:n])
+    return run.template.symmetry.to_full(free.detach().float())
 
 
 def refine_from_truth(verts: torch.Tensor, faces: torch.Tensor, start: NDCCameras, data, cfg: FitConfig,
@@ -97,6 +108,9 @@ def analyse(work: Path, category: str, limit: int, steps: int, lr: float) -> Non
         verts = torch.as_tensor(shapes[name], dtype=torch.float32)
         err = rotation_error_deg(refine_from_truth(verts, faces, start, data, run.cfg, steps, lr), gt_q).numpy()
         line.append(f"{name} {np.median(err):5.2f} / {err.mean():5.2f}")
+    err = rotation_error_deg(refine_from_truth(fitted_meshes(run, n), torch.as_tensor(run.template.faces, dtype=torch.long),
+                                               start, data, run.cfg, steps, lr), gt_q).numpy()
+    line.append(f"fitted {np.median(err):5.2f} / {err.mean():5.2f}")
     print(" | ".join(line) + f"  (median / mean degrees, {n} instances)", flush=True)
 
 

@@ -45,7 +45,7 @@ FIT_DOC = ("Fit shape, texture and camera-multiplexes to a whole collection: "
 
 # command-line destination -> FitConfig field, for the options that are plain config fields
 _FIT_FIELDS = {"up": "up", "forward": "forward", "grid": "grid", "elevation": "elevation", "size": "size",
-               "rounds": "rounds", "seed": "seed", "prune": "prune_to", "texture": "texture",
+               "rounds": "rounds", "refit_rounds": "refit_rounds", "seed": "seed", "prune": "prune_to", "texture": "texture",
                "free_texture": "free_texture", "restarts": "restarts", "batch_order": "batch_order"}
 
 
@@ -81,6 +81,10 @@ def fit_parser() -> argparse.ArgumentParser:
                    help=f"hypotheses kept after pruning (default {d.prune_to}; at least 1)")
     p.add_argument("--size", type=int, default=SUPPRESS, help=f"final fitting resolution in pixels (default {d.size})")
     p.add_argument("--rounds", type=int, default=SUPPRESS, help=f"alternation rounds (default {d.rounds})")
+    p.add_argument("--refit-rounds", type=int, default=SUPPRESS,
+                   help="rounds of a second schedule that learns the shape again from the template under each "
+                        f"instance's winning camera (default {d.refit_rounds}; 0: none; with --resume, refits a "
+                        "finished RUN)")
     p.add_argument("--batch-order", choices=("random", "stratified"), default=SUPPRESS,
                    help=f"mini-batches from a uniform permutation or one instance of each stratum of the collection "
                         f"per batch: even shares for the processes of a distributed run (default {d.batch_order})")
@@ -118,6 +122,8 @@ def fit_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Fit
     Returns:
         the settings of the fit.
     """
+    if getattr(args, "refit_rounds", 0) < 0:
+        parser.error(f"--refit-rounds must be at least 0, got {args.refit_rounds}")
     for name in ("rounds", "size", "prune"):
         v = getattr(args, name, None)
         if v is not None and v < 1:  # 0 would silently mean "no pruning" / "no rounds"

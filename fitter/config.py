@@ -118,6 +118,11 @@ class FitConfig:
     init_steps: tuple[int, ...] = (10, 4)
     # Alternation rounds in total (including the coarse ones): the error still falls at round 24.
     rounds: int = 32
+    # After the schedule, a second one of this many rounds learns the shared model and the codes again from the
+    # template (fresh basis, zero codes), each instance with one hypothesis at its winning camera and no restarts.
+    # The model learned while the cameras were still searching keeps the shapes that fitted their early errors and
+    # so holds those cameras; one learned under the found cameras pulls them nearer the truth. 0: off.
+    refit_rounds: int = 0
     passes_per_round: int = 2        # passes over the collection per round
     # Instances per mini-batch = batch_renders // K (// 2 with the flip loss). The shared model steps once per
     # mini-batch, so smaller batches give it more steps a round (much smaller ones were worse again).
@@ -176,6 +181,11 @@ class FitConfig:
     # cost does not follow the file's density (``--file-meshes`` carries the fit back onto the file's mesh).
     template_max_verts: int = 800
     extra: dict = field(default_factory=dict)
+
+    @property
+    def total_rounds(self) -> int:
+        """The rounds of the whole fit: the schedule's and the refit's (``refit_rounds``; none with a frozen model)."""
+        return self.rounds + (0 if self.freeze_shared else self.refit_rounds)
 
     @property
     def n_cameras(self) -> int:

@@ -105,6 +105,12 @@ class Multiplex:
         """(N,) index of the highest-weight hypothesis per instance."""
         return self.weights.argmax(dim=1)
 
+    def winners(self) -> "Multiplex":
+        """A one-hypothesis multiplex of every instance's best hypothesis: its camera, light, losses and own codes."""
+        rows, b = torch.arange(self.n, device=self.s.device), self.best()
+        return Multiplex(**{name: x[rows, b][:, None].clone() for name, x in self.tensors().items()
+                            if name != "weights"}, weights=self.weights.new_ones(self.n, 1))
+
     def best_cameras(self) -> NDCCameras:
         """(N,) the best hypothesis of every instance."""
         b = self.best()

@@ -23,6 +23,9 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
    search over the viewing sphere away from the other hypotheses (:mod:`fitter.restarts`).
 4. **Pruning** K -> ``prune_to`` by p_k after ``prune_round`` rounds, then the full resolution and the
    flip-camera texture loss (docs/conventions.md#reflection).
+5. **Refit** (``refit_rounds``, off by default): every instance keeps only its winning hypothesis, the shared
+   model and the codes start again from the template, and the schedule runs again without restarts
+   (:meth:`CollectionFitter.start_refit`).
 
 Per-instance state is only touched a mini-batch at a time, so memory does not grow with the collection beyond
 that state, and the shared gradients are plain sums over a mini-batch's instances, which a distributed run
@@ -149,8 +152,9 @@ class CollectionFitter:
     # ------------------------------------------------------------------------------------------------------------
     # initial state
     # ------------------------------------------------------------------------------------------------------------
-    def initial_state(self, model: MorphableModel | None = None) -> FitState:
-        """Template mean shape (or a given learned model), zero codes, moment-matched grid multiplexes."""
+    def initial_model(self) -> MorphableModel:
+        """The template as mean shape, smooth random basis fields (:func:`smooth_modes`, seeded by ``cfg.seed``) and
+        the collection's mean colour as mean texture."""
         cfg = self.cfg
         g = torch.Generator().manual_seed(cfg.seed)
         d = self.data
@@ -161,13 +165,21 @@ class CollectionFitter:
             sums = torch.cat(((d.images.permute(0, 2, 3, 1) * m).sum(dim=(0, 1, 2)), m.sum().view(1)))
             self.dist.all_reduce_(sums)
             mean_colour = sums[:3] / sums[3].clamp_min(1.0)
+        basis = None
+        if cfg.mode_amplitude > 0:
+            basis = smooth_modes(self.laplacian, self.sym, cfg.n_modes, cfg.mode_amplitude, g).to(self.dtype)
+        model = MorphableModel.from_template(self.template_free.cpu(), cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
+                                             mean_colour.cpu(), generator=g, basis=basis).to(self.device)
+        model.n_active = min(cfg.initial_modes, cfg.n_modes)
+        if cfg.shading and cfg.collection_ambient:
+            model.ambient = torch.zeros((), dtype=self.dtype, device=self.device)   # half ambient, as a light's
+        return model
+
+    def initial_state(self, model: MorphableModel | None = None) -> FitState:
+        """Template mean shape (or a given learned model), zero codes, moment-matched grid multiplexes."""
+        cfg = self.cfg
         if model is None:
-            basis = None
-            if cfg.mode_amplitude > 0:
-                basis = smooth_modes(self.laplacian, self.sym, cfg.n_modes, cfg.mode_amplitude, g).to(self.dtype)
-            model = MorphableModel.from_template(self.template_free.cpu(), cfg.n_modes, cfg.uv_size, cfg.n_tex_modes,
-                                                 mean_colour.cpu(), generator=g, basis=basis).to(self.device)
-            model.n_active = min(cfg.initial_modes, cfg.n_modes)
+            model = self.initial_model()
         if cfg.shading and cfg.collection_ambient and model.ambient is None:
             model.ambient = torch.zeros((), dtype=self.dtype, device=self.device)   # half ambient, as a light's
         inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
@@ -574,23 +586,30 @@ class CollectionFitter:
                     o.load_state_dict(state.optim["cam"][name])
             for name, o in inst_opt.items():
                 o.load_state_dict(state.optim["inst"][name])
-        for r in range(state.round, cfg.rounds):
+        for r in range(state.round, cfg.total_rounds):
             t0 = time.time()
-            if r == cfg.prune_round and state.multiplex.k > cfg.prune_to:
+            if r == cfg.rounds:       # the refit (refit_rounds): a fresh shared model under the winners
+                self.start_refit(state)
+                shared_opt = self._shared_optimiser(state.model)
+                cam_opt = self._camera_optimisers(1, cfg.lr_cam_rot, state.multiplex)
+                inst_opt = self._instance_optimisers(state)
+            refit = r >= cfg.rounds
+            s = r - cfg.rounds if refit else r                      # the round within its schedule
+            if s == cfg.prune_round and state.multiplex.k > cfg.prune_to:
                 state.multiplex = state.multiplex.prune(cfg.prune_to, cfg.prune_min_angle)
                 cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot, state.multiplex)
-            size = self.round_size(r)
-            self._set_learning_rates(r, cam_opt, inst_opt, shared_opt)
-            flip = cfg.texture and cfg.flip_texture and r >= cfg.prune_round
+            size = self.round_size(s)
+            self._set_learning_rates(s, cam_opt, inst_opt, shared_opt)
+            flip = cfg.texture and cfg.flip_texture and s >= cfg.prune_round
             stats = {}
-            for p in _progress(range(cfg.passes_per_round), self.progress, desc=f"round {r + 1}/{cfg.rounds} {size}px",
-                               leave=False):
+            for p in _progress(range(cfg.passes_per_round), self.progress,
+                               desc=f"round {r + 1}/{cfg.total_rounds} {size}px", leave=False):
                 stats = self._pass(state, size, flip, cfg.seed * 1_000_003 + r * 101 + p, cam_opt, inst_opt,
-                                   shared_opt, weigh_pixels=r >= cfg.pixel_weights_round)
-            info = dict(stats)
-            if r >= 1 and r % cfg.grow_every == 0 and not cfg.freeze_shared:
+                                   shared_opt, weigh_pixels=s >= cfg.pixel_weights_round)
+            info = {"refit": True, **stats} if refit else dict(stats)
+            if s >= 1 and s % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = self._grow_basis(state)
-            if cfg.restarts and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
+            if cfg.restarts and not refit and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
                 events = restart_hypotheses(state, self.at_size(min(cfg.restart_size, size)), cfg, self.faces,
                                             self.texel_uv, self.sym, seed=cfg.seed * 31 + r, dist=self.dist,
                                             offset=self.offset)
@@ -616,6 +635,16 @@ class CollectionFitter:
         best = state.multiplex.best()
         _mark_final_best(state, best if self.dist is None else self.dist.gather_rows(best))
         return state
+
+    def start_refit(self, state: FitState) -> None:
+        """The refit's start (``FitConfig.refit_rounds``): every instance keeps only its winning hypothesis (camera
+        and light), and the shared model, the codes and the residuals start again from :meth:`initial_model`."""
+        state.multiplex = state.multiplex.winners()
+        state.multiplex.coef = state.multiplex.tex_code = None
+        state.model = self.initial_model()
+        state.instances = InstanceState.zeros(self.n, state.model, free_texture=self.cfg.free_texture)
+        if self.cfg.hypothesis_codes:
+            state.multiplex.start_own_codes(state.instances.coef, state.instances.tex_code)
 
     def _grow_basis(self, state: FitState) -> float:
         """:func:`fitter.model.grow_basis` over the whole collection: a distributed run all-gathers the coefficients

@@ -401,3 +401,53 @@ def test_the_light_prior_pulls_every_hypothesis_light_towards_the_collections(co
             fitter._pass(state, 32, False, p, cam, io, shared)
         spread[w] = float((state.multiplex.light - fitter._mean_light(state.multiplex)).norm(dim=-1).mean() / before)
     assert spread[50.0] < spread[0.0] - 0.05, spread
+
+
+@pytest.mark.slow
+def test_refit_starts_a_fresh_model_under_the_winners_and_resumes_exactly(collection, tmp_path):
+    cfg = dict(rounds=3, prune_round=1, restart_every=1)
+    kw = dict(progress=False, report=False, evaluate=False, write_instances=False)
+    full = tmp_path / "full"
+    fit_collection(collection, full, small_config(**cfg, refit_rounds=2), **kw)
+    rows = [json.loads(line) for line in (full / "log.jsonl").read_text().splitlines() if line.strip()]
+    assert [(r["round"], r["K"], r.get("refit", False)) for r in rows[-3:]] == [(2, 4, False), (3, 1, True),
+                                                                                (4, 1, True)]
+    assert rows[-2]["n_modes"] == 2 and all(len(h) == 1 for h in json.loads((full / "multiplex.json").read_text()).values())
+    # a finished RUN refitted by --resume, and a refit "killed" after its first round and resumed, are the
+    # uninterrupted fit
+    first = tmp_path / "first"
+    fit_collection(collection, first, small_config(**cfg), **kw)
+    fit_collection(collection, first, small_config(**cfg, refit_rounds=2), resume=True, **kw)
+    part = tmp_path / "part"
+    fit_collection(collection, part, small_config(**cfg, refit_rounds=1), **kw)
+    fit_collection(collection, part, small_config(**cfg, refit_rounds=2), resume=True, **kw)
+    a = json.loads((full / "multiplex.json").read_text())
+    for other in (first, part):
+        b = json.loads((other / "multiplex.json").read_text())
+        assert all(np.allclose(a[i][0]["R"], b[i][0]["R"], atol=1e-6) for i in a)
+
+
+def test_start_refit_keeps_each_winning_camera_and_light_and_resets_the_model(collection):
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.optimize import CollectionFitter
+    from deformable.template import load_template
+
+    cfg = small_config()
+    col = load_collection(collection)
+    data, _ = prepare(col, col.subset("all"), size=cfg.size, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path, subdivisions=1), data, cfg, progress=False)
+    state = fitter.initial_state()
+    mp = state.multiplex
+    g = torch.Generator().manual_seed(0)
+    mp.weights = torch.rand(mp.weights.shape, generator=g).softmax(1)
+    mp.light = torch.randn(mp.light.shape, generator=g)
+    state.model.mean += 0.1
+    state.instances.coef += 1.0
+    best = mp.weights.argmax(1)
+    rows = torch.arange(mp.n)
+    q, light = mp.q[rows, best].clone(), mp.light[rows, best].clone()
+    fitter.start_refit(state)
+    assert state.multiplex.k == 1 and torch.equal(state.multiplex.q[:, 0], q)
+    assert torch.equal(state.multiplex.light[:, 0], light) and torch.all(state.multiplex.weights == 1)
+    assert torch.equal(state.model.mean, fitter.initial_model().mean) and not state.instances.coef.any()

@@ -63,7 +63,7 @@ __all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "lo
 log = logging.getLogger(__name__)
 
 # Settings a resume may change: how far to go, not what the state is.
-_RESUMABLE = ("rounds",)
+_RESUMABLE = ("rounds", "refit_rounds")
 
 
 def fit_fingerprint(config, ids: list[str], template_path: str | Path | None) -> dict:
@@ -105,9 +105,10 @@ def _read_resumable(path: Path, kind: str, config, ids: list[str], device, finge
     d, _ = read_checkpoint(path, kind, fingerprint, map_location=device, defaults=_setting_defaults(config))
     if d["ids"] != list(ids):  # the fingerprint's hash already differs; this names the instances
         raise CheckpointError(f"{path}: checkpoint was made for other instances; remove it or fit into another --out")
-    if d["round"] > config.rounds:
-        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}; "
-                              f"resume with --rounds {d['round']} or more, or fit into another --out")
+    if d["round"] > config.total_rounds:
+        refit = f" and --refit-rounds {config.refit_rounds}" if config.refit_rounds else ""
+        raise CheckpointError(f"{path}: checkpoint has done {d['round']} rounds, more than --rounds {config.rounds}"
+                              f"{refit}; resume with --rounds {d['round']} or more, or fit into another --out")
     return d, fingerprint
 
 
@@ -123,7 +124,7 @@ def load_checkpoint(path: Path, config, ids: list[str], device="cpu", fingerprin
     Raises:
         fitter.checkpoint.CheckpointError naming the file: unreadable, corrupt (checksum), made for other inputs
         or settings (``fingerprint``, default: :func:`fit_fingerprint` without a template; the entries that
-        differ are named), or further along than ``config.rounds`` (a resume never goes back).
+        differ are named), or further along than ``config.total_rounds`` (a resume never goes back).
     """
     d, _ = _read_resumable(path, "fit", config, ids, device, fingerprint)
     model = _model_of(d)

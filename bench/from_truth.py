@@ -1,0 +1,105 @@
+"""Where the fit goes when it starts at the true cameras (not a test): the objective's own precision.
+
+For each category of a finished ``bench/categories.py --work`` folder, the collection is fitted again with one
+hypothesis per instance placed at the instance's true rotation (its scale and translation fitted to the mask by the
+usual initialisation with the rotation held), no restarts, and otherwise the given configuration (the defaults
+unless ``--config``). The rotation then moves only as the objective and the co-learned shape pull it, so the final
+error splits a category's median into two parts:
+
+* the fit's median minus this one: the search (the multiplex, the pruning, a shared model learned under wrong
+  cameras);
+* this one: the objective (data terms, priors and shape family), which no search can get below.
+
+It prints, per category, the median and mean rotation error after the first round and at the end, and the final
+losses of the fit, beside the standard fit's (``CATEGORY_run``) when the folder has it. ``--hold`` keeps the
+rotations at the truth (learning rate 0): the shape the model learns under correct cameras.
+
+    .venv/bin/python bench/from_truth.py WORK/full bird car --threads 1
+    .venv/bin/python bench/from_truth.py WORK/full bird --config C.json    # a variant of the objective
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deformable.cameras import rotation_error_deg  # noqa: E402
+from deformable.template import load_template  # noqa: E402
+from fitter.config import FitConfig  # noqa: E402
+from fitter.inputs.collection import load_collection  # noqa: E402
+from fitter.inputs.preprocess import prepare  # noqa: E402
+from fitter.optimize import CollectionFitter  # noqa: E402
+from fitter.run import default_split, ground_truth_quats  # noqa: E402
+from fitter.synthetic.category_suite import FULL, QUICK, SUITE, make_category_collection  # noqa: E402
+
+# One hypothesis per instance, held at the truth through the initialisation (which fits its scale and translation).
+FROM_TRUTH = {"grid": [1, 1], "prune_init_to": 1, "prune_to": 1, "restarts": False, "lr_init_rot": 0.0}
+
+
+def fit_from_truth(col_dir: Path, overrides: dict, hold: bool) -> dict:
+    """Fit ``col_dir`` from its true cameras; returns the errors after the first round and at the end, and the
+    final round's mean mask and pixel losses."""
+    cat = next(c for c in SUITE if c.name == col_dir.name)
+    if not (col_dir / "meta.json").is_file():      # the suite's generator is seeded: the same collection
+        make_category_collection(cat, col_dir, QUICK if col_dir.parent.name == "quick" else FULL)
+    cfg = FitConfig.from_json({**overrides, **FROM_TRUTH, "up": cat.up, "forward": cat.forward,
+                               **({"lr_cam_rot": 0.0} if hold else {})})
+    col = load_collection(col_dir, ground_truth="warn")
+    template = load_template(col.template_path, subdivisions=cfg.template_subdivisions,
+                             max_verts=cfg.template_max_verts, frame=cfg.template_frame)
+    data, _ = prepare(col, col.subset(default_split(col, None)), size=cfg.size, padding=cfg.padding, progress=False,
+                      plausibility="skip")
+    gt_q = ground_truth_quats(col, list(data.ids), cfg.template_frame)
+    torch.manual_seed(cfg.seed)
+    fitter = CollectionFitter(template, data, cfg, progress=False, gt_q=gt_q)
+    state = fitter.initial_state()
+    state.multiplex.q[:] = gt_q[:, None].to(state.multiplex.q)
+    first = {}
+
+    def on_round(st):
+        if st.round == 1:
+            first["err"] = rotation_error_deg(st.multiplex.q[:, 0], gt_q).numpy()
+
+    state = fitter.fit(state, on_round=on_round)
+    err = rotation_error_deg(state.multiplex.q[:, 0], gt_q).numpy()
+    last = state.history[-1]
+    return {"first": first["err"], "final": err, "mask": last.get("mask"), "pixel": last.get("pixel")}
+
+
+def standard_fit(work: Path, category: str) -> str:
+    """The standard fit's median / mean and final losses, from its RUN's log, or '' when there is none."""
+    log = work / f"{category}_run" / "log.jsonl"
+    if not log.is_file():
+        return ""
+    last = [json.loads(line) for line in log.read_text().splitlines() if line.strip()][-1]
+    return (f" | standard fit {last['rot_err_median']:5.2f} / {last['rot_err_mean']:5.2f}, "
+            f"mask {last['mask']:.4f} pixel {last['pixel']:.4f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("work", type=Path, help="a bench/categories.py --work mode folder (CATEGORY inside; built when "
+                    "missing)")
+    ap.add_argument("categories", nargs="+")
+    ap.add_argument("--config", type=Path, help="JSON of FitConfig overrides (default: the defaults)")
+    ap.add_argument("--hold", action="store_true", help="keep the rotations at the truth")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    overrides = json.loads(a.config.read_text()) if a.config else {}
+    for category in a.categories:
+        r = fit_from_truth(a.work / category, overrides, a.hold)
+        print(f"{category:10s} from the truth: round 1 {np.median(r['first']):5.2f} / {r['first'].mean():5.2f}, "
+              f"final {np.median(r['final']):5.2f} / {r['final'].mean():5.2f}, "
+              f"mask {r['mask']:.4f} pixel {r['pixel']:.4f}" + standard_fit(a.work, category)
+              + "  (median / mean degrees)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
