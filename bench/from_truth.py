@@ -12,10 +12,14 @@ error splits a category's median into two parts:
 
 It prints, per category, the median and mean rotation error after the first round and at the end, and the final
 losses of the fit, beside the standard fit's (``CATEGORY_run``) when the folder has it. ``--hold`` keeps the
-rotations at the truth (learning rate 0): the shape the model learns under correct cameras.
+rotations at the truth (learning rate 0): the shape the model learns under correct cameras. ``--release R`` then
+frees them for R more rounds (with ``--release-config``'s overrides, e.g. a frozen shape or another camera learning
+rate) and prints their error after each: whether the truth is where the objective keeps a camera once its shape
+was learned there.
 
     .venv/bin/python bench/from_truth.py WORK/full bird car --threads 1
     .venv/bin/python bench/from_truth.py WORK/full bird --config C.json    # a variant of the objective
+    .venv/bin/python bench/from_truth.py WORK/full bird --hold --release 8 --release-config R.json
 """
 from __future__ import annotations
 
@@ -42,9 +46,12 @@ from fitter.synthetic.category_suite import FULL, QUICK, SUITE, make_category_co
 FROM_TRUTH = {"grid": [1, 1], "prune_init_to": 1, "prune_to": 1, "restarts": False, "lr_init_rot": 0.0}
 
 
-def fit_from_truth(col_dir: Path, overrides: dict, hold: bool) -> dict:
+def fit_from_truth(col_dir: Path, overrides: dict, hold: bool, release: int = 0, release_overrides: dict | None = None
+                   ) -> dict:
     """Fit ``col_dir`` from its true cameras; returns the errors after the first round and at the end, and the
-    final round's mean mask and pixel losses."""
+    final round's mean mask and pixel losses; with ``release`` (after ``hold``) the schedule goes on for that many
+    rounds with the rotations free (at the configured learning rate) and ``release_overrides`` applied, and
+    ``released`` holds the (median, mean) error after each."""
     cat = next(c for c in SUITE if c.name == col_dir.name)
     if not (col_dir / "meta.json").is_file():      # the suite's generator is seeded: the same collection
         make_category_collection(cat, col_dir, QUICK if col_dir.parent.name == "quick" else FULL)
@@ -67,9 +74,20 @@ def fit_from_truth(col_dir: Path, overrides: dict, hold: bool) -> dict:
             first["err"] = rotation_error_deg(st.multiplex.q[:, 0], gt_q).numpy()
 
     state = fitter.fit(state, on_round=on_round)
+    released = []
+    if release > 0:
+        fitter.cfg = FitConfig.from_json({**cfg.to_json(), "lr_cam_rot": FitConfig.from_json(overrides).lr_cam_rot,
+                                          **(release_overrides or {}), "rounds": cfg.rounds + release})
+
+        def on_release(st):
+            e = rotation_error_deg(st.multiplex.q[:, 0], gt_q).numpy()
+            released.append((float(np.median(e)), float(e.mean())))
+
+        state = fitter.fit(state, on_round=on_release)
     err = rotation_error_deg(state.multiplex.q[:, 0], gt_q).numpy()
     last = state.history[-1]
-    return {"first": first["err"], "final": err, "mask": last.get("mask"), "pixel": last.get("pixel")}
+    return {"first": first["err"], "final": err, "mask": last.get("mask"), "pixel": last.get("pixel"),
+            "released": released}
 
 
 def standard_fit(work: Path, category: str) -> str:
@@ -89,16 +107,25 @@ def main() -> None:
     ap.add_argument("categories", nargs="+")
     ap.add_argument("--config", type=Path, help="JSON of FitConfig overrides (default: the defaults)")
     ap.add_argument("--hold", action="store_true", help="keep the rotations at the truth")
+    ap.add_argument("--release", type=int, default=0, metavar="R",
+                    help="with --hold: R more rounds with the rotations free")
+    ap.add_argument("--release-config", type=Path, help="JSON of FitConfig overrides for the released rounds")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
+    if a.release and not a.hold:
+        ap.error("--release needs --hold")
     torch.set_num_threads(a.threads)
     overrides = json.loads(a.config.read_text()) if a.config else {}
+    release_overrides = json.loads(a.release_config.read_text()) if a.release_config else {}
     for category in a.categories:
-        r = fit_from_truth(a.work / category, overrides, a.hold)
+        r = fit_from_truth(a.work / category, overrides, a.hold, a.release, release_overrides)
         print(f"{category:10s} from the truth: round 1 {np.median(r['first']):5.2f} / {r['first'].mean():5.2f}, "
               f"final {np.median(r['final']):5.2f} / {r['final'].mean():5.2f}, "
               f"mask {r['mask']:.4f} pixel {r['pixel']:.4f}" + standard_fit(a.work, category)
               + "  (median / mean degrees)", flush=True)
+        if r["released"]:
+            print(f"{'':10s} released, after each round: "
+                  + ", ".join(f"{med:.2f} / {mean:.2f}" for med, mean in r["released"]), flush=True)
 
 
 if __name__ == "__main__":
