@@ -55,8 +55,8 @@ def fit_from_truth(col_dir: Path, overrides: dict, hold: bool, release: int = 0,
     cat = next(c for c in SUITE if c.name == col_dir.name)
     if not (col_dir / "meta.json").is_file():      # the suite's generator is seeded: the same collection
         make_category_collection(cat, col_dir, QUICK if col_dir.parent.name == "quick" else FULL)
-    cfg = FitConfig.from_json({**overrides, **FROM_TRUTH, "up": cat.up, "forward": cat.forward,
-                               **({"lr_cam_rot": 0.0} if hold else {})})
+    free = {**overrides, **FROM_TRUTH, "up": cat.up, "forward": cat.forward}     # the configuration without the hold
+    cfg = FitConfig.from_json({**free, **({"lr_cam_rot": 0.0} if hold else {})})
     col = load_collection(col_dir, ground_truth="warn")
     template = load_template(col.template_path, subdivisions=cfg.template_subdivisions,
                              max_verts=cfg.template_max_verts, frame=cfg.template_frame)
@@ -69,22 +69,24 @@ def fit_from_truth(col_dir: Path, overrides: dict, hold: bool, release: int = 0,
     state.multiplex.q[:] = gt_q[:, None].to(state.multiplex.q)
     first = {}
 
+    def errors(st) -> np.ndarray:
+        return rotation_error_deg(st.multiplex.q[:, 0], gt_q).numpy()
+
     def on_round(st):
         if st.round == 1:
-            first["err"] = rotation_error_deg(st.multiplex.q[:, 0], gt_q).numpy()
+            first["err"] = errors(st)
 
     state = fitter.fit(state, on_round=on_round)
     released = []
     if release > 0:
-        fitter.cfg = FitConfig.from_json({**cfg.to_json(), "lr_cam_rot": FitConfig.from_json(overrides).lr_cam_rot,
-                                          **(release_overrides or {}), "rounds": cfg.rounds + release})
+        fitter.cfg = FitConfig.from_json({**free, **(release_overrides or {}), "rounds": cfg.rounds + release})
 
         def on_release(st):
-            e = rotation_error_deg(st.multiplex.q[:, 0], gt_q).numpy()
+            e = errors(st)
             released.append((float(np.median(e)), float(e.mean())))
 
         state = fitter.fit(state, on_round=on_release)
-    err = rotation_error_deg(state.multiplex.q[:, 0], gt_q).numpy()
+    err = errors(state)
     last = state.history[-1]
     return {"first": first["err"], "final": err, "mask": last.get("mask"), "pixel": last.get("pixel"),
             "released": released}
