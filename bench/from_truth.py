@@ -15,7 +15,8 @@ losses of the fit, beside the standard fit's (``CATEGORY_run``) when the folder 
 rotations at the truth (learning rate 0): the shape the model learns under correct cameras. ``--release R`` then
 frees them for R more rounds (with ``--release-config``'s overrides, e.g. a frozen shape or another camera learning
 rate) and prints their error after each: whether the truth is where the objective keeps a camera once its shape
-was learned there.
+was learned there. It also prints how much of the instances' proportions the final shapes hold
+(``bench/shape_aspect.py``).
 
     .venv/bin/python bench/from_truth.py WORK/full bird car --threads 1
     .venv/bin/python bench/from_truth.py WORK/full bird --config C.json    # a variant of the objective
@@ -41,6 +42,7 @@ from fitter.inputs.preprocess import prepare  # noqa: E402
 from fitter.optimize import CollectionFitter  # noqa: E402
 from fitter.run import default_split, ground_truth_quats  # noqa: E402
 from fitter.synthetic.category_suite import FULL, QUICK, SUITE, make_category_collection  # noqa: E402
+from bench.shape_aspect import aspect_capture, format_capture  # noqa: E402
 
 # One hypothesis per instance, held at the truth through the initialisation (which fits its scale and translation).
 FROM_TRUTH = {"grid": [1, 1], "prune_init_to": 1, "prune_to": 1, "restarts": False, "lr_init_rot": 0.0}
@@ -51,7 +53,8 @@ def fit_from_truth(col_dir: Path, overrides: dict, hold: bool, release: int = 0,
     """Fit ``col_dir`` from its true cameras; returns the errors after the first round and at the end, and the
     final round's mean mask and pixel losses; with ``release`` (after ``hold``) the schedule goes on for that many
     rounds with the rotations free (at the configured learning rate) and ``release_overrides`` applied, and
-    ``released`` holds the (median, mean) error after each."""
+    ``released`` holds the (median, mean) error after each; ``aspect``: how much of the instances' proportions
+    the final shapes hold (:func:`bench.shape_aspect.aspect_capture`)."""
     cat = next(c for c in SUITE if c.name == col_dir.name)
     if not (col_dir / "meta.json").is_file():      # the suite's generator is seeded: the same collection
         make_category_collection(cat, col_dir, QUICK if col_dir.parent.name == "quick" else FULL)
@@ -89,7 +92,7 @@ def fit_from_truth(col_dir: Path, overrides: dict, hold: bool, release: int = 0,
     err = errors(state)
     last = state.history[-1]
     return {"first": first["err"], "final": err, "mask": last.get("mask"), "pixel": last.get("pixel"),
-            "released": released}
+            "released": released, "aspect": aspect_capture(state, template, col_dir, list(data.ids))}
 
 
 def standard_fit(work: Path, category: str) -> str:
@@ -125,6 +128,7 @@ def main() -> None:
               f"final {np.median(r['final']):5.2f} / {r['final'].mean():5.2f}, "
               f"mask {r['mask']:.4f} pixel {r['pixel']:.4f}" + standard_fit(a.work, category)
               + "  (median / mean degrees)", flush=True)
+        print(f"{'':10s} proportions: {format_capture(r['aspect'])}", flush=True)
         if r["released"]:
             print(f"{'':10s} released, after each round: "
                   + ", ".join(f"{med:.2f} / {mean:.2f}" for med, mean in r["released"]), flush=True)

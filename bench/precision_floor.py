@@ -35,7 +35,7 @@ from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.inputs.preprocess import PreparedBatch  # noqa: E402
 from fitter.losses import mask_loss  # noqa: E402
-from fitter.model import instance_shapes  # noqa: E402
+from fitter.model import state_shapes  # noqa: E402
 from fitter.multiplex import offset_cameras, render_hypotheses  # noqa: E402
 from bench.suite_run import load_suite_run  # noqa: E402
 
@@ -67,8 +67,7 @@ def instance_shapes_of_collection(col_dir: Path, ids: list[str], template, templ
 def fitted_meshes(run, n: int) -> torch.Tensor:
     """(n, V, 3) the first ``n`` instances' fitted meshes (on the fit's template mesh, not the file's)."""
     model, inst = run.state.model, run.state.instances
-    m = model.n_active
-    free = instance_shapes(model.mean, model.basis[:m], inst.coef[:n, :m], inst.residual[:n])
+    free = state_shapes(model, inst, torch.arange(n))
     return run.template.symmetry.to_full(free.detach().float())
 
 

@@ -30,7 +30,7 @@ from deformable.shading import Lighting, texel_normals  # noqa: E402
 from deformable.uv import face_texel_uv, sample_face_textures  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss  # noqa: E402
-from fitter.model import instance_shapes, instance_textures  # noqa: E402
+from fitter.model import instance_textures, state_shapes  # noqa: E402
 from fitter.multiplex import render_hypotheses  # noqa: E402
 from bench.suite_run import load_suite_run  # noqa: E402
 
@@ -71,8 +71,7 @@ def analyse(work: Path, category: str, pair: str = "twin") -> None:
     N, K = mp.s.shape
     faces = torch.as_tensor(template.faces, dtype=torch.long)
     texel_uv = face_texel_uv(torch.as_tensor(template.sphere, dtype=torch.float32), faces, cfg.texels)
-    nA = model.n_active
-    verts = template.symmetry.to_full(instance_shapes(model.mean, model.basis[:nA], inst.coef[:, :nA], inst.residual))
+    verts = template.symmetry.to_full(state_shapes(model, inst))
     cams = NDCCameras.cat([mp.cameras, partner(mp.cameras, pair)], dim=1)      # (N, 2K): hypotheses, then partners
     err = rotation_error_deg(cams.q, gt_q[:, None].expand_as(cams.q)).numpy()
     light = model.lights(torch.cat((mp.light, mp.light), dim=1)) if cfg.shading else None   # a partner: its hypothesis's light

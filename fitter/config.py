@@ -43,6 +43,11 @@ class FitConfig:
     mode_amplitude: float = 0.3      # norm of the smooth random fields new modes start from (0: zeros)
     residual_round: int = 1000       # per-instance residuals are learned from this round on (before: frozen at 0);
                                      # free residuals reshape silhouettes to fit wrong cameras, so off by default
+    # Each instance has its own proportions (InstanceState.stretch: a scale along each template axis, the uniform
+    # part left to the camera), outside the shape priors: the priors charge a deformation from the mean shape and
+    # not a turn of the camera, so without it the camera takes up most of an instance's aspect (bench/shape_aspect.py).
+    # Off: it lowers the suite's medians but not its means, and the demo's instances, with no such scales, lose.
+    proportions: bool = False
     n_tex_modes: int = 2             # texture basis size
     # Instance texture codes are learned from this round on (before: frozen at 0, every instance renders the
     # category's mean texture). A code fitted under an instance's current best camera favours that camera, so
@@ -166,6 +171,7 @@ class FitConfig:
     lr_decay: float = 1.0
     lr_coef: float = 0.1
     lr_residual: float = 2e-3
+    lr_stretch: float = 0.01         # log scale per step: 1% of an axis, a few per round
     lr_tex_code: float = 0.05
     lr_mean: float = 2e-3
     lr_basis: float = 5e-3

@@ -4,7 +4,7 @@ Shapes live in the symmetric parametrisation of :mod:`deformable.symmetry`: only
 are stored ("free" vertices, ``P + L`` of them) and the right half is their mirror, so every mean shape, basis
 shape and instance is exactly bilaterally symmetric by construction.
 
-    instance shape   V_i = mirror( V_mean + sum_m coef_im B_m + residual_i )
+    instance shape   V_i = mirror( diag(exp(stretch_i)) (V_mean + sum_m coef_im B_m + residual_i) )
     instance texture T_i = sigmoid( T_mean + sum_m code_im T_m )      (UV image, logit space)
 
 Shared state (:class:`MorphableModel`) steps on gradients a distributed run all-reduces; per-instance state
@@ -17,8 +17,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
-__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "texture_logits", "instance_textures", "grow_basis",
-           "smooth_modes", "split_gradient"]
+__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "proportion_scales", "state_shapes", "fold_proportions",
+           "texture_logits", "instance_textures", "grow_basis", "smooth_modes", "split_gradient"]
 
 
 def split_gradient(own: torch.Tensor, shared: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -115,15 +115,19 @@ class InstanceState:
         residual: (N, P+L, 3) small per-instance free-vertex residuals.
         tex_code: (N, Mt) texture-basis codes.
         tex_free: (N, 3, H, W) per-instance UV logits (only for the ``free_texture`` ablation) or None.
+        stretch: (N, 3) the instances' proportions: log scales along the template's x, y, z axes, of which only
+            the part with zero mean is used (a uniform scale is the camera's; ``FitConfig.proportions``), or None.
     """
 
     coef: torch.Tensor
     residual: torch.Tensor
     tex_code: torch.Tensor
     tex_free: torch.Tensor | None = None
+    stretch: torch.Tensor | None = None
 
     @classmethod
-    def zeros(cls, n: int, model: MorphableModel, free_texture: bool = False) -> "InstanceState":
+    def zeros(cls, n: int, model: MorphableModel, free_texture: bool = False,
+              proportions: bool = False) -> "InstanceState":
         dtype, device = model.mean.dtype, model.mean.device
         tex_free = None
         if free_texture:
@@ -133,21 +137,42 @@ class InstanceState:
             residual=torch.zeros(n, *model.mean.shape, dtype=dtype, device=device),
             tex_code=torch.zeros(n, model.tex_basis.shape[0], dtype=dtype, device=device),
             tex_free=tex_free,
+            stretch=torch.zeros(n, 3, dtype=dtype, device=device) if proportions else None,
         )
 
     def tensors(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
 
 
-def instance_shapes(mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+def instance_shapes(mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor, residual: torch.Tensor,
+                    stretch: torch.Tensor | None = None) -> torch.Tensor:
     """Free vertices of instances.
 
     Args:
         mean: (P+L, 3), basis: (M, P+L, 3), coef: (B, M), residual: (B, P+L, 3)
+        stretch: (B, 3) log scales along the template axes (their mean over the axes is ignored), or None.
     Returns:
-        (B, P+L, 3) ``mean + coef @ basis + residual``.
+        (B, P+L, 3) ``mean + coef @ basis + residual``, scaled per axis by ``exp(stretch - mean(stretch))``.
+        Scaling the axes keeps a shape mirror-symmetric about x = 0.
     """
-    return mean + torch.einsum("bm,mvc->bvc", coef, basis) + residual
+    free = mean + torch.einsum("bm,mvc->bvc", coef, basis) + residual
+    if stretch is None:
+        return free
+    return free * proportion_scales(stretch)[:, None, :]
+
+
+def proportion_scales(stretch: torch.Tensor) -> torch.Tensor:
+    """(B, 3) per-axis factors of (B, 3) log scales with their uniform part removed: their product is 1."""
+    return torch.exp(stretch - stretch.mean(-1, keepdim=True))
+
+
+def state_shapes(model: MorphableModel, inst: InstanceState, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, P+L, 3) free vertices of a fit's instances ``rows`` (default all) under the model's active modes."""
+    if rows is None:
+        rows = torch.arange(inst.coef.shape[0], device=inst.coef.device)
+    nA = model.n_active
+    return instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows],
+                           None if inst.stretch is None else inst.stretch[rows])
 
 
 def texture_logits(tex_mean: torch.Tensor, tex_basis: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
@@ -205,6 +230,20 @@ def smooth_modes(laplacian, symmetry, n_modes: int, amplitude: float, generator:
     free = symmetry.to_free(fields)
     norm = free.reshape(n_modes, -1).norm(dim=1).clamp_min(1e-12)
     return free * (amplitude / norm)[:, None, None]
+
+
+@torch.no_grad()
+def fold_proportions(model: MorphableModel, inst: InstanceState) -> InstanceState:
+    """The same instance shapes with the proportions folded into the residuals (``stretch`` None): for a model
+    without proportions of its own, such as the amortised f.
+
+    Returns:
+        an InstanceState whose ``state_shapes`` equal ``inst``'s under ``model`` (all of its modes).
+    """
+    plain = instance_shapes(model.mean, model.basis[:model.n_active], inst.coef[:, :model.n_active],
+                            torch.zeros_like(inst.residual))
+    return InstanceState(coef=inst.coef, residual=state_shapes(model, inst) - plain, tex_code=inst.tex_code,
+                         tex_free=inst.tex_free)
 
 
 @torch.no_grad()

@@ -50,7 +50,7 @@ from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          smooth_modes, split_gradient, texture_logits)
+                          proportion_scales, smooth_modes, split_gradient, texture_logits)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
                               silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
@@ -72,6 +72,7 @@ class BatchObjective:
         coef, code: (B, M), (B, Mt) the instances' codes, or (B, K, M), (B, K, Mt) the hypotheses' own
             (``hypothesis_codes``: rows of the ``Multiplex``'s).
         residual: (B, P+L, 3); tex_free: (B, 3, H, W) or None; light: (B, K, 3) or None (unshaded).
+        stretch: (B, 3) the instances' proportions (``FitConfig.proportions``) or None.
         offsets: the cameras' (B, K, 3) rotation, (B, K, 2) translation and (B, K) scale offsets.
         mask_loss, pixel_loss: (B, K) each hypothesis's; weighing_pixel_loss: (B, K) the detached pixel loss the
             softmin weighs (``category_texture_weights``: under the mean texture).
@@ -89,6 +90,7 @@ class BatchObjective:
     pixel_loss: torch.Tensor
     weighing_pixel_loss: torch.Tensor
     alpha: torch.Tensor
+    stretch: torch.Tensor | None = None
 
 
 def _progress(iterable, enabled: bool, **kw):
@@ -182,7 +184,7 @@ class CollectionFitter:
             model = self.initial_model()
         if cfg.shading and cfg.collection_ambient and model.ambient is None:
             model.ambient = torch.zeros((), dtype=self.dtype, device=self.device)   # half ambient, as a light's
-        inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture)
+        inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture, proportions=cfg.proportions)
         n_az, n_el = cfg.grid
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
         verts, masks = self.full_verts(self.template_free), self.at_size(64).masks
@@ -217,6 +219,8 @@ class CollectionFitter:
         }
         if state.instances.tex_free is not None:
             opt["tex_free"] = RowAdam(tuple(state.instances.tex_free.shape), cfg.lr_tex, **kw)
+        if state.instances.stretch is not None:
+            opt["stretch"] = RowAdam(tuple(state.instances.stretch.shape), cfg.lr_stretch, **kw)
         return opt
 
     def _shared_optimiser(self, model: MorphableModel) -> torch.optim.Adam:
@@ -329,6 +333,7 @@ class CollectionFitter:
         residual = inst.residual[rows].clone().requires_grad_(True)
         code = codes.tex_code[rows].clone().requires_grad_(True)
         tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
+        stretch = None if inst.stretch is None else inst.stretch[rows].clone().requires_grad_(True)
         d_rot, d_trans, d_scale = zero_offsets(B, K, self.dtype, self.device)
         light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
         p = mp.weights[rows]                                                    # (B, K), last pass's, detached
@@ -342,8 +347,12 @@ class CollectionFitter:
             flat = coef.flatten(0, 1)[:, :nA]
             res = residual.repeat_interleave(K, 0)
             res_mix = split_gradient(res.detach(), res, w)
-            free = split_gradient(instance_shapes(model.mean.detach(), model.basis[:nA].detach(), flat, res.detach()),
-                                  instance_shapes(model.mean, model.basis[:nA], flat.detach(), res), w)
+            shape = split_gradient(instance_shapes(model.mean.detach(), model.basis[:nA].detach(), flat, res.detach()),
+                                   instance_shapes(model.mean, model.basis[:nA], flat.detach(), res), w)
+            free = shape
+            if stretch is not None:     # the instance's, like the residual: the softmin-weighted gradient
+                st = stretch.repeat_interleave(K, 0)
+                free = shape * proportion_scales(split_gradient(st.detach(), st, w[..., 0]))[:, None, :]
             mean_mix = split_gradient(model.mean.detach(), model.mean, w)
             verts = self.full_verts(free)                                       # (B K, V, 3)
             v_mix = verts.reshape(B, K, *verts.shape[1:])
@@ -364,7 +373,9 @@ class CollectionFitter:
                 normals = self.normals.texel_normals(verts)
                 lighting = Lighting(render_light, normals.reshape(B, K, *normals.shape[1:]))
         else:
-            free = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
+            shape = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
+            # the priors judge the deformation from the mean before the proportions, which they leave free
+            free = shape if stretch is None else shape * proportion_scales(stretch)[:, None, :]
             verts = self.full_verts(free)                                       # (B, V, 3)
             # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
             V = verts.shape[1]
@@ -385,14 +396,14 @@ class CollectionFitter:
                 _, lp_weigh, _ = self._hypothesis_losses(v_mix.detach(), cams.detach(), ft0, d, rows, size, flip,
                                                          None if lighting is None else lighting.detach())
         if own_codes:   # every hypothesis pays its own shape's priors
-            reg = self._instance_regularisers(verts, free, flat, res_mix, code.flatten(0, 1), model, mean_mix) * K
+            reg = self._instance_regularisers(verts, shape, flat, res_mix, code.flatten(0, 1), model, mean_mix) * K
         else:
-            reg = self._instance_regularisers(verts, free, coef[:, :nA], residual, code, model)
+            reg = self._instance_regularisers(verts, shape, coef[:, :nA], residual, code, model)
         if light is not None and mean_light is not None:
             lk = lk + cfg.w_light_prior * (light - mean_light).pow(2).sum(-1)
         total = (lk.sum() + reg * B) / self.n_global
         return BatchObjective(total, coef, residual, code, tex_free, light, (d_rot, d_trans, d_scale), lm, lp,
-                              lp_weigh, alpha)
+                              lp_weigh, alpha, stretch)
 
     def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
               weigh_pixels: bool = True) -> dict:
@@ -418,6 +429,8 @@ class CollectionFitter:
                     mp.light[rows] += cam_opt["light"].update(rows, obj.light.grad)
                 codes.coef[rows] += code_opt["coef"].update(rows, obj.coef.grad)
                 inst.residual[rows] += inst_opt["residual"].update(rows, obj.residual.grad)
+                if obj.stretch is not None:
+                    inst.stretch[rows] += inst_opt["stretch"].update(rows, obj.stretch.grad)
                 if cfg.texture and obj.tex_free is None:
                     codes.tex_code[rows] += code_opt["tex_code"].update(rows, obj.code.grad)
                 if obj.tex_free is not None:
@@ -538,7 +551,8 @@ class CollectionFitter:
         f = cfg.lr_decay ** max(0, r - cfg.prune_round + 1)
         cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr, cam_opt["light"].lr = \
             f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale, f * cfg.lr_light
-        base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex}
+        base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex,
+                "stretch": cfg.lr_stretch}
         held_before = {"coef": cfg.shape_code_round, "residual": cfg.residual_round, "tex_code": cfg.tex_code_round}
         for opt in (inst_opt, cam_opt):
             for name, o in opt.items():
@@ -642,7 +656,8 @@ class CollectionFitter:
         state.multiplex = state.multiplex.winners()
         state.multiplex.coef = state.multiplex.tex_code = None
         state.model = self.initial_model()
-        state.instances = InstanceState.zeros(self.n, state.model, free_texture=self.cfg.free_texture)
+        state.instances = InstanceState.zeros(self.n, state.model, free_texture=self.cfg.free_texture,
+                                              proportions=self.cfg.proportions)
         if self.cfg.hypothesis_codes:
             state.multiplex.start_own_codes(state.instances.coef, state.instances.tex_code)
 

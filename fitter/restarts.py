@@ -27,7 +27,7 @@ from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
-from fitter.model import instance_shapes, instance_textures
+from fitter.model import instance_textures, state_shapes
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, normalised_losses, offset_cameras,
                               render_hypotheses, zero_offsets)
 from fitter.state import FitState
@@ -97,13 +97,12 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
     dtype, device = mp.q.dtype, mp.q.device
     qbase = base_quaternion(dtype, device)
     events = []
-    nA = model.n_active
     for pos, (n_global, k, reason) in enumerate(todo):
         n = n_global - offset                                         # this rank's row; the search runs where
         if not 0 <= n < mp.n:                                         # the instance lives
             continue
         rows = torch.tensor([n], device=device)
-        free = instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows])
+        free = state_shapes(model, inst, rows)
         verts = symmetry.to_full(free)                                # (1, V, 3)
         face_tex = None
         if cfg.texture:

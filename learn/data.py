@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from deformable.cameras import CropTransform, NDCCameras, PixelCamera, quat_from_axis_angle, quat_mul
 from fitter.inputs.collection import Collection, CollectionError
-from fitter.model import InstanceState, MorphableModel
+from fitter.model import InstanceState, MorphableModel, fold_proportions
 from fitter.inputs.preprocess import crop_image, square_crop
 from fitter.results.outputs import load_run_model, read_run_cameras
 
@@ -102,6 +102,8 @@ def load_targets(run_dir: str | Path, device="cpu") -> tuple[MorphableModel, Run
     missing = [i for i in ids if i not in cams]
     if missing:
         raise ValueError(f"{run / 'cameras.json'}: no camera for fitted ids {missing[:5]}")
+    if inst.stretch is not None:    # f has no proportions of its own: its residual target carries them
+        inst = fold_proportions(model, inst)
     return model, RunTargets(ids=list(ids), cameras=[cams[i] for i in ids], instances=inst)
 
 

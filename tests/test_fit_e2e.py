@@ -69,9 +69,9 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("hypothesis_codes", [False, True])
-def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes):
-    cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes)
+@pytest.mark.parametrize("hypothesis_codes,proportions", [(False, False), (True, False), (False, True)])
+def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions):
+    cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes, proportions=proportions)
     full = tmp_path / "full"
     fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
                    write_instances=False)
@@ -91,6 +91,22 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_
         coef, best = ckpt["multiplex"]["coef"], ckpt["multiplex"]["weights"].argmax(1)
         assert torch.equal(ckpt["instances"]["coef"], coef[torch.arange(len(best)), best])
         assert (coef[:, :, None] - coef[:, None]).abs().amax(-1).amax((1, 2)).min() > 0
+    if proportions:     # the proportions went through the checkpoint into model.npz; f's targets carry them
+        from fitter.checkpoint import read_checkpoint
+        from fitter.model import state_shapes
+        from fitter.results.outputs import load_run_model
+        from learn.data import load_targets
+
+        full_ckpt, _ = read_checkpoint(full / "checkpoint.pt", "fit")
+        part_ckpt, _ = read_checkpoint(part / "checkpoint.pt", "fit")
+        stretch = part_ckpt["instances"]["stretch"]
+        assert torch.allclose(stretch, full_ckpt["instances"]["stretch"], atol=1e-6)
+        assert (stretch - stretch.mean(1, keepdim=True)).abs().max() > 1e-3
+        model, _, inst = load_run_model(part)
+        assert torch.allclose(inst.stretch, stretch)
+        model, targets = load_targets(part)
+        assert targets.instances.stretch is None
+        assert torch.allclose(state_shapes(model, targets.instances), state_shapes(model, inst), atol=1e-5)
 
 
 def test_shared_model_steps_once_per_mini_batch(collection, tmp_path):
@@ -278,21 +294,23 @@ def test_each_hypothesis_refines_its_own_light_when_shading(collection, shading)
     assert (light[:, :, None] - light[:, None]).abs().amax(-1).amax((1, 2)).min() > 1e-3
 
 
-@pytest.mark.parametrize("shading,free_texture", [(False, False), (True, False), (True, True)])
+@pytest.mark.parametrize("shading,free_texture,proportions", [(False, False, False), (True, False, False),
+                                                              (True, True, False), (True, False, True)])
 def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_gradient_split(collection, shading,
-                                                                                           free_texture):
+                                                                                           free_texture, proportions):
     """With every hypothesis holding its instance's codes, ``hypothesis_codes`` changes no render: the losses, the
     cameras', lights' and shared model's gradients are the shared codes' objective's, and the softmin-weighted
     sum of the hypotheses' own code gradients is the instance codes' gradient (each hypothesis's is its own
     loss's). Only the total differs: every hypothesis pays its own shape's priors. The free_texture ablation's UV
-    images stay the instance's and take the same gradient either way."""
+    images stay the instance's and take the same gradient either way, and so do the instance's proportions."""
     from deformable.template import load_template
     from fitter.inputs.collection import load_collection
     from fitter.inputs.preprocess import prepare
     from fitter.optimize import CollectionFitter
 
     col = load_collection(collection)
-    cfg = small_config(grid=(4, 2), shading=shading, n_modes=3, initial_modes=3, free_texture=free_texture)
+    cfg = small_config(grid=(4, 2), shading=shading, n_modes=3, initial_modes=3, free_texture=free_texture,
+                       proportions=proportions)
     data, _ = prepare(col, col.subset("all")[:4], size=32, padding=cfg.padding, progress=False)
     fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
     state = fitter.initial_state()
@@ -304,6 +322,8 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
     inst.tex_code.normal_(0.0, 0.5, generator=g)
     if free_texture:
         inst.tex_free.normal_(0.0, 1.0, generator=g)
+    if proportions:
+        inst.stretch.normal_(0.0, 0.1, generator=g)
     fitter._shared_optimiser(state.model)              # the shared tensors require their gradient
     rows = torch.arange(4)
 
@@ -329,6 +349,9 @@ def test_own_codes_equal_to_the_instances_give_the_shared_objective_and_its_grad
         assert torch.allclose(a.grad, b.grad, rtol=1e-4, atol=1e-7)
     if shading:
         assert torch.allclose(own.light.grad, shared.light.grad, rtol=1e-4, atol=1e-7)
+    if proportions:
+        assert own.stretch.grad.abs().max() > 0
+        assert torch.allclose(own.stretch.grad, shared.stretch.grad, rtol=1e-4, atol=1e-7)
     if free_texture:
         assert own.tex_free.grad.abs().max() > 0
         assert torch.allclose(own.tex_free.grad, shared.tex_free.grad, rtol=1e-4, atol=1e-7)
@@ -451,3 +474,74 @@ def test_start_refit_keeps_each_winning_camera_and_light_and_resets_the_model(co
     assert state.multiplex.k == 1 and torch.equal(state.multiplex.q[:, 0], q)
     assert torch.equal(state.multiplex.light[:, 0], light) and torch.all(state.multiplex.weights == 1)
     assert torch.equal(state.model.mean, fitter.initial_model().mean) and not state.instances.coef.any()
+
+
+def test_shape_aspect_recovers_the_proportions_of_instances_stretched_by_their_axis_scales(collection, tmp_path):
+    """``bench/shape_aspect.py``: instances that are the mean shape stretched by their meta.json axis scales give
+    slope and correlation 1 on every axis; a uniform scale is the camera's and leaves the log-aspects at zero."""
+    from bench.shape_aspect import aspect_capture, log_aspects
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.model import InstanceState, MorphableModel
+    from fitter.state import FitState
+
+    assert np.allclose(log_aspects(np.array([[2.0, 2.0, 2.0]])), 0.0)
+    tmpl = load_template(load_collection(collection).template_path)
+    free = torch.as_tensor(tmpl.free_verts(), dtype=torch.float32)
+    model = MorphableModel.from_template(free, 2, (4, 8), 1, torch.full((3,), 0.5))
+    rng = np.random.default_rng(0)
+    scales = np.exp(rng.normal(0.0, 0.07, (12, 3)))
+    inst = InstanceState.zeros(12, model)
+    inst.residual = free[None] * (torch.as_tensor(scales, dtype=torch.float32)[:, None] - 1.0)
+    ids = [f"i{n}" for n in range(12)]
+    (tmp_path / "meta.json").write_text(json.dumps(
+        {"instances": [{"id": i, "pose": {"axis_scale": s.tolist()}} for i, s in zip(ids, scales)]}))
+    state = FitState(round=0, model=model, instances=inst, multiplex=None)
+    for c in aspect_capture(state, tmpl, tmp_path, ids):
+        assert abs(c["slope"] - 1.0) < 0.02 and c["corr"] > 0.999 and abs(c["fit_sd"] - c["true_sd"]) < 0.1
+    inst.residual = free[None] * 0.1 * torch.arange(12.0)[:, None, None]         # uniform scales only
+    assert all(c["fit_sd"] < 1e-3 for c in aspect_capture(state, tmpl, tmp_path, ids))
+
+
+def test_proportions_recover_the_axis_scales_of_silhouettes_under_known_cameras(collection):
+    """``proportions``: with the cameras right, descending the silhouette loss on the instances' stretch alone
+    recovers the per-axis scales their masks were rendered with (the uniform part, the camera's, stays out)."""
+    import dataclasses
+
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import mask_distance_transform, prepare
+    from fitter.model import proportion_scales
+    from fitter.multiplex import render_hypotheses
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(1, 1), prune_init_to=1, prune_to=1, texture=False, shading=False, proportions=True)
+    data, _ = prepare(col, col.subset("all")[:4], size=48, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    mp, inst = state.multiplex, state.instances
+    mp.q[:] = torch.nn.functional.normalize(torch.tensor([[0.9, 0.2, 0.3, 0.1], [0.8, -0.3, 0.2, 0.4],
+                                                         [0.7, 0.4, -0.3, 0.2], [0.9, -0.1, -0.4, -0.2]]), dim=-1)[:, None]
+    truth = torch.tensor([[0.12, -0.08, -0.04], [-0.1, 0.1, 0.0], [0.0, -0.12, 0.12], [0.08, 0.04, -0.12]])
+    with torch.no_grad():
+        verts = fitter.full_verts(fitter.template_free * proportion_scales(truth)[:, None, :])
+        alpha, _ = render_hypotheses(verts[:, None], fitter.faces, mp.cameras, cfg.render_settings(48))
+    masks = alpha[:, 0]
+    fitter._sizes[48] = dataclasses.replace(fitter.at_size(48), masks=masks,
+                                           dts=torch.stack([mask_distance_transform(m) for m in masks]))
+    opt = fitter._instance_optimisers(state)["stretch"]
+    opt.lr = 0.01
+    rows = torch.arange(4)
+    inst.stretch[:] = 0.3                                           # a uniform part: the camera's, ignored
+    for _ in range(100):
+        obj = fitter._batch_objective(state, rows, 48, False, False, None)
+        obj.total.backward()
+        inst.stretch[rows] += opt.update(rows, obj.stretch.grad)
+    found = inst.stretch - inst.stretch.mean(1, keepdim=True)
+    assert (found - truth).abs().max() < 0.03, (found, truth)
+    assert (found - truth).abs().mean() < 0.015
+    # the shape priors charge the deformation from the mean shape, not the proportions
+    fitter.cfg = dataclasses.replace(cfg, w_mask=0.0, w_glap=0.0)
+    obj = fitter._batch_objective(state, rows, 48, False, False, None)
+    assert float(obj.total.detach()) < 1e-5 and float(found.abs().max()) > 0.1      # (only the norms' epsilon)

@@ -6,7 +6,8 @@ import torch
 
 from deformable.cameras import quat_from_axis_angle, rotation_error_deg
 from fitter.losses import mask_loss, pixel_l1_loss, soft_iou, ssim_loss
-from fitter.model import InstanceState, MorphableModel, grow_basis, instance_shapes, split_gradient
+from fitter.model import (InstanceState, MorphableModel, fold_proportions, grow_basis, instance_shapes,
+                          proportion_scales, split_gradient, state_shapes)
 from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
 from fitter.row_adam import RowAdam
 
@@ -105,6 +106,28 @@ def test_row_adam_matches_torch_adam_on_full_batches_and_freezes_other_rows():
     frozen = mine.clone()
     mine[torch.tensor([1])] += ra.update(torch.tensor([1]), torch.ones(1, 3, dtype=torch.float64))
     assert torch.equal(mine[0], frozen[0]) and not torch.equal(mine[1], frozen[1])
+
+
+def test_proportions_scale_the_axes_by_factors_whose_product_is_one():
+    g = torch.Generator().manual_seed(4)
+    mean, basis = torch.randn(7, 3, generator=g), torch.randn(2, 7, 3, generator=g)
+    coef, residual = torch.randn(3, 2, generator=g), torch.randn(3, 7, 3, generator=g)
+    stretch = torch.randn(3, 3, generator=g)
+    plain = instance_shapes(mean, basis, coef, residual)
+    scales = proportion_scales(stretch)
+    assert torch.allclose(scales.prod(1), torch.ones(3), atol=1e-6)
+    assert torch.allclose(instance_shapes(mean, basis, coef, residual, stretch), plain * scales[:, None], atol=1e-6)
+    assert torch.allclose(instance_shapes(mean, basis, coef, residual, stretch + 0.7), plain * scales[:, None],
+                          atol=1e-6)                            # a uniform log scale is ignored
+    model = MorphableModel(mean=mean, basis=basis, n_active=1, tex_mean=torch.zeros(3, 2, 2),
+                           tex_basis=torch.zeros(1, 3, 2, 2))
+    inst = InstanceState(coef=coef, residual=residual, tex_code=torch.zeros(3, 1), stretch=stretch)
+    rows = torch.tensor([2, 0])
+    expected = instance_shapes(mean, basis[:1], coef[rows, :1], residual[rows], stretch[rows])
+    assert torch.allclose(state_shapes(model, inst, rows), expected)
+    folded = fold_proportions(model, inst)
+    assert folded.stretch is None and torch.equal(folded.coef, coef)
+    assert torch.allclose(state_shapes(model, folded), state_shapes(model, inst), atol=1e-6)
 
 
 def test_axis_angle_quaternion_and_its_gradient_at_zero():

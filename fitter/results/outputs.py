@@ -4,7 +4,8 @@
     RUN/multiplex.json        every hypothesis per instance with its softmin weight and losses
     RUN/model/template.obj    the template as fitted: centred, scaled and symmetrised (the frame of every mesh here)
     RUN/model/mean.obj|.png   the mean shape with the mean texture
-    RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry, ambient
+    RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry, ambient,
+                              the instances' proportions (``stretch``, with ``FitConfig.proportions``)
     RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
     RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, notes, and the
                               placement of the meshes (scale, centre: a file point is mesh / scale + R^T centre)
@@ -47,7 +48,7 @@ from deformable.io import load_mesh, save_obj
 from deformable.transfer import bind_to_surface, interpolate, transfer
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
 from fitter.inputs.collection import CollectionError, read_cameras_json, write_cameras_json
-from fitter.model import InstanceState, MorphableModel, instance_shapes, instance_textures
+from fitter.model import InstanceState, MorphableModel, instance_textures, state_shapes
 from fitter.multiplex import Multiplex
 from fitter.state import FitState
 from deformable.symmetry import Symmetry
@@ -267,8 +268,7 @@ def instance_meshes(template, state, rows: torch.Tensor | None = None):
     model, inst = state.model, state.instances
     if rows is None:
         rows = torch.arange(inst.coef.shape[0], device=inst.coef.device)
-    nA = model.n_active
-    free = instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows])
+    free = state_shapes(model, inst, rows)
     tex_free = None if inst.tex_free is None else inst.tex_free[rows]
     uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
     return template.symmetry.to_full(free), uv
@@ -494,6 +494,8 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
     )
     if model.ambient is not None:
         arrays["ambient"] = model.ambient.detach().cpu().numpy()
+    if inst.stretch is not None:
+        arrays["stretch"] = inst.stretch.cpu().numpy()
     atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
     write_template_json(out, template, frame)
     if write_instances:
@@ -538,7 +540,8 @@ def load_run_model(run_dir: str | Path, device="cpu"):
         basis, coef = t("basis"), t("coef")
         model = MorphableModel(mean=t("mean"), basis=basis, n_active=basis.shape[0], tex_mean=t("tex_mean"),
                                tex_basis=t("tex_basis"), ambient=t("ambient") if "ambient" in z.files else None)
-        inst = InstanceState(coef=coef, residual=t("residual"), tex_code=t("tex_code"))
+        inst = InstanceState(coef=coef, residual=t("residual"), tex_code=t("tex_code"),
+                             stretch=t("stretch") if "stretch" in z.files else None)
     if coef.dim() != 2 or coef.shape != (len(ids), basis.shape[0]):
         raise ValueError(f"{path}: coefficients {tuple(coef.shape)} for {len(ids)} ids and {basis.shape[0]} modes")
     return model, ids, inst
