@@ -17,8 +17,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
-__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "proportion_scales", "state_shapes", "fold_proportions",
-           "texture_logits", "instance_textures", "grow_basis", "smooth_modes", "split_gradient"]
+__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "proportion_scales", "with_proportions", "state_shapes",
+           "fold_proportions", "texture_logits", "instance_textures", "grow_basis", "smooth_modes", "split_gradient"]
 
 
 def split_gradient(own: torch.Tensor, shared: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -155,15 +155,18 @@ def instance_shapes(mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
         (B, P+L, 3) ``mean + coef @ basis + residual``, scaled per axis by ``exp(stretch - mean(stretch))``.
         Scaling the axes keeps a shape mirror-symmetric about x = 0.
     """
-    free = mean + torch.einsum("bm,mvc->bvc", coef, basis) + residual
-    if stretch is None:
-        return free
-    return free * proportion_scales(stretch)[:, None, :]
+    return with_proportions(mean + torch.einsum("bm,mvc->bvc", coef, basis) + residual, stretch)
 
 
 def proportion_scales(stretch: torch.Tensor) -> torch.Tensor:
     """(B, 3) per-axis factors of (B, 3) log scales with their uniform part removed: their product is 1."""
     return torch.exp(stretch - stretch.mean(-1, keepdim=True))
+
+
+def with_proportions(free: torch.Tensor, stretch: torch.Tensor | None) -> torch.Tensor:
+    """(B, P+L, 3) free vertices scaled along the template axes by :func:`proportion_scales` of (B, 3) ``stretch``
+    (unchanged when None)."""
+    return free if stretch is None else free * proportion_scales(stretch)[:, None, :]
 
 
 def state_shapes(model: MorphableModel, inst: InstanceState, rows: torch.Tensor | None = None) -> torch.Tensor:

@@ -6,8 +6,8 @@ Stages (docs/conventions.md#schedule; a classical optimiser in the style of Cash
    its mask's moments, then all hypotheses descend the silhouette loss of the template, coarse to fine.
 2. **Alternation**, per round and pass over the collection in mini-batches of instances:
    (a) every hypothesis descends its *own* loss ``w_mask L_mask,k + w_pixel L_pixel,k``;
-   (b) the instance's coefficients, residual and texture code descend the softmin-weighted expected loss
-       ``sum_k p_k L_k`` plus regularisers;
+   (b) the instance's coefficients, residual, texture code (and proportions) descend the softmin-weighted
+       expected loss ``sum_k p_k L_k`` plus regularisers;
    (c) the shared model (mean shape, shape basis, texture mean and basis) takes one step per mini-batch on the
        sum over the batch's instances (a stochastic step: several per pass, one per pass only when the whole
        collection fits in one batch).
@@ -50,7 +50,7 @@ from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          proportion_scales, smooth_modes, split_gradient, texture_logits)
+                          smooth_modes, split_gradient, texture_logits, with_proportions)
 from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
                               silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
@@ -349,10 +349,9 @@ class CollectionFitter:
             res_mix = split_gradient(res.detach(), res, w)
             shape = split_gradient(instance_shapes(model.mean.detach(), model.basis[:nA].detach(), flat, res.detach()),
                                    instance_shapes(model.mean, model.basis[:nA], flat.detach(), res), w)
-            free = shape
-            if stretch is not None:     # the instance's, like the residual: the softmin-weighted gradient
-                st = stretch.repeat_interleave(K, 0)
-                free = shape * proportion_scales(split_gradient(st.detach(), st, w[..., 0]))[:, None, :]
+            # the proportions are the instance's, like the residual: the softmin-weighted gradient
+            st = None if stretch is None else stretch.repeat_interleave(K, 0)
+            free = with_proportions(shape, None if st is None else split_gradient(st.detach(), st, w[..., 0]))
             mean_mix = split_gradient(model.mean.detach(), model.mean, w)
             verts = self.full_verts(free)                                       # (B K, V, 3)
             v_mix = verts.reshape(B, K, *verts.shape[1:])
@@ -375,7 +374,7 @@ class CollectionFitter:
         else:
             shape = instance_shapes(model.mean, model.basis[:nA], coef[:, :nA], residual)
             # the priors judge the deformation from the mean before the proportions, which they leave free
-            free = shape if stretch is None else shape * proportion_scales(stretch)[:, None, :]
+            free = with_proportions(shape, stretch)
             verts = self.full_verts(free)                                       # (B, V, 3)
             # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
             V = verts.shape[1]
