@@ -349,9 +349,11 @@ class CollectionFitter:
             res_mix = split_gradient(res.detach(), res, w)
             shape = split_gradient(instance_shapes(model.mean.detach(), model.basis[:nA].detach(), flat, res.detach()),
                                    instance_shapes(model.mean, model.basis[:nA], flat.detach(), res), w)
-            # the proportions are the instance's, like the residual: the softmin-weighted gradient
-            st = None if stretch is None else stretch.repeat_interleave(K, 0)
-            free = with_proportions(shape, None if st is None else split_gradient(st.detach(), st, w[..., 0]))
+            st_mix = None       # the proportions are the instance's, like the residual: the softmin-weighted gradient
+            if stretch is not None:
+                st = stretch.repeat_interleave(K, 0)
+                st_mix = split_gradient(st.detach(), st, w[..., 0])
+            free = with_proportions(shape, st_mix)
             mean_mix = split_gradient(model.mean.detach(), model.mean, w)
             verts = self.full_verts(free)                                       # (B K, V, 3)
             v_mix = verts.reshape(B, K, *verts.shape[1:])
