@@ -95,7 +95,8 @@ def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, came
                    pixel_loss=z.clone(), weights=torch.full((n, K), 1.0 / K, dtype=dt, device=dev),
                    poor_rounds=torch.zeros(n, K, dtype=torch.long, device=dev))
     if instances is None:
-        instances = InstanceState.zeros(n, model, free_texture=fitter.cfg.free_texture)
+        instances = InstanceState.zeros(n, model, free_texture=fitter.cfg.free_texture,
+                                        proportions=fitter.cfg.proportions)
     M = model.basis.shape[0]
     if instances.coef.shape != (n, M) or instances.tex_code.shape != (n, model.tex_basis.shape[0]) \
             or instances.residual.shape != (n, *model.mean.shape):
@@ -103,8 +104,19 @@ def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, came
                          f"{tuple(instances.tex_code.shape)} do not fit the model ({n} instances, {M} modes)")
     inst = InstanceState(coef=instances.coef.to(dt).to(dev).clone(), residual=instances.residual.to(dt).to(dev).clone(),
                          tex_code=instances.tex_code.to(dt).to(dev).clone(),
-                         tex_free=None if instances.tex_free is None else instances.tex_free.to(dt).to(dev).clone())
+                         tex_free=None if instances.tex_free is None else instances.tex_free.to(dt).to(dev).clone(),
+                         stretch=_proportions(instances, n, fitter.cfg.proportions, dt, dev))
     return FitState(round=0, model=model, instances=inst, multiplex=mp)
+
+
+def _proportions(instances: InstanceState, n: int, fitted: bool, dtype, device) -> torch.Tensor | None:
+    """(n, 3) the instances' proportions to refine when the fit has them (``FitConfig.proportions``): theirs when
+    given, else zeros (f predicts none: its residual carries them); None when the fit has none."""
+    if not fitted:
+        return None
+    if instances.stretch is not None:
+        return instances.stretch.to(dtype).to(device).clone()
+    return torch.zeros(n, 3, dtype=dtype, device=device)
 
 
 def test_time_config(base: FitConfig, **overrides) -> FitConfig:

@@ -491,6 +491,30 @@ def test_fit_state_from_cameras_round_trips_pixel_cameras(toy):
     assert float(rotation_error_deg(q[1], q[0])) > 1.0
 
 
+def test_fit_state_from_cameras_gives_test_time_fitting_the_fits_proportions(toy):
+    """A fit with ``proportions`` refines each new instance's too: from 1 (f predicts none; its residual carries
+    them) or from the ones given; a fit without them has none, given or not."""
+    from learn.warmstart import fit_state_from_cameras
+
+    fitter, model = toy["fitter"], toy["model"]
+    cams = [[toy["cams"][i]] for i in toy["train"]]
+    n, cfg = len(cams), fitter.cfg
+    try:
+        fitter.cfg = dataclasses.replace(cfg, proportions=False)
+        assert fit_state_from_cameras(fitter, model, cams).instances.stretch is None
+        fitter.cfg = dataclasses.replace(cfg, proportions=True)
+        st = fit_state_from_cameras(fitter, model, cams).instances.stretch
+        assert st is not None and st.shape == (n, 3) and not st.any()
+        given = InstanceState.zeros(n, model, proportions=True)
+        given.stretch[:] = torch.randn(n, 3, generator=torch.Generator().manual_seed(0))
+        st = fit_state_from_cameras(fitter, model, cams, given).instances.stretch
+        torch.testing.assert_close(st, given.stretch.to(st.dtype))
+        fitter.cfg = dataclasses.replace(cfg, proportions=False)
+        assert fit_state_from_cameras(fitter, model, cams, given).instances.stretch is None
+    finally:
+        fitter.cfg = cfg
+
+
 def test_refinement_multiplex_holds_the_prediction_its_twin_and_grid_cells(toy):
     """Zero rounds: the multiplex is exactly what refinement starts from."""
     from learn.warmstart import Refinement, refine_instances
