@@ -95,8 +95,7 @@ def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, came
                    pixel_loss=z.clone(), weights=torch.full((n, K), 1.0 / K, dtype=dt, device=dev),
                    poor_rounds=torch.zeros(n, K, dtype=torch.long, device=dev))
     if instances is None:
-        instances = InstanceState.zeros(n, model, free_texture=fitter.cfg.free_texture,
-                                        proportions=fitter.cfg.proportions)
+        instances = InstanceState.zeros(n, model, free_texture=fitter.cfg.free_texture)
     M = model.basis.shape[0]
     if instances.coef.shape != (n, M) or instances.tex_code.shape != (n, model.tex_basis.shape[0]) \
             or instances.residual.shape != (n, *model.mean.shape):
