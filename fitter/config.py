@@ -106,6 +106,12 @@ class FitConfig:
     # instance's own: the instance's codes are fitted under its current best camera and so favour it, whereas the
     # mean texture is learned from the whole collection and can tell two silhouette twins apart.
     category_texture_weights: bool = False
+    # Side checks (fitter.sides) at these fractions of the rounds: every winner is weighed against its front-back
+    # turn under the mean shape and a texture fitted afresh to the whole collection without codes. The fit's own
+    # texture agrees with each instance's early pick of side, a fresh one with no codes only with the majority's.
+    side_checks: tuple[float, ...] = (0.5, 0.75)
+    side_check_steps: int = 100          # Adam steps of the fresh texture
+    side_check_align_steps: int = 30     # Adam steps aligning each camera and rival to the mask under the mean shape
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)
     restart_collapse_deg: float = 10.0   # a hypothesis this close to a better one is re-seeded
@@ -197,6 +203,12 @@ class FitConfig:
     def n_cameras(self) -> int:
         return self.grid[0] * self.grid[1]
 
+    @property
+    def side_check_rounds(self) -> set[int]:
+        """The rounds at whose start a side check runs: ``side_checks``, fractions of ``rounds``, from the pruning
+        round on (before it the texture has barely been learned)."""
+        return {r for r in (round(f * self.rounds) for f in self.side_checks) if self.prune_round <= r < self.rounds}
+
     def render_settings(self, size: int) -> RenderSettings:
         """The fit's renders at ``size`` pixels: the blur scaled to stay fixed in pixels (:func:`blur_sigma`)."""
         return RenderSettings(size, blur_sigma(self.sigma, size), self.gamma, self.cull_backfaces)
@@ -223,7 +235,7 @@ class FitConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")
-        for key in ("uv_size", "grid", "init_sizes", "init_steps"):
+        for key in ("uv_size", "grid", "init_sizes", "init_steps", "side_checks"):
             if key in d and d[key] is not None:
                 d[key] = tuple(d[key])
         return cls(**d)

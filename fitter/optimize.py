@@ -55,6 +55,7 @@ from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offse
                               silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
+from fitter.sides import side_check
 from fitter.row_adam import RowAdam
 from fitter.state import FitState
 
@@ -132,6 +133,8 @@ class CollectionFitter:
         self.gt_q = None if gt_q is None else gt_q.to(self.device, self.dtype)
         if config.batch_order not in ("random", "stratified"):
             raise ValueError(f"batch_order must be 'random' or 'stratified', got {config.batch_order!r}")
+        if not all(0.0 < f < 1.0 for f in config.side_checks):
+            raise ValueError(f"side_checks are fractions of the rounds, each in (0, 1), got {config.side_checks}")
         self.n = len(data.ids)                      # instances held here (this rank's block)
         self.dist = dist if dist is not None and dist.world > 1 else None
         if self.dist is not None:
@@ -616,12 +619,17 @@ class CollectionFitter:
             size = self.round_size(s)
             self._set_learning_rates(s, cam_opt, inst_opt, shared_opt)
             flip = cfg.texture and cfg.flip_texture and s >= cfg.prune_round
+            swaps = []
+            if cfg.texture and not refit and r in cfg.side_check_rounds:
+                swaps = self._side_check(state, flip, cam_opt, inst_opt)
             stats = {}
             for p in _progress(range(cfg.passes_per_round), self.progress,
                                desc=f"round {r + 1}/{cfg.total_rounds} {size}px", leave=False):
                 stats = self._pass(state, size, flip, cfg.seed * 1_000_003 + r * 101 + p, cam_opt, inst_opt,
                                    shared_opt, weigh_pixels=s >= cfg.pixel_weights_round)
             info = {"refit": True, **stats} if refit else dict(stats)
+            if r in cfg.side_check_rounds and not refit:
+                info["side_swaps"] = swaps
             if s >= 1 and s % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = self._grow_basis(state)
             if cfg.restarts and not refit and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
@@ -650,6 +658,22 @@ class CollectionFitter:
         best = state.multiplex.best()
         _mark_final_best(state, best if self.dist is None else self.dist.gather_rows(best))
         return state
+
+    def _side_check(self, state: FitState, flip: bool, cam_opt, inst_opt) -> list[dict]:
+        """:func:`fitter.sides.side_check` at the coarse resolution; a swapping instance's optimiser moments are
+        reset with what they moved (its winner's camera and light, its shape and texture unknowns)."""
+        events = side_check(state, self.at_size(self.cfg.coarse_size), self.cfg, self.faces, self.texel_uv, self.sym,
+                            flip, dist=self.dist, offset=self.offset)
+        for e in events:
+            n = e["instance"] - self.offset
+            if not 0 <= n < self.n:
+                continue
+            rows, cols = torch.tensor([n]), torch.tensor([e["hypothesis"]])
+            for o in cam_opt.values():
+                o.reset(rows, cols)
+            for o in inst_opt.values():
+                o.reset(rows)
+        return events
 
     def start_refit(self, state: FitState) -> None:
         """The refit's start (``FitConfig.refit_rounds``): every instance keeps only its winning hypothesis (camera

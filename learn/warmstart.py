@@ -11,7 +11,8 @@ whose codes come from f and whose multiplex comes from g; this module builds one
 * :func:`fit_state_from_cameras` converts original-image pixel cameras into the NDC cameras of the fitter's crops
   (exact, :class:`deformable.cameras.CropTransform`) and stacks them with given instance codes.
 * :func:`test_time_config` / :func:`refine_config`: the learned model frozen (``freeze_shared``); refinement runs
-  the RUN's schedule cut short, without restarts (the prediction is the alternative they would search for).
+  the RUN's schedule cut short, without restarts or side checks (the prediction is the alternative they would
+  search for).
 * :func:`refine_instances`: the refinement itself; its multiplex mixes hypotheses around the prediction with the
   best cells of a mask-only grid initialisation.
 """
@@ -144,13 +145,14 @@ class Refinement:
 
 
 def refine_config(base: FitConfig, refinement: Refinement, **overrides) -> FitConfig:
-    """Refinement from predictions: the RUN's schedule cut to ``refinement.rounds``, model frozen, no restarts.
+    """Refinement from predictions: the RUN's schedule cut to ``refinement.rounds``, model frozen, no restarts and
+    no side checks (a short polish of the predictions, not a search).
 
     A refinement longer than the RUN's coarse stage keeps it (``hypotheses`` at the coarse resolution, pruned to
     the RUN's ``prune_to`` after ``prune_round`` rounds); a shorter one starts at the final resolution.
     """
     rounds = int(refinement.rounds)
-    kw = dict(freeze_shared=True, rounds=rounds, restarts=False,
+    kw = dict(freeze_shared=True, rounds=rounds, restarts=False, side_checks=(),
               prune_to=min(base.prune_to, int(refinement.hypotheses)),
               prune_round=base.prune_round if rounds > base.prune_round else 0)
     if refinement.passes is not None:

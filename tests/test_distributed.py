@@ -26,7 +26,8 @@ QUIET = dict(progress=False, report=False, evaluate=False, write_instances=False
 def small_config(**kw) -> FitConfig:
     cfg = FitConfig(init_sizes=(32,), init_steps=(12,), coarse_size=32, size=40, rounds=ROUNDS, prune_round=2,
                     passes_per_round=2, restart_every=1, restart_max_evals=20, restart_size=32, n_modes=2,
-                    initial_modes=1, grow_every=2, residual_round=1, restart_polish_steps=4)
+                    initial_modes=1, grow_every=2, residual_round=1, restart_polish_steps=4,
+                    side_checks=(0.75,), side_check_steps=20, side_check_align_steps=10)
     for k, v in kw.items():
         setattr(cfg, k, v)
     return cfg
@@ -88,6 +89,10 @@ def test_two_processes_follow_one(runs):
     la = [json.loads(x) for x in (one / "log.jsonl").read_text().splitlines()]
     lb = [json.loads(x) for x in (two / "log.jsonl").read_text().splitlines()]
     assert [e["K"] for e in la] == [e["K"] for e in lb] and la[-1]["K"] == 4
+    # the side check's texture is the whole collection's on every rank, so both make the same swaps
+    def swaps(log):
+        return [[(s["instance"], s["hypothesis"]) for s in e["side_swaps"]] for e in log if "side_swaps" in e]
+    assert swaps(la) == swaps(lb) and "side_swaps" in la[-1]
     assert abs(la[-1]["mask"] - lb[-1]["mask"]) < 1e-3 * la[-1]["mask"] + 1e-6
     za, zb = np.load(one / "model" / "model.npz"), np.load(two / "model" / "model.npz")
     assert za["basis"].shape == zb["basis"].shape == (2,) + za["mean"].shape  # the basis grew in both

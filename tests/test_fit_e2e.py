@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import rotation_error_deg
+from deformable.cameras import NDCCameras, rotation_error_deg
 from fitter.inputs.collection import read_cameras_json
 from fitter.config import FitConfig
 from fitter.run import fit_collection
@@ -69,9 +69,12 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("hypothesis_codes,proportions", [(False, False), (True, False), (False, True)])
-def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions):
-    cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes, proportions=proportions)
+@pytest.mark.parametrize("hypothesis_codes,proportions,side_check", [(False, False, ()), (True, False, ()),
+                                                                      (False, True, ()), (False, False, (0.8,))])
+def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions, side_check):
+    # the side check 0.8 falls on round 2 of 3, after the cut, and on none of the 2 rounds the "killed" run has
+    cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes, proportions=proportions,
+               side_checks=side_check)
     full = tmp_path / "full"
     fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
                    write_instances=False)
@@ -545,3 +548,49 @@ def test_proportions_recover_the_axis_scales_of_silhouettes_under_known_cameras(
     fitter.cfg = dataclasses.replace(cfg, w_mask=0.0, w_glap=0.0)
     obj = fitter._batch_objective(state, rows, 48, False, False, None)
     assert float(obj.total.detach()) < 1e-5 and float(found.abs().max()) > 0.1      # (only the norms' epsilon)
+
+
+@pytest.mark.slow
+def test_side_check_turns_back_the_turned_winners_and_leaves_the_others(collection):
+    """20 synthetic birds at their true cameras, 4 of them turned front to back, with codes that fit nothing: the
+    check swaps exactly those 4 back (from 180 degrees off to within the alignment's precision: 30 steps on the mask
+    of the template at 32 px, 4 to 25 degrees measured), resets only their codes, and
+    leaves every other instance's camera and codes as they were."""
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.multiplex import Multiplex, moment_matched_scale_translation
+    from fitter.optimize import CollectionFitter
+    from fitter.run import ground_truth_quats
+    from fitter.sides import front_back_turn, side_check
+
+    col = load_collection(collection)
+    cfg = small_config()
+    data, _ = prepare(col, col.subset("all"), size=32, padding=cfg.padding, progress=False)
+    gt = ground_truth_quats(col, list(data.ids), cfg.template_frame)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    N, turned = len(data.ids), [1, 6, 11, 16]
+    q = gt.clone()
+    q[turned] = front_back_turn(NDCCameras(torch.ones(4), torch.zeros(4, 2), gt[turned])).q
+    s, t = moment_matched_scale_translation(fitter.full_verts(state.model.mean), fitter.faces, gt, data.masks,
+                                            image_size=32)
+    rows = torch.arange(N)
+    state.multiplex = Multiplex.from_cameras(NDCCameras(s[rows, rows][:, None], t[rows, rows][:, None], q[:, None]))
+    g = torch.Generator().manual_seed(1)
+    state.instances.coef.copy_(0.05 * torch.randn(state.instances.coef.shape, generator=g))
+    state.instances.tex_code.copy_(torch.randn(state.instances.tex_code.shape, generator=g))
+    before = {name: x.clone() for name, x in state.instances.tensors().items()}
+    q_before = state.multiplex.q.clone()
+
+    events = side_check(state, fitter.at_size(32), cfg, fitter.faces, fitter.texel_uv, fitter.sym, flip=True)
+
+    assert sorted(e["instance"] for e in events) == turned, events
+    assert all(e["objective_turn"] < e["objective_winner"] for e in events)
+    err = rotation_error_deg(state.multiplex.q[:, 0], gt)
+    assert err[turned].max() < 30.0, err[turned]
+    kept = [n for n in range(N) if n not in turned]
+    assert torch.equal(state.multiplex.q[kept], q_before[kept])
+    for name, x in state.instances.tensors().items():
+        assert torch.equal(x[kept], before[name][kept]), name
+        assert not x[turned].any(), name

@@ -4,12 +4,13 @@ import math
 import numpy as np
 import torch
 
-from deformable.cameras import quat_from_axis_angle, rotation_error_deg
+from deformable.cameras import NDCCameras, quat_from_axis_angle, rotation_error_deg
 from fitter.losses import mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, fold_proportions, grow_basis, instance_shapes,
                           proportion_scales, split_gradient, state_shapes)
 from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
 from fitter.row_adam import RowAdam
+from fitter.sides import front_back_turn
 
 
 def test_softmin_weights_follow_spec_normalisation():
@@ -288,3 +289,16 @@ def test_silhouette_matched_cameras_recover_the_roll_scale_and_translation_of_a_
     assert torch.allclose(t[rows, k], t_true, atol=0.03)
     # without the roll search the same views are 30 to 60 degrees off
     assert float(rotation_error_deg(q[k], q_true).min()) > 29.0
+
+
+def test_front_back_turn_is_a_half_turn_about_up_and_its_own_inverse():
+    q = torch.nn.functional.normalize(torch.randn(5, 4, generator=torch.Generator().manual_seed(0)), dim=-1)
+    cams = NDCCameras(torch.rand(5) + 0.5, torch.randn(5, 2), q)
+    turned = front_back_turn(cams)
+    assert torch.allclose(rotation_error_deg(turned.q, q), torch.full((5,), 180.0), atol=1e-3)
+    assert torch.allclose(rotation_error_deg(front_back_turn(turned).q, q), torch.zeros(5), atol=1e-2)
+    # the object's up axis (z) is seen where it was, its forward axis (-y) where its back was
+    R, Rt = cams.rotations(), turned.rotations()
+    z, y = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([0.0, 1.0, 0.0])
+    assert torch.allclose(Rt @ z, R @ z, atol=1e-5) and torch.allclose(Rt @ y, -(R @ y), atol=1e-5)
+    assert torch.equal(turned.s, cams.s) and torch.equal(turned.t, cams.t)
