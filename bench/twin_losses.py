@@ -25,13 +25,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deformable.cameras import NDCCameras, quat_mul, rotation_error_deg  # noqa: E402
+from deformable.cameras import NDCCameras, rotation_error_deg  # noqa: E402
 from deformable.shading import Lighting, texel_normals  # noqa: E402
 from deformable.uv import face_texel_uv, sample_face_textures  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss  # noqa: E402
 from fitter.model import instance_textures, state_shapes  # noqa: E402
 from fitter.multiplex import render_hypotheses  # noqa: E402
+from fitter.sides import front_back_turn  # noqa: E402
 from bench.suite_run import load_suite_run  # noqa: E402
 
 TERMS = ("mask", "l1", "ssim", "l1_flip", "ssim_flip", "pixel")
@@ -57,10 +58,7 @@ def loss_terms(cfg: FitConfig, verts, faces, cams: NDCCameras, face_tex, data, s
 def partner(cams: NDCCameras, pair: str) -> NDCCameras:
     """The cameras' depth-reversed twins (``pair="twin"``) or front-back turns (``"front_back"``: ``R Rz(180)``, a
     half-turn about cmfit's up axis z before the camera's rotation)."""
-    if pair == "twin":
-        return cams.depth_reversed()
-    half_turn_z = cams.q.new_tensor([0.0, 0.0, 0.0, 1.0]).expand_as(cams.q)
-    return NDCCameras(cams.s, cams.t, quat_mul(cams.q, half_turn_z))
+    return cams.depth_reversed() if pair == "twin" else front_back_turn(cams)
 
 
 @torch.no_grad()
