@@ -621,6 +621,8 @@ class CollectionFitter:
             flip = cfg.texture and cfg.flip_texture and s >= cfg.prune_round
             swaps = []
             if cfg.texture and not refit and r in cfg.side_check_rounds:
+                log.info("round %s: side check of %d instances (a fresh texture, then every winner against its "
+                         "turn)", r, self.n_global)
                 swaps = self._side_check(state, flip, cam_opt, inst_opt)
             stats = {}
             for p in _progress(range(cfg.passes_per_round), self.progress,
