@@ -16,7 +16,8 @@ from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, qua
 from deformable.rasterizer import RenderSettings, soft_rasterize
 from deformable.shading import Lighting, lambertian_shading, mirror_lights, texel_normals
 from deformable.texels import texels_per_edge
-from fitter.inputs.preprocess import image_moments, moment_frame_samples
+from fitter.inputs.preprocess import PreparedBatch, image_moments, moment_frame_samples
+from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 
 __all__ = [
     "Multiplex",
@@ -290,6 +291,35 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
     alpha = out.alpha.reshape(B, K, S, S)
     rgb = None if out.rgb is None else out.rgb.reshape(B, K, S, S, -1)
     return alpha, rgb
+
+
+def hypothesis_losses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, settings: RenderSettings,
+                      face_textures: torch.Tensor | None, data: PreparedBatch, rows: torch.Tensor, w_ssim: float,
+                      flip: bool, lighting: Lighting | None = None):
+    """The fit's per-hypothesis mask and pixel losses (docs/conventions.md#losses) of every instance ``rows`` of
+    ``data`` under each of its hypotheses.
+
+    Args:
+        verts, faces, cameras, settings, face_textures, lighting: as :func:`render_hypotheses`; cameras (B, K).
+        data: the crops at ``settings.image_size``; rows: (B,) the rendered instances' rows of it.
+        w_ssim: the SSIM term's weight in the pixel loss.
+        flip: average in the flip-camera pixel loss (docs/conventions.md#reflection).
+    Returns:
+        mask loss (B, K), pixel loss (B, K) (zeros without textures) and the silhouettes (B, K, S, S).
+    """
+    alpha, rgb = render_hypotheses(verts, faces, cameras, settings, face_textures, lighting=lighting)
+    masks, dts = data.masks[rows, None], data.dts[rows, None]
+    lm = mask_loss(alpha, masks, dts)
+    if face_textures is None:
+        return lm, torch.zeros_like(lm), alpha
+    images = data.images[rows].permute(0, 2, 3, 1)[:, None]                    # (B, 1, S, S, 3)
+    lp = pixel_l1_loss(rgb, images, masks) + w_ssim * ssim_loss(rgb, images, masks)
+    if flip:
+        _, rgb_f = render_hypotheses(verts, faces, cameras, settings, face_textures, flip=True, lighting=lighting)
+        images_f, masks_f = images.flip(-2), masks.flip(-1)
+        lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + w_ssim * ssim_loss(rgb_f, images_f, masks_f)
+        lp = 0.5 * (lp + lp_f)
+    return lm, lp, alpha
 
 
 @torch.no_grad()

@@ -48,11 +48,11 @@ from deformable.shading import Lighting, SurfaceNormals
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
-from fitter.losses import deformation_loss, laplacian_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
+from fitter.losses import deformation_loss, laplacian_loss, mask_loss, soft_iou
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes, split_gradient, texture_logits, with_proportions)
-from fitter.multiplex import (Multiplex, moment_matched_scale_translation, offset_cameras, render_hypotheses,
-                              silhouette_matched_cameras, softmin_weights, zero_offsets)
+from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
+                              render_hypotheses, silhouette_matched_cameras, softmin_weights, zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
 from fitter.sides import side_check
@@ -516,21 +516,8 @@ class CollectionFitter:
             verts: (B, K, V, 3); cameras: (B, K); face_tex: (B, K, F, T*T, 3) or None;
             lighting: the hypotheses' lights and the instances' normals (shaded renders) or None.
         """
-        cfg = self.cfg
-        settings = cfg.render_settings(size)
-        alpha, rgb = render_hypotheses(verts, self.faces, cameras, settings, face_tex, lighting=lighting)
-        masks, dts = d.masks[rows, None], d.dts[rows, None]
-        lm = mask_loss(alpha, masks, dts)
-        if face_tex is None:
-            return lm, torch.zeros_like(lm), alpha
-        images = d.images[rows].permute(0, 2, 3, 1)[:, None]                       # (B, 1, S, S, 3)
-        lp = pixel_l1_loss(rgb, images, masks) + cfg.w_ssim * ssim_loss(rgb, images, masks)
-        if flip:
-            _, rgb_f = render_hypotheses(verts, self.faces, cameras, settings, face_tex, flip=True, lighting=lighting)
-            images_f, masks_f = images.flip(-2), masks.flip(-1)
-            lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + cfg.w_ssim * ssim_loss(rgb_f, images_f, masks_f)
-            lp = 0.5 * (lp + lp_f)
-        return lm, lp, alpha
+        return hypothesis_losses(verts, self.faces, cameras, self.cfg.render_settings(size), face_tex, d, rows,
+                                 self.cfg.w_ssim, flip, lighting)
 
     def _instance_regularisers(self, verts, free, coef, residual, code, model: MorphableModel,
                                mean: torch.Tensor | None = None) -> torch.Tensor:
@@ -619,8 +606,8 @@ class CollectionFitter:
             size = self.round_size(s)
             self._set_learning_rates(s, cam_opt, inst_opt, shared_opt)
             flip = cfg.texture and cfg.flip_texture and s >= cfg.prune_round
-            swaps = []
-            if cfg.texture and not refit and r in cfg.side_check_rounds:
+            side_check_now = cfg.texture and not refit and r in cfg.side_check_rounds
+            if side_check_now:
                 log.info("round %s: side check of %d instances (a fresh texture, then every winner against its "
                          "turn)", r, self.n_global)
                 swaps = self._side_check(state, flip, cam_opt, inst_opt)
@@ -630,7 +617,7 @@ class CollectionFitter:
                 stats = self._pass(state, size, flip, cfg.seed * 1_000_003 + r * 101 + p, cam_opt, inst_opt,
                                    shared_opt, weigh_pixels=s >= cfg.pixel_weights_round)
             info = {"refit": True, **stats} if refit else dict(stats)
-            if r in cfg.side_check_rounds and not refit:
+            if side_check_now:
                 info["side_swaps"] = swaps
             if s >= 1 and s % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = self._grow_basis(state)

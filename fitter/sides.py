@@ -26,9 +26,9 @@ from deformable.uv import sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.inputs.preprocess import PreparedBatch
-from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
+from fitter.losses import mask_loss
 from fitter.model import state_shapes
-from fitter.multiplex import offset_cameras, render_hypotheses, zero_offsets
+from fitter.multiplex import hypothesis_losses, offset_cameras, render_hypotheses, zero_offsets
 from fitter.state import FitState
 
 __all__ = ["front_back_turn", "collection_texture", "align_to_masks", "side_check"]
@@ -41,29 +41,15 @@ def front_back_turn(cameras: NDCCameras) -> NDCCameras:
     return NDCCameras(cameras.s, cameras.t, quat_mul(cameras.q, half_turn))
 
 
-def _pixel_loss(rgb, rgb_flip, images, masks, w_ssim: float) -> torch.Tensor:
-    """(B, C) the fit's pixel loss of renders (B, C, S, S, 3) and their flip-camera renders, averaged."""
-    loss = pixel_l1_loss(rgb, images, masks) + w_ssim * ssim_loss(rgb, images, masks)
-    if rgb_flip is None:
-        return loss
-    im_f, m_f = images.flip(-2), masks.flip(-1)
-    return 0.5 * (loss + pixel_l1_loss(rgb_flip, im_f, m_f) + w_ssim * ssim_loss(rgb_flip, im_f, m_f))
-
-
-def _textured_losses(verts, faces, cams: NDCCameras, logits, light, data: PreparedBatch, cfg: FitConfig,
+def _textured_losses(verts, faces, cams: NDCCameras, logits, light, data: PreparedBatch, rows, cfg: FitConfig,
                      texel_uv, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, C) mask and pixel losses of shapes (B, V, 3) under cameras (B, C) with one UV texture of logits
-    (3, H, W), shaded by lights (B, C, 3) when the fit shades."""
-    B = verts.shape[0]
-    face_tex = sample_face_textures(torch.sigmoid(logits).expand(B, *logits.shape), texel_uv)
+    """(B, C) the fit's mask and pixel losses of the instances ``rows`` of ``data`` with shapes (B, V, 3) under
+    cameras (B, C) and one UV texture of logits (3, H, W), shaded by lights (B, C, 3) when the fit shades."""
+    face_tex = sample_face_textures(torch.sigmoid(logits).expand(verts.shape[0], *logits.shape), texel_uv)
     lighting = Lighting(light, texel_normals(verts, faces, cfg.texels)) if cfg.shading else None
-    settings = cfg.render_settings(data.size)
-    alpha, rgb = render_hypotheses(verts, faces, cams, settings, face_tex, lighting=lighting)
-    rgb_f = None
-    if flip:
-        _, rgb_f = render_hypotheses(verts, faces, cams, settings, face_tex, flip=True, lighting=lighting)
-    images, masks = data.images.permute(0, 2, 3, 1)[:, None], data.masks[:, None]
-    return (mask_loss(alpha, masks, data.dts[:, None]), _pixel_loss(rgb, rgb_f, images, masks, cfg.w_ssim))
+    mask, pixel, _ = hypothesis_losses(verts, faces, cams, cfg.render_settings(data.size), face_tex, data, rows,
+                                       cfg.w_ssim, flip, lighting)
+    return mask, pixel
 
 
 def _chunks(n: int, per_chunk: int) -> list[torch.Tensor]:
@@ -94,8 +80,8 @@ def collection_texture(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCam
         for _ in range(steps):
             opt.zero_grad()
             for rows in chunks:
-                _, loss = _textured_losses(verts[rows], faces, cams[rows], logits, light[rows, None],
-                                           data.select(rows), cfg, texel_uv, flip)
+                _, loss = _textured_losses(verts[rows], faces, cams[rows], logits, light[rows, None], data, rows,
+                                           cfg, texel_uv, flip)
                 (loss.sum() / n_global).backward()
             if dist is not None:
                 dist.all_reduce_(logits.grad)
@@ -155,8 +141,8 @@ def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torc
     cams = align_to_masks(mean, faces, pair, data, cfg, cfg.side_check_align_steps)
     objective = []
     for r in _chunks(N, cfg.batch_renders // 2):
-        mask, pixel = _textured_losses(mean[r], faces, cams[r], logits, light[r, None].expand(-1, 2, -1),
-                                       data.select(r), cfg, texel_uv, flip)
+        mask, pixel = _textured_losses(mean[r], faces, cams[r], logits, light[r, None].expand(-1, 2, -1), data, r,
+                                       cfg, texel_uv, flip)
         objective.append(cfg.w_mask * mask + cfg.w_pixel * pixel)
     objective = torch.cat(objective)                                          # (N, 2): winner, turn
     events = []
