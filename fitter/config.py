@@ -110,7 +110,7 @@ class FitConfig:
     # turn under the mean shape and a texture fitted afresh to the whole collection without codes. The fit's own
     # texture agrees with each instance's early pick of side, a fresh one with no codes only with the majority's.
     side_checks: tuple[float, ...] = (0.5, 0.75)
-    side_check_steps: int = 100          # Adam steps of the fresh texture
+    side_check_steps: int = 40           # Adam steps of the fresh texture; 100 made the same swaps at 2.5x the cost
     side_check_align_steps: int = 30     # Adam steps aligning each camera and rival to the mask under the mean shape
     restarts: bool = True
     freeze_shared: bool = False          # test-time fitting: mean shape and bases stay fixed (learned model)

@@ -26,10 +26,9 @@ from deformable.uv import sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.inputs.preprocess import PreparedBatch
-from fitter.losses import mask_loss, pixel_l1_loss, ssim_loss
 from fitter.model import instance_textures, state_shapes
-from fitter.multiplex import (Multiplex, moment_matched_scale_translation, normalised_losses, offset_cameras,
-                              render_hypotheses, zero_offsets)
+from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, normalised_losses,
+                              offset_cameras, zero_offsets)
 from fitter.state import FitState
 
 __all__ = ["restart_candidates", "restart_hypotheses"]
@@ -117,17 +116,14 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
             normals = texel_normals(verts, faces, texels_per_edge(face_tex.shape[2]))
             lighting = Lighting(model.lights(mp.light[n:n + 1, b:b + 1]), normals)
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
-        mask, dt, image = data.masks[n], data.dts[n], data.images[n].permute(1, 2, 0)
+        mask = data.masks[n]
 
         def search_loss_tensor(cam: NDCCameras) -> torch.Tensor:
-            """w_mask L_mask + w_pixel L_pixel of one camera, batch shape (1, 1)."""
-            alpha, rgb = render_hypotheses(verts, faces, cam, settings, face_tex, lighting=lighting)
-            lm = mask_loss(alpha[0, 0], mask, dt)
-            val = cfg.w_mask * lm
-            if rgb is not None:
-                lp = pixel_l1_loss(rgb[0, 0], image, mask) + cfg.w_ssim * ssim_loss(rgb[0, 0], image, mask)
-                val = val + cfg.w_pixel * lp
-            return val
+            """w_mask L_mask + w_pixel L_pixel of one camera (1, 1), as a scalar: the fit's losses without the
+            flip term, which would double the search's renders (it compares like with like)."""
+            lm, lp, _ = hypothesis_losses(verts, faces, cam, settings, face_tex, data, rows, cfg.w_ssim, False,
+                                          lighting)
+            return (cfg.w_mask * lm + cfg.w_pixel * lp)[0, 0]
 
         def search_loss(cam: NDCCameras) -> float:
             return float(search_loss_tensor(cam))

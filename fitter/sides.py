@@ -31,7 +31,7 @@ from fitter.model import state_shapes
 from fitter.multiplex import hypothesis_losses, offset_cameras, render_hypotheses, zero_offsets
 from fitter.state import FitState
 
-__all__ = ["front_back_turn", "collection_texture", "align_to_masks", "side_check"]
+__all__ = ["front_back_turn", "collection_texture", "align_to_masks", "side_objectives", "side_check"]
 
 
 def front_back_turn(cameras: NDCCameras) -> NDCCameras:
@@ -111,25 +111,22 @@ def align_to_masks(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras
 
 
 @torch.no_grad()
-def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torch.Tensor, texel_uv: torch.Tensor,
-               symmetry: Symmetry, flip: bool, dist: DistContext | None = None, offset: int = 0) -> list[dict]:
-    """Weigh every instance's winner against its front-back turn and swap where the turn wins (module doc).
-
-    ``state`` is changed in place: a swapping instance's winning hypothesis becomes the turn's camera (aligned
-    under the mean shape, with the winner's light), and its shape coefficients, residual, proportions and texture
-    codes (and its hypothesis's own codes) are reset to the mean's.
+def side_objectives(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torch.Tensor,
+                    texel_uv: torch.Tensor, symmetry: Symmetry, flip: bool,
+                    dist: DistContext | None = None) -> tuple[NDCCameras, torch.Tensor]:
+    """Every instance's winner and its front-back turn, aligned to the mask under the mean shape, and the fit's
+    objective of each under a texture fitted afresh (module doc); ``state`` is not changed.
 
     Args:
         data: the instances' crops at the check's resolution (this rank's block).
         faces: (F, 3); texel_uv: (F, T*T, 2); symmetry: the template's mirror pairs.
         flip: score with the flip-camera loss as well (the fit's rounds after pruning).
-        dist, offset: a distributed fit's context and this rank's first global instance.
+        dist: a distributed fit's context (the texture is fitted to every rank's instances).
     Returns:
-        one event per swap: the global instance, the hypothesis replaced and the two objectives.
+        the aligned cameras (N, 2) and ``w_mask`` mask + ``w_pixel`` pixel loss (N, 2): the winner's, the turn's.
     """
     mp, model, inst = state.multiplex, state.model, state.instances
-    N = mp.n
-    rows, b = torch.arange(N, device=mp.q.device), mp.best()
+    rows, b = torch.arange(mp.n, device=mp.q.device), mp.best()
     winners = mp.best_cameras()
     light = model.lights(mp.light[rows, b])                                   # (N, 3)
     own = symmetry.to_full(state_shapes(model, inst))                         # (N, V, 3)
@@ -140,11 +137,32 @@ def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torc
     pair = NDCCameras.cat([winners[:, None], front_back_turn(winners)[:, None]], dim=1)     # (N, 2)
     cams = align_to_masks(mean, faces, pair, data, cfg, cfg.side_check_align_steps)
     objective = []
-    for r in _chunks(N, cfg.batch_renders // 2):
+    for r in _chunks(mp.n, cfg.batch_renders // 2):
         mask, pixel = _textured_losses(mean[r], faces, cams[r], logits, light[r, None].expand(-1, 2, -1), data, r,
                                        cfg, texel_uv, flip)
         objective.append(cfg.w_mask * mask + cfg.w_pixel * pixel)
-    objective = torch.cat(objective)                                          # (N, 2): winner, turn
+    return cams, torch.cat(objective)
+
+
+@torch.no_grad()
+def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torch.Tensor, texel_uv: torch.Tensor,
+               symmetry: Symmetry, flip: bool, dist: DistContext | None = None, offset: int = 0) -> list[dict]:
+    """Weigh every instance's winner against its front-back turn (:func:`side_objectives`) and swap where the
+    turn wins.
+
+    ``state`` is changed in place: a swapping instance's winning hypothesis becomes the turn's camera (aligned
+    under the mean shape, with the winner's light), and its shape coefficients, residual, proportions and texture
+    codes (and its hypothesis's own codes) are reset to the mean's.
+
+    Args:
+        data, faces, texel_uv, symmetry, flip, dist: as :func:`side_objectives`.
+        offset: this rank's first global instance.
+    Returns:
+        one event per swap: the global instance, the hypothesis replaced and the two objectives.
+    """
+    mp, model, inst = state.multiplex, state.model, state.instances
+    b = mp.best()
+    cams, objective = side_objectives(state, data, cfg, faces, texel_uv, symmetry, flip, dist)
     events = []
     for n in torch.nonzero(objective[:, 1] < objective[:, 0]).flatten().tolist():
         k = int(b[n])

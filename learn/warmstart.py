@@ -102,6 +102,9 @@ def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, came
             or instances.residual.shape != (n, *model.mean.shape):
         raise ValueError(f"instance codes {tuple(instances.coef.shape)}, {tuple(instances.residual.shape)}, "
                          f"{tuple(instances.tex_code.shape)} do not fit the model ({n} instances, {M} modes)")
+    if instances.stretch is not None and instances.stretch.shape != (n, 3):
+        raise ValueError(f"instance proportions {tuple(instances.stretch.shape)}: expected ({n}, 3), one log factor "
+                         "per template axis")
     inst = InstanceState(coef=instances.coef.to(dt).to(dev).clone(), residual=instances.residual.to(dt).to(dev).clone(),
                          tex_code=instances.tex_code.to(dt).to(dev).clone(),
                          tex_free=None if instances.tex_free is None else instances.tex_free.to(dt).to(dev).clone(),

@@ -509,6 +509,9 @@ def test_fit_state_from_cameras_gives_test_time_fitting_the_fits_proportions(toy
         given.stretch[:] = torch.randn(n, 3, generator=torch.Generator().manual_seed(0))
         st = fit_state_from_cameras(fitter, model, cams, given).instances.stretch
         torch.testing.assert_close(st, given.stretch.to(st.dtype))
+        wrong = dataclasses.replace(given, stretch=given.stretch[:, :2])
+        with pytest.raises(ValueError, match=r"proportions \(%d, 2\)" % n):
+            fit_state_from_cameras(fitter, model, cams, wrong)
         fitter.cfg = dataclasses.replace(cfg, proportions=False)
         assert fit_state_from_cameras(fitter, model, cams, given).instances.stretch is None
     finally:
