@@ -41,12 +41,13 @@ def front_back_turn(cameras: NDCCameras) -> NDCCameras:
     return NDCCameras(cameras.s, cameras.t, quat_mul(cameras.q, half_turn))
 
 
-def _textured_losses(verts, faces, cams: NDCCameras, logits, light, data: PreparedBatch, rows, cfg: FitConfig,
-                     texel_uv, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def _textured_losses(verts, faces, cams: NDCCameras, logits, light, normals, data: PreparedBatch, rows,
+                     cfg: FitConfig, texel_uv, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, C) the fit's mask and pixel losses of the instances ``rows`` of ``data`` with shapes (B, V, 3) under
-    cameras (B, C) and one UV texture of logits (3, H, W), shaded by lights (B, C, 3) when the fit shades."""
+    cameras (B, C) and one UV texture of logits (3, H, W), shaded by lights (B, C, 3) on the shapes' texel
+    normals (B, F, T*T, 3) when the fit shades (``normals`` None otherwise)."""
     face_tex = sample_face_textures(torch.sigmoid(logits).expand(verts.shape[0], *logits.shape), texel_uv)
-    lighting = Lighting(light, texel_normals(verts, faces, cfg.texels)) if cfg.shading else None
+    lighting = None if normals is None else Lighting(light, normals)
     mask, pixel, _ = hypothesis_losses(verts, faces, cams, cfg.render_settings(data.size), face_tex, data, rows,
                                        cfg.w_ssim, flip, lighting)
     return mask, pixel
@@ -54,6 +55,11 @@ def _textured_losses(verts, faces, cams: NDCCameras, logits, light, data: Prepar
 
 def _chunks(n: int, per_chunk: int) -> list[torch.Tensor]:
     return list(torch.arange(n).split(max(1, per_chunk)))
+
+
+def _normals(verts: torch.Tensor, faces: torch.Tensor, cfg: FitConfig) -> torch.Tensor | None:
+    """(N, F, T*T, 3) the texel normals of shapes (N, V, 3) when the fit shades, else None."""
+    return texel_normals(verts, faces, cfg.texels) if cfg.shading else None
 
 
 def collection_texture(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, light: torch.Tensor,
@@ -76,12 +82,14 @@ def collection_texture(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCam
     n_global = verts.shape[0] if dist is None else dist.n_global
     chunks = _chunks(verts.shape[0], cfg.batch_renders // 2)
     cams = cameras[:, None]
+    normals = _normals(verts, faces, cfg)                      # the shapes are fixed: their normals once
     with torch.enable_grad():
         for _ in range(steps):
             opt.zero_grad()
             for rows in chunks:
-                _, loss = _textured_losses(verts[rows], faces, cams[rows], logits, light[rows, None], data, rows,
-                                           cfg, texel_uv, flip)
+                _, loss = _textured_losses(verts[rows], faces, cams[rows], logits, light[rows, None],
+                                           None if normals is None else normals[rows], data, rows, cfg, texel_uv,
+                                           flip)
                 (loss.sum() / n_global).backward()
             if dist is not None:
                 dist.all_reduce_(logits.grad)
@@ -136,10 +144,11 @@ def side_objectives(state: FitState, data: PreparedBatch, cfg: FitConfig, faces:
                                 dist)
     pair = NDCCameras.cat([winners[:, None], front_back_turn(winners)[:, None]], dim=1)     # (N, 2)
     cams = align_to_masks(mean, faces, pair, data, cfg, cfg.side_check_align_steps)
+    normals = _normals(mean, faces, cfg)
     objective = []
     for r in _chunks(mp.n, cfg.batch_renders // 2):
-        mask, pixel = _textured_losses(mean[r], faces, cams[r], logits, light[r, None].expand(-1, 2, -1), data, r,
-                                       cfg, texel_uv, flip)
+        mask, pixel = _textured_losses(mean[r], faces, cams[r], logits, light[r, None].expand(-1, 2, -1),
+                                       None if normals is None else normals[r], data, r, cfg, texel_uv, flip)
         objective.append(cfg.w_mask * mask + cfg.w_pixel * pixel)
     return cams, torch.cat(objective)
 
