@@ -25,14 +25,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.suite_run import load_run  # noqa: E402
 from deformable.cameras import rotation_error_deg  # noqa: E402
-from deformable.template import load_template  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
-from fitter.inputs.collection import load_collection  # noqa: E402
-from fitter.inputs.preprocess import prepare  # noqa: E402
 from fitter.optimize import CollectionFitter  # noqa: E402
-from fitter.results.outputs import fit_fingerprint, load_checkpoint  # noqa: E402
-from fitter.run import default_split, ground_truth_quats  # noqa: E402
 from fitter.sides import front_back_turn, side_objectives  # noqa: E402
 
 
@@ -47,18 +43,10 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
 
-    base = json.loads((args.run / "config.json").read_text())
-    cfg = FitConfig.from_json(base)
-    col = load_collection(args.collection)
-    ids = col.subset(default_split(col, None))
-    template = args.template or col.template_path
-    tmpl = load_template(template, subdivisions=cfg.template_subdivisions, max_verts=cfg.template_max_verts,
-                         frame=cfg.template_frame)
-    data, _ = prepare(col, ids, size=cfg.size, padding=cfg.padding, progress=False)
-    ids = list(data.ids)
-    gt = ground_truth_quats(col, ids, cfg.template_frame)
-    fitter = CollectionFitter(tmpl, data, cfg, progress=False, gt_q=gt)
-    state = load_checkpoint(args.checkpoint, cfg, ids, fingerprint=fit_fingerprint(cfg, ids, template))
+    run = load_run(args.collection, args.run, args.checkpoint, args.template)
+    cfg, state, ids, gt = run.cfg, run.state, run.ids, run.gt_q
+    base = cfg.to_json()
+    fitter = CollectionFitter(run.template, run.data, cfg, progress=False, gt_q=gt)
     flip = cfg.texture and cfg.flip_texture and state.round >= cfg.prune_round
     print(f"{args.checkpoint}: the state at the start of round {state.round} ({len(ids)} instances)")
     winners = state.multiplex.best_cameras()
