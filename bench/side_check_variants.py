@@ -29,7 +29,7 @@ from bench.suite_run import load_run  # noqa: E402
 from deformable.cameras import rotation_error_deg  # noqa: E402
 from fitter.config import FitConfig  # noqa: E402
 from fitter.optimize import CollectionFitter  # noqa: E402
-from fitter.sides import front_back_turn, side_objectives  # noqa: E402
+from fitter.sides import front_back_turn, side_objectives, turn_wins  # noqa: E402
 
 
 def main() -> None:
@@ -47,7 +47,7 @@ def main() -> None:
     cfg, state, ids, gt = run.cfg, run.state, run.ids, run.gt_q
     base = cfg.to_json()
     fitter = CollectionFitter(run.template, run.data, cfg, progress=False, gt_q=gt)
-    flip = cfg.texture and cfg.flip_texture and state.round >= cfg.prune_round
+    flip = cfg.flips_texture(state.round)         # checks never run in the refit, so this is the schedule round
     print(f"{args.checkpoint}: the state at the start of round {state.round} ({len(ids)} instances)")
     winners = state.multiplex.best_cameras()
     err = None if gt is None else (rotation_error_deg(winners.q, gt), rotation_error_deg(front_back_turn(winners).q, gt))
@@ -60,8 +60,7 @@ def main() -> None:
         _, objective = side_objectives(state, fitter.at_size(vcfg.coarse_size), vcfg, fitter.faces, fitter.texel_uv,
                                        fitter.sym, flip)
         seconds = time.time() - t0
-        margin = 1.0 - objective[:, 1] / objective[:, 0]
-        swaps = torch.nonzero(margin > 0).flatten().tolist()
+        swaps = torch.nonzero(turn_wins(objective)).flatten().tolist()
         where = [ids[n] if err is None else f"{ids[n]} ({err[0][n]:.0f} -> {err[1][n]:.0f} deg)" for n in swaps]
         print(f"{name}: {len(swaps)} swaps in {seconds:.1f} s: " + (", ".join(where) or "none"))
         result["variants"][name] = {"fields": fields, "seconds": seconds, "swaps": swaps,

@@ -209,6 +209,11 @@ class FitConfig:
         round on (before it the texture has barely been learned)."""
         return {r for r in (round(f * self.rounds) for f in self.side_checks) if self.prune_round <= r < self.rounds}
 
+    def flips_texture(self, schedule_round: int) -> bool:
+        """Whether the losses of ``schedule_round`` (a round within its schedule) include the flip-camera texture
+        term: from the pruning on, when the fit has a texture."""
+        return self.texture and self.flip_texture and schedule_round >= self.prune_round
+
     def render_settings(self, size: int) -> RenderSettings:
         """The fit's renders at ``size`` pixels: the blur scaled to stay fixed in pixels (:func:`blur_sigma`)."""
         return RenderSettings(size, blur_sigma(self.sigma, size), self.gamma, self.cull_backfaces)

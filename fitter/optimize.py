@@ -605,7 +605,7 @@ class CollectionFitter:
                 cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot, state.multiplex)
             size = self.round_size(s)
             self._set_learning_rates(s, cam_opt, inst_opt, shared_opt)
-            flip = cfg.texture and cfg.flip_texture and s >= cfg.prune_round
+            flip = cfg.flips_texture(s)
             side_check_now = cfg.texture and not refit and r in cfg.side_check_rounds
             if side_check_now:
                 log.info("round %s: side check of %d instances (a fresh texture, then every winner against its "

@@ -31,7 +31,7 @@ from fitter.model import state_shapes
 from fitter.multiplex import hypothesis_losses, offset_cameras, render_hypotheses, zero_offsets
 from fitter.state import FitState
 
-__all__ = ["front_back_turn", "collection_texture", "align_to_masks", "side_objectives", "side_check"]
+__all__ = ["front_back_turn", "collection_texture", "align_to_masks", "side_objectives", "turn_wins", "side_check"]
 
 
 def front_back_turn(cameras: NDCCameras) -> NDCCameras:
@@ -153,6 +153,12 @@ def side_objectives(state: FitState, data: PreparedBatch, cfg: FitConfig, faces:
     return cams, torch.cat(objective)
 
 
+def turn_wins(objective: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: the instances whose front-back turn scores lower than their winner, given
+    :func:`side_objectives`' objective (N, 2) (winner, turn)."""
+    return objective[:, 1] < objective[:, 0]
+
+
 @torch.no_grad()
 def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torch.Tensor, texel_uv: torch.Tensor,
                symmetry: Symmetry, flip: bool, dist: DistContext | None = None, offset: int = 0) -> list[dict]:
@@ -173,7 +179,7 @@ def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torc
     b = mp.best()
     cams, objective = side_objectives(state, data, cfg, faces, texel_uv, symmetry, flip, dist)
     events = []
-    for n in torch.nonzero(objective[:, 1] < objective[:, 0]).flatten().tolist():
+    for n in torch.nonzero(turn_wins(objective)).flatten().tolist():
         k = int(b[n])
         mp.q[n, k], mp.s[n, k], mp.t[n, k] = cams.q[n, 1], cams.s[n, 1], cams.t[n, 1]
         mp.poor_rounds[n, k] = 0
