@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 __all__ = [
     "mask_loss",
+    "balanced_mask_weight",
     "pixel_l1_loss",
     "ssim_loss",
     "box_filter",
@@ -34,6 +35,23 @@ def mask_loss(alpha: torch.Tensor, mask: torch.Tensor, dt: torch.Tensor) -> torc
         (...) one loss per render.
     """
     return (dt * alpha + (alpha - mask) ** 2).mean(dim=(-2, -1))
+
+
+def balanced_mask_weight(mask: float, pixel: float, balance: float, w_mask: float) -> float:
+    """The mask term's weight in proportion to the pixel term's residual over its own (``FitConfig.mask_balance``).
+
+    Weighting each term by the inverse of its residual trusts a silhouette the shape model explains poorly
+    (a collection outside the morphable family) less than the texture, and one it explains well more.
+
+    Args:
+        mask, pixel: the collection's mean mask and pixel losses (of the winners, the previous round's).
+        balance: the factor on ``pixel / mask``; w_mask: the configured weight, the result's ceiling
+            (and a twentieth of it the floor, so a near-zero pixel loss cannot switch the silhouettes off).
+    Returns:
+        the weight.
+    """
+    ratio = pixel / max(mask, 1e-12)
+    return float(min(w_mask, max(w_mask / 20.0, balance * ratio)))
 
 
 def pixel_l1_loss(rgb: torch.Tensor, image: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

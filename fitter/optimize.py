@@ -33,6 +33,7 @@ that state, and the shared gradients are plain sums over a mini-batch's instance
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -48,7 +49,7 @@ from deformable.shading import Lighting, SurfaceNormals
 from deformable.uv import face_texel_uv, sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
-from fitter.losses import deformation_loss, laplacian_loss, mask_loss, soft_iou
+from fitter.losses import balanced_mask_weight, deformation_loss, laplacian_loss, mask_loss, soft_iou
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes, split_gradient, texture_logits, with_proportions)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
@@ -325,8 +326,9 @@ class CollectionFitter:
         return sums[:3] / sums[3].clamp_min(1e-12)
 
     def _batch_objective(self, state: FitState, rows: torch.Tensor, size: int, flip: bool, weigh_pixels: bool,
-                         mean_light: torch.Tensor | None) -> "BatchObjective":
-        """The loss of one mini-batch (this rank's ``rows``) and the leaves its gradient reaches (module doc)."""
+                         mean_light: torch.Tensor | None, w_mask: float | None = None) -> "BatchObjective":
+        """The loss of one mini-batch (this rank's ``rows``) and the leaves its gradient reaches (module doc), with the
+        round's mask weight ``w_mask`` (``FitConfig.mask_balance``; None: ``w_mask`` of the config)."""
         cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
         d = self.at_size(size)
         B, K, nA, use_tex = len(rows), mp.k, model.n_active, cfg.texture
@@ -391,7 +393,7 @@ class CollectionFitter:
                 face_tex = self._weighted_instance_textures(model, code, tex_free, p)
             lighting = None if light is None else Lighting(render_light, self.normals.texel_normals(verts), p)
         lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
-        lk = cfg.w_mask * lm + (cfg.w_pixel * lp if use_tex else 0.0)
+        lk = (cfg.w_mask if w_mask is None else w_mask) * lm + (cfg.w_pixel * lp if use_tex else 0.0)
         lp_weigh = lp.detach()
         if use_tex and weigh_pixels and cfg.category_texture_weights:
             with torch.no_grad():
@@ -410,7 +412,7 @@ class CollectionFitter:
                               lp_weigh, alpha, stretch)
 
     def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
-              weigh_pixels: bool = True) -> dict:
+              weigh_pixels: bool = True, w_mask: float | None = None) -> dict:
         cfg, mp, model, inst = self.cfg, state.multiplex, state.model, state.instances
         mean_light = self._mean_light(mp) if cfg.shading and cfg.w_light_prior > 0 else None
         d = self.at_size(size)
@@ -422,7 +424,7 @@ class CollectionFitter:
             if B == 0:  # none of this global batch is here: the shared step still takes the other ranks' gradient
                 self._shared_step(model, shared_opt, B_global / self.n_global)
                 continue
-            obj = self._batch_objective(state, rows, size, flip, weigh_pixels, mean_light)
+            obj = self._batch_objective(state, rows, size, flip, weigh_pixels, mean_light, w_mask)
             obj.total.backward()
             with torch.no_grad():
                 d_rot, d_trans, d_scale = obj.offsets
@@ -605,24 +607,28 @@ class CollectionFitter:
                 cam_opt = self._camera_optimisers(state.multiplex.k, cfg.lr_cam_rot, state.multiplex)
             size = self.round_size(s)
             self._set_learning_rates(s, cam_opt, inst_opt, shared_opt)
+            w_mask = self._round_mask_weight(state, s)
+            round_cfg = cfg if w_mask == cfg.w_mask else dataclasses.replace(cfg, w_mask=w_mask)
             flip = cfg.flips_texture(s)
             side_check_now = cfg.texture and not refit and r in cfg.side_check_rounds
             if side_check_now:
                 log.info("round %s: side check of %d instances (a fresh texture, then every winner against its "
                          "turn)", r, self.n_global)
-                swaps = self._side_check(state, flip, cam_opt, inst_opt)
+                swaps = self._side_check(state, round_cfg, flip, cam_opt, inst_opt)
             stats = {}
             for p in _progress(range(cfg.passes_per_round), self.progress,
                                desc=f"round {r + 1}/{cfg.total_rounds} {size}px", leave=False):
                 stats = self._pass(state, size, flip, cfg.seed * 1_000_003 + r * 101 + p, cam_opt, inst_opt,
-                                   shared_opt, weigh_pixels=s >= cfg.pixel_weights_round)
+                                   shared_opt, weigh_pixels=s >= cfg.pixel_weights_round, w_mask=w_mask)
             info = {"refit": True, **stats} if refit else dict(stats)
+            if cfg.mask_balance > 0:
+                info["w_mask"] = round(w_mask, 6)
             if side_check_now:
                 info["side_swaps"] = swaps
             if s >= 1 and s % cfg.grow_every == 0 and not cfg.freeze_shared:
                 info["basis_explained"] = self._grow_basis(state)
             if cfg.restarts and not refit and r >= cfg.prune_round and (r - cfg.prune_round) % cfg.restart_every == 0:
-                events = restart_hypotheses(state, self.at_size(min(cfg.restart_size, size)), cfg, self.faces,
+                events = restart_hypotheses(state, self.at_size(min(cfg.restart_size, size)), round_cfg, self.faces,
                                             self.texel_uv, self.sym, seed=cfg.seed * 31 + r, dist=self.dist,
                                             offset=self.offset)
                 for e in events:
@@ -648,10 +654,21 @@ class CollectionFitter:
         _mark_final_best(state, best if self.dist is None else self.dist.gather_rows(best))
         return state
 
-    def _side_check(self, state: FitState, flip: bool, cam_opt, inst_opt) -> list[dict]:
-        """:func:`fitter.sides.side_check` at the coarse resolution; a swapping instance's optimiser moments are
-        reset with what they moved (its winner's camera and light, its shape and texture unknowns)."""
-        events = side_check(state, self.at_size(self.cfg.coarse_size), self.cfg, self.faces, self.texel_uv, self.sym,
+    def _round_mask_weight(self, state: FitState, s: int) -> float:
+        """The mask weight of round ``s`` of its schedule: ``w_mask``, or with ``mask_balance`` from the second round
+        on :func:`fitter.losses.balanced_mask_weight` of the last round's losses (the history, so a resumed or
+        distributed fit takes the same weights)."""
+        cfg = self.cfg
+        last = state.history[-1] if state.history else {}
+        if cfg.mask_balance <= 0 or not cfg.texture or s < 1 or not last.get("pixel"):
+            return cfg.w_mask
+        return balanced_mask_weight(last["mask"], last["pixel"], cfg.mask_balance, cfg.w_mask)
+
+    def _side_check(self, state: FitState, cfg: FitConfig, flip: bool, cam_opt, inst_opt) -> list[dict]:
+        """:func:`fitter.sides.side_check` at the coarse resolution under the round's weights ``cfg``; a swapping
+        instance's optimiser moments are reset with what they moved (its winner's camera and light, its shape and
+        texture unknowns)."""
+        events = side_check(state, self.at_size(cfg.coarse_size), cfg, self.faces, self.texel_uv, self.sym,
                             flip, dist=self.dist, offset=self.offset)
         for e in events:
             n = e["instance"] - self.offset

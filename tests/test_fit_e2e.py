@@ -69,12 +69,15 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("hypothesis_codes,proportions,side_check", [(False, False, ()), (True, False, ()),
-                                                                      (False, True, ()), (False, False, (0.8,))])
-def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions, side_check):
-    # the side check 0.8 falls on round 2 of 3, after the cut, and on none of the 2 rounds the "killed" run has
+@pytest.mark.parametrize("hypothesis_codes,proportions,side_check,mask_balance",
+                         [(False, False, (), 0.0), (True, False, (), 0.0), (False, True, (), 0.0),
+                          (False, False, (0.8,), 0.1)])
+def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions, side_check,
+                                               mask_balance):
+    # the side check 0.8 falls on round 2 of 3, after the cut, and on none of the 2 rounds the "killed" run has;
+    # with mask_balance it weighs the mask by the weight of that round, which comes from the checkpoint's history
     cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes, proportions=proportions,
-               side_checks=side_check)
+               side_checks=side_check, mask_balance=mask_balance)
     full = tmp_path / "full"
     fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
                    write_instances=False)
@@ -88,6 +91,16 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_
     for i in a:
         for ha, hb in zip(a[i], b[i]):
             assert np.allclose(ha["R"], hb["R"], atol=1e-6) and abs(ha["weight"] - hb["weight"]) < 1e-6
+    if mask_balance:    # each round from the second weighs the mask by the previous round's losses, below w_mask
+        from fitter.losses import balanced_mask_weight
+
+        log = [json.loads(line) for line in (part / "log.jsonl").read_text().splitlines()]
+        rounds = [e for e in log if e.get("round", -1) >= 0]
+        assert [e["w_mask"] for e in rounds][0] == FitConfig().w_mask
+        for prev, e in zip(rounds, rounds[1:]):
+            assert e["w_mask"] == pytest.approx(balanced_mask_weight(prev["mask"], prev["pixel"], mask_balance,
+                                                                     FitConfig().w_mask), rel=1e-5)
+            assert e["w_mask"] < FitConfig().w_mask
     if hypothesis_codes:    # each hypothesis's own codes went through the checkpoint; the instance's are the best's
         from fitter.checkpoint import read_checkpoint
         ckpt, _ = read_checkpoint(part / "checkpoint.pt", "fit")

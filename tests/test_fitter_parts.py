@@ -2,10 +2,11 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from deformable.cameras import NDCCameras, quat_from_axis_angle, rotation_error_deg
-from fitter.losses import mask_loss, pixel_l1_loss, soft_iou, ssim_loss
+from fitter.losses import balanced_mask_weight, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, fold_proportions, grow_basis, instance_shapes,
                           proportion_scales, split_gradient, state_shapes)
 from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
@@ -35,6 +36,16 @@ def test_mask_loss_and_iou():
     assert soft_iou(mask, mask) == 1
     off = torch.roll(mask, 2, dims=1)
     assert mask_loss(off, mask, dt) > 0 and abs(float(soft_iou(off, mask)) - 8 / 24) < 1e-6
+
+
+def test_balanced_mask_weight_follows_the_residuals_between_a_twentieth_of_w_mask_and_w_mask():
+    # pixel / mask = 30: a tenth of it, inside the bounds
+    assert balanced_mask_weight(0.004, 0.12, 0.1, 10.0) == pytest.approx(3.0)
+    # a mask residual twice as large halves the mask's weight
+    assert balanced_mask_weight(0.008, 0.12, 0.1, 10.0) == pytest.approx(1.5)
+    assert balanced_mask_weight(1e-9, 0.12, 0.1, 10.0) == 10.0          # a perfect silhouette: at most w_mask
+    assert balanced_mask_weight(0.004, 0.0, 0.1, 10.0) == 0.5           # no pixel residual: not below w_mask / 20
+    assert balanced_mask_weight(0.0, 0.12, 0.1, 4.0) == 4.0
 
 
 def test_pixel_losses_zero_for_identical_and_positive_otherwise():
