@@ -45,6 +45,7 @@ def term_floors(col: Path, run_dir: Path, limit: int, weights: list[float], step
                                         face_texel_uv(sphere, faces, cfg.texels))          # (B, F, T*T, 3)
         light = model.lights(mp.light[rows, b])[:, None]                                    # (B, 1, 3)
         normals = texel_normals(verts, faces, cfg.texels) if cfg.shading else None
+    lighting = None if normals is None else Lighting(light, normals)                       # fixed: built once
     start = NDCCameras(mp.s[rows, b][:, None], mp.t[rows, b][:, None], run.gt_q[rows][:, None])
     settings = cfg.render_settings(cfg.size)
     line = [f"{run_dir.name}: {len(rows)} instances, winner {np.median(winner[rows.numpy()]):.2f}"]
@@ -54,7 +55,6 @@ def term_floors(col: Path, run_dir: Path, limit: int, weights: list[float], step
         opt = torch.optim.Adam([{"params": offsets[:1], "lr": 0.01}, {"params": offsets[1:], "lr": 0.005}])
         for _ in range(steps):
             opt.zero_grad()
-            lighting = None if normals is None else Lighting(light, normals)
             lm, lp, _ = hypothesis_losses(verts, faces, offset_cameras(start, *offsets), settings, face_tex, run.data,
                                           rows, cfg.w_ssim, cfg.flip_texture, lighting)
             (w * lm + lp).sum().backward()

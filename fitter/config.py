@@ -155,8 +155,8 @@ class FitConfig:
     w_mask: float = 10.0
     w_pixel: float = 1.0
     # > 0: each round's mask weight is this times the previous round's collection pixel loss over its mask loss,
-    # at most w_mask and at least w_mask / 20 (fitter.losses.balanced_mask_weight; off: out-of-family shapes
-    # leave a mask residual that the cameras take up, but the demo's in-family shapes lose precision without it)
+    # at most w_mask and at least w_mask / 20 (fitter.losses.balanced_mask_weight). Off: it helps collections far
+    # from the morphable family, but cameras of in-family shapes (the demo's) lose precision under it
     mask_balance: float = 0.0
     w_ssim: float = 0.5
     w_glap: float = 0.5
