@@ -352,8 +352,8 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
 
 @torch.no_grad()
 def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torch.Tensor, masks: torch.Tensor,
-                               max_roll: float = 60.0, roll_step: float = 15.0, image_size: int = 64,
-                               grid: int = 32, reach: float = 1.6, sigma: float = 1e-4):
+                               max_roll: float = 60.0, roll_step: float = 15.0, min_gain: float = 0.0,
+                               image_size: int = 64, grid: int = 32, reach: float = 1.6, sigma: float = 1e-4):
     """Each grid rotation turned about the viewing axis to the roll whose silhouette best matches each mask.
 
     The grid (docs/conventions.md#multiplex-grid) has no in-plane rotation, but objects in photos are tilted (a perched
@@ -366,7 +366,9 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     Args:
         verts: (V, 3) one shape; faces: (F, 3); q: (K, 4) grid rotations; masks: (N, S, S) target masks;
         max_roll, roll_step: in-plane angles tried, degrees: every ``roll_step`` within +-``max_roll`` (a full
-            circle lets views of other sides match upside down); grid, reach: the moment-frame comparison's samples;
+            circle lets views of other sides match upside down); min_gain: an instance is rolled only where its best
+            rolled view's dice beats its best unrolled view's by more than this; the others keep the grid's roll 0
+            in every view; grid, reach: the moment-frame comparison's samples;
         sigma: the template silhouettes' blur, a third of a pixel at 64 px so that their areas are a mask's.
     Returns:
         s (N, K), t (N, K, 2), q (N, K, 4) with ``q[n, k] = q_z(roll) q[k]``, and the dice score (N, K).
@@ -392,6 +394,10 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     dice = 2 * (M @ T.T) / ((M * M).sum(1, keepdim=True) + (T * T).sum(1)[None]).clamp_min(1e-8)
     dice = dice.reshape(-1, K, rolls)
     score, best = dice.max(-1)                                                               # (N, K)
+    if min_gain > 0:
+        upright = score.amax(1) - dice[..., n_side].amax(1) <= min_gain                      # (N,)
+        best = torch.where(upright[:, None], torch.full_like(best, n_side), best)
+        score = dice.gather(-1, best[..., None])[..., 0]
     ang = phi[best]
     zero = torch.zeros_like(ang)
     q_roll = quat_mul(quat_from_azelcr(zero, zero, ang), q[None].expand(masks.shape[0], -1, -1))

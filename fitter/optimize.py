@@ -193,7 +193,8 @@ class CollectionFitter:
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
         verts, masks = self.full_verts(self.template_free), self.at_size(64).masks
         if cfg.init_max_roll > 0:
-            s, t, q_n, _ = silhouette_matched_cameras(verts, self.faces, q, masks, max_roll=cfg.init_max_roll)
+            s, t, q_n, _ = silhouette_matched_cameras(verts, self.faces, q, masks, max_roll=cfg.init_max_roll,
+                                                      min_gain=cfg.init_roll_min_gain)
             mp = Multiplex.from_cameras(NDCCameras(s, t, q_n))
         else:
             s, t = moment_matched_scale_translation(verts, self.faces, q, masks)
