@@ -46,7 +46,8 @@ FIT_DOC = ("Fit shape, texture and camera-multiplexes to a whole collection: "
 # command-line destination -> FitConfig field, for the options that are plain config fields
 _FIT_FIELDS = {"up": "up", "forward": "forward", "grid": "grid", "elevation": "elevation", "size": "size",
                "rounds": "rounds", "refit_rounds": "refit_rounds", "seed": "seed", "prune": "prune_to", "texture": "texture",
-               "free_texture": "free_texture", "restarts": "restarts", "batch_order": "batch_order"}
+               "free_texture": "free_texture", "restarts": "restarts", "batch_order": "batch_order",
+               "roll": "init_max_roll"}
 
 
 def parse_grid(text: str) -> tuple[int, int]:
@@ -77,6 +78,10 @@ def fit_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=parse_grid, default=SUPPRESS,
                    help="multiplex grid AZxEL (8x1 with --elevation 20 for cars)")
     p.add_argument("--elevation", type=float, default=SUPPRESS, help="fixed grid elevation in degrees")
+    p.add_argument("--roll", type=float, default=SUPPRESS,
+                   help="start each grid view at the in-plane roll, within +-ROLL degrees, whose template "
+                        "silhouette best matches the mask: for objects tilted in their images (60; default "
+                        f"{d.init_max_roll:g}, none; the fit warns when the masks look tilted)")
     p.add_argument("--prune", type=int, default=SUPPRESS,
                    help=f"hypotheses kept after pruning (default {d.prune_to}; at least 1)")
     p.add_argument("--size", type=int, default=SUPPRESS, help=f"final fitting resolution in pixels (default {d.size})")
@@ -124,6 +129,8 @@ def fit_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Fit
     """
     if getattr(args, "refit_rounds", 0) < 0:
         parser.error(f"--refit-rounds must be at least 0, got {args.refit_rounds}")
+    if not 0 <= getattr(args, "roll", 0) <= 180:
+        parser.error(f"--roll must be 0 to 180 degrees, got {args.roll}")
     for name in ("rounds", "size", "prune"):
         v = getattr(args, name, None)
         if v is not None and v < 1:  # 0 would silently mean "no pruning" / "no rounds"

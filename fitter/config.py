@@ -85,9 +85,6 @@ class FitConfig:
     # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: it helps a tilted
     # collection (the suite's bird) but costs upright ones (the demo, the sheep) more than it gains there.
     init_max_roll: float = 0.0
-    # An instance is rolled only where its best rolled view's dice beats its best unrolled one's by more than this
-    # (silhouette_matched_cameras' min_gain): an upright instance then starts as the grid would start it.
-    init_roll_min_gain: float = 0.0
     # The initialisation renders a shrink-wrapped template's coarser icosphere level where its faces would be
     # sub-pixel (CollectionFitter.init_faces): the same silhouettes within the blur, at a fraction of the cost.
     # A kept or mirror-welded mesh has no such levels and is rendered whole.

@@ -29,7 +29,13 @@ __all__ = [
     "render_hypotheses",
     "moment_matched_scale_translation",
     "silhouette_matched_cameras",
+    "roll_dice_gain",
+    "TILTED_ROLL_GAIN",
 ]
+
+# A collection whose median roll_dice_gain exceeds this looks tilted in its images: halfway between the category
+# suite's upright collections (at most 0.013, the sheep; the demo 0.004) and its bird under CUB's cameras (0.035).
+TILTED_ROLL_GAIN = 0.025
 
 
 @dataclass
@@ -352,8 +358,8 @@ def moment_matched_scale_translation(verts: torch.Tensor, faces: torch.Tensor, q
 
 @torch.no_grad()
 def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torch.Tensor, masks: torch.Tensor,
-                               max_roll: float = 60.0, roll_step: float = 15.0, min_gain: float = 0.0,
-                               image_size: int = 64, grid: int = 32, reach: float = 1.6, sigma: float = 1e-4):
+                               max_roll: float = 60.0, roll_step: float = 15.0, image_size: int = 64,
+                               grid: int = 32, reach: float = 1.6, sigma: float = 1e-4):
     """Each grid rotation turned about the viewing axis to the roll whose silhouette best matches each mask.
 
     The grid (docs/conventions.md#multiplex-grid) has no in-plane rotation, but objects in photos are tilted (a perched
@@ -366,9 +372,7 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     Args:
         verts: (V, 3) one shape; faces: (F, 3); q: (K, 4) grid rotations; masks: (N, S, S) target masks;
         max_roll, roll_step: in-plane angles tried, degrees: every ``roll_step`` within +-``max_roll`` (a full
-            circle lets views of other sides match upside down); min_gain: an instance is rolled only where its best
-            rolled view's dice beats its best unrolled view's by more than this; the others keep the grid's roll 0
-            in every view; grid, reach: the moment-frame comparison's samples;
+            circle lets views of other sides match upside down); grid, reach: the moment-frame comparison's samples;
         sigma: the template silhouettes' blur, a third of a pixel at 64 px so that their areas are a mask's.
     Returns:
         s (N, K), t (N, K, 2), q (N, K, 4) with ``q[n, k] = q_z(roll) q[k]``, and the dice score (N, K).
@@ -394,10 +398,6 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     dice = 2 * (M @ T.T) / ((M * M).sum(1, keepdim=True) + (T * T).sum(1)[None]).clamp_min(1e-8)
     dice = dice.reshape(-1, K, rolls)
     score, best = dice.max(-1)                                                               # (N, K)
-    if min_gain > 0:
-        upright = score.amax(1) - dice[..., n_side].amax(1) <= min_gain                      # (N,)
-        best = torch.where(upright[:, None], torch.full_like(best, n_side), best)
-        score = dice.gather(-1, best[..., None])[..., 0]
     ang = phi[best]
     zero = torch.zeros_like(ang)
     q_roll = quat_mul(quat_from_azelcr(zero, zero, ang), q[None].expand(masks.shape[0], -1, -1))
@@ -405,3 +405,24 @@ def silhouette_matched_cameras(verts: torch.Tensor, faces: torch.Tensor, q: torc
     cen_rolled = (rot[best] @ cen_k[None, :, :, None].expand(masks.shape[0], -1, -1, -1))[..., 0]  # (N, K, 2)
     t = cen_m[:, None, :] - ratio[..., None] * cen_rolled
     return s0 * ratio, t, q_roll, score
+
+
+@torch.no_grad()
+def roll_dice_gain(verts: torch.Tensor, faces: torch.Tensor, q: torch.Tensor, masks: torch.Tensor,
+                   max_roll: float = 60.0) -> torch.Tensor:
+    """How much better each mask matches the template's grid views when they may also roll in the image.
+
+    The evidence that a collection's objects are tilted (``FitConfig.init_max_roll``): an upright object's mask is
+    matched about as well by the unrolled grid as by a rolled one, a tilted one's clearly better rolled. One
+    instance's gain is noisy (a roll also makes up for a grid view's azimuth or elevation step), a collection's
+    median is not.
+
+    Args:
+        verts: (V, 3) one shape; faces: (F, 3); q: (K, 4) grid rotations; masks: (N, S, S) target masks;
+        max_roll: the rolls tried, degrees, as in :func:`silhouette_matched_cameras`.
+    Returns:
+        (N,) the dice of each mask's best rolled view less that of its best unrolled view (>= 0).
+    """
+    _, _, _, rolled = silhouette_matched_cameras(verts, faces, q, masks, max_roll=max_roll)
+    _, _, _, upright = silhouette_matched_cameras(verts, faces, q, masks, max_roll=0.0)
+    return rolled.amax(1) - upright.amax(1)

@@ -53,7 +53,8 @@ from fitter.losses import balanced_mask_weight, deformation_loss, laplacian_loss
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
                           smooth_modes, split_gradient, texture_logits, with_proportions)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
-                              render_hypotheses, silhouette_matched_cameras, softmin_weights, zero_offsets)
+                              render_hypotheses, roll_dice_gain, silhouette_matched_cameras, softmin_weights,
+                              zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
 from fitter.sides import side_check
@@ -193,13 +194,17 @@ class CollectionFitter:
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
         verts, masks = self.full_verts(self.template_free), self.at_size(64).masks
         if cfg.init_max_roll > 0:
-            s, t, q_n, _ = silhouette_matched_cameras(verts, self.faces, q, masks, max_roll=cfg.init_max_roll,
-                                                      min_gain=cfg.init_roll_min_gain)
+            s, t, q_n, _ = silhouette_matched_cameras(verts, self.faces, q, masks, max_roll=cfg.init_max_roll)
             mp = Multiplex.from_cameras(NDCCameras(s, t, q_n))
         else:
             s, t = moment_matched_scale_translation(verts, self.faces, q, masks)
             mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
         return FitState(round=0, model=model, instances=inst, multiplex=mp)
+
+    def roll_gain(self) -> torch.Tensor:
+        """(N,) :func:`fitter.multiplex.roll_dice_gain` of the template's grid views against this fitter's masks."""
+        q = multiplex_grid(*self.cfg.grid, self.cfg.elevation, dtype=self.dtype, device=self.device)
+        return roll_dice_gain(self.full_verts(self.template_free), self.faces, q, self.at_size(64).masks)
 
     def _camera_optimisers(self, K: int, lr_rot: float, mp: Multiplex | None = None) -> dict[str, RowAdam]:
         """Per-hypothesis optimisers: the camera offsets, the light and (when ``mp`` has them) its own codes."""

@@ -19,6 +19,7 @@ from fitter.checkpoint import CheckpointError
 from fitter.inputs.collection import CollectionError, load_collection
 from fitter.config import FitConfig
 from fitter.optimize import CollectionFitter
+from fitter.multiplex import TILTED_ROLL_GAIN
 from fitter.distributed import DistContext, shard_bounds
 from fitter.results.outputs import (SHARED_NAME, FiniteTracker, finite_json, fit_fingerprint, gather_state, load_checkpoint,
                             load_sharded_checkpoint, roll_back_non_finite, save_checkpoint, save_sharded_checkpoint,
@@ -136,6 +137,13 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         log.info("rasteriser: %s", rasteriser)
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress and main, gt_q=gt_q, dist=dist)
+    if main and config.init_max_roll <= 0:  # in a distributed fit, from rank 0's block of instances
+        tilt = float(fitter.roll_gain().median())
+        if tilt > TILTED_ROLL_GAIN:
+            warnings_.append(f"the masks match the template's views {tilt:.3f} dice better (median) when the views "
+                             "may roll in the image: the objects look tilted in their images; --roll 60 (init_max_roll) "
+                             "starts every grid view at its best roll")
+            log.warning(warnings_[-1])
     ckpt, shards = out / "checkpoint.pt", out / "checkpoint"
     fingerprint = fit_fingerprint(config, all_ids, template_path)
     state = None

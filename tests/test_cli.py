@@ -50,9 +50,9 @@ def test_fit_without_options_is_fitconfig_defaults():
 def test_fit_options_set_their_fields():
     cfg = _fit_config(["col", "--grid", "8x1", "--elevation", "20", "--prune", "2", "--size", "96", "--rounds", "7",
                        "--seed", "3", "--up", "y", "--forward", "z", "--no-texture", "--free-texture",
-                       "--no-restarts"])
+                       "--no-restarts", "--roll", "60"])
     want = FitConfig(grid=(8, 1), elevation=20.0, prune_to=2, size=96, rounds=7, seed=3, up="y", forward="z",
-                     texture=False, free_texture=True, restarts=False)
+                     texture=False, free_texture=True, restarts=False, init_max_roll=60.0)
     assert cfg == want
 
 

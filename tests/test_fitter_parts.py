@@ -302,31 +302,25 @@ def test_silhouette_matched_cameras_recover_the_roll_scale_and_translation_of_a_
     assert float(rotation_error_deg(q[k], q_true).min()) > 29.0
 
 
-def test_silhouette_matched_cameras_roll_only_instances_whose_rolled_views_match_clearly_better():
+def test_roll_dice_gain_is_large_for_a_tilted_view_and_zero_for_a_grid_view():
     from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, quat_mul
     from deformable.rasterizer import soft_rasterize
     from deformable.template import icosphere
-    from fitter.multiplex import silhouette_matched_cameras
+    from fitter.multiplex import TILTED_ROLL_GAIN, roll_dice_gain
 
     v, f = icosphere(3)
     v = v * np.array([0.5, 1.0, 0.4])
     v[:, 2] += 0.5 * np.clip(-v[:, 1] - 0.4, 0, None)
     verts, faces = torch.tensor(v, dtype=torch.float32), torch.tensor(f)
     q = multiplex_grid(8, 5, None)
-    k = torch.tensor([13, 22])
-    roll = torch.deg2rad(torch.tensor([45.0, 0.0]))                  # one tilted instance, one upright
-    q_true = quat_mul(quat_from_azelcr(torch.zeros(2), torch.zeros(2), roll), q[k])
-    cams = NDCCameras(torch.tensor([0.6, 0.5]), torch.zeros(2, 2), q_true)
-    masks = (soft_rasterize(cams.project(verts[None].expand(2, -1, -1)), faces, 64, sigma=1e-5).alpha > 0.5).float()
-    _, _, q_free, _ = silhouette_matched_cameras(verts, faces, q, masks)
-    _, _, q_gate, score = silhouette_matched_cameras(verts, faces, q, masks, min_gain=0.02)
-    # ungated, some views of the upright instance take a roll that matches its outline a little better
-    assert float(rotation_error_deg(q_free[1], q).max()) >= 15.0
-    # gated, the upright instance keeps the grid in every view and the tilted one still finds its roll
-    assert float(rotation_error_deg(q_gate[1], q).max()) < 1e-2
-    assert float(rotation_error_deg(q_gate[0, 13], q_true[0])) < 1.0 and float(score[0, 13]) > 0.97
-    _, _, _, s0 = silhouette_matched_cameras(verts, faces, q, masks, max_roll=0)
-    torch.testing.assert_close(score[1], s0[1])                       # its scores are the unrolled ones
+    k = torch.tensor([13, 13, 22])
+    roll = torch.deg2rad(torch.tensor([45.0, 0.0, 0.0]))            # one tilted view, two grid views
+    q_true = quat_mul(quat_from_azelcr(torch.zeros(3), torch.zeros(3), roll), q[k])
+    cams = NDCCameras(torch.tensor([0.6, 0.5, 0.5]), torch.zeros(3, 2), q_true)
+    masks = (soft_rasterize(cams.project(verts[None].expand(3, -1, -1)), faces, 64, sigma=1e-5).alpha > 0.5).float()
+    gain = roll_dice_gain(verts, faces, q, masks)
+    assert float(gain[0]) > 2 * TILTED_ROLL_GAIN
+    assert float(gain[1:].max()) < 0.2 * TILTED_ROLL_GAIN and float(gain.min()) >= 0
 
 
 def test_front_back_turn_is_a_half_turn_about_up_and_its_own_inverse():

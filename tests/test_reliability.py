@@ -158,6 +158,9 @@ def test_prune_zero_is_a_usage_error(col, capsys):
     with pytest.raises(SystemExit) as e:
         _script("fit_collection").main([str(col), "--prune", "0"])
     assert e.value.code == 2 and "--prune must be at least 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        _script("fit_collection").main([str(col), "--roll", "-15"])
+    assert e.value.code == 2 and "--roll must be 0 to 180 degrees" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -401,6 +404,25 @@ def test_malformed_cameras_json_warns_and_fits_without_evaluation(col, tmp_path)
     summary = _fit(root, run, evaluate=True)
     assert "metrics" not in summary and not (run / "metrics.json").exists()
     assert any("cameras.json" in w for w in summary["warnings"])
+
+
+def test_a_collection_tilted_in_its_images_is_told_of_init_max_roll(tmp_path):
+    def tilt(root: Path, degrees: float) -> Path:
+        for p in sorted((root / "masks").glob("*.png")):  # each ellipse turned about its own centre
+            m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            ys, xs = np.nonzero(m)
+            turn = cv2.getRotationMatrix2D((float(xs.mean()), float(ys.mean())), degrees, 1.0)
+            cv2.imwrite(str(p), cv2.warpAffine(m, turn, m.shape[::-1], flags=cv2.INTER_NEAREST))
+        return root
+
+    cfg = tiny_config(grid=(4, 3), prune_init_to=6)
+    upright = _fit(make_collection(tmp_path / "upright", n=6), tmp_path / "run_u", cfg)
+    assert not any("init_max_roll" in w for w in upright.get("warnings", []))
+    tilted = _fit(tilt(make_collection(tmp_path / "tilted", n=6), 40.0), tmp_path / "run_t", cfg)
+    assert any("look tilted" in w and "init_max_roll" in w for w in tilted["warnings"]), tilted.get("warnings")
+    # and with the rolled starts asked for, nothing more to suggest
+    rolled = _fit(tmp_path / "tilted", tmp_path / "run_r", dataclasses.replace(cfg, init_max_roll=60.0))
+    assert not any("init_max_roll" in w for w in rolled.get("warnings", []))
 
 
 def test_a_split_of_only_missing_ids_says_so(tmp_path):
