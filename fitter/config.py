@@ -163,7 +163,10 @@ class FitConfig:
     w_def: float = 0.2
     w_residual: float = 2.0
     w_coef: float = 0.01
-    w_mean_prior: float = 1.0        # keeps the mean shape near the template (fixes the scale gauge)
+    # Holds the mean shape at the template (0.02% of its extent, rms), which also fixes the scale gauge. A mean
+    # free to move (1.0: 1.7%) trades the whole collection's proportions against its cameras' elevations; held, the
+    # collection's own shape is the basis's and its coefficients', which the coefficient prior keeps small.
+    w_mean_prior: float = 1e4
     w_tex_code: float = 0.01
     # Each hypothesis's light is pulled towards the collection's mean light (softmin-weighted, camera frame): a free
     # light per hypothesis can otherwise darken one side of the object to mimic a wrong camera's texture.
