@@ -163,10 +163,7 @@ class FitConfig:
     w_def: float = 0.2
     w_residual: float = 2.0
     w_coef: float = 0.01
-    # Holds the mean shape at the template (0.02% of its extent, rms), which also fixes the scale gauge. A mean
-    # free to move (1.0: 1.7%) trades the whole collection's proportions against its cameras' elevations; held, the
-    # collection's own shape is the basis's and its coefficients', which the coefficient prior keeps small.
-    w_mean_prior: float = 1e4
+    w_mean_prior: float = 1.0        # keeps a learned mean shape near the template (fixes the scale gauge)
     w_tex_code: float = 0.01
     # Each hypothesis's light is pulled towards the collection's mean light (softmin-weighted, camera frame): a free
     # light per hypothesis can otherwise darken one side of the object to mimic a wrong camera's texture.
@@ -186,7 +183,11 @@ class FitConfig:
     lr_residual: float = 2e-3
     lr_stretch: float = 0.01         # log scale per step: 1% of an axis, a few per round
     lr_tex_code: float = 0.05
-    lr_mean: float = 2e-3
+    # 0: the mean shape stays the template. A mean free to move (2e-3) trades the whole collection's proportions
+    # against its cameras' elevations; held, a collection-wide change of shape has to go through every instance's
+    # coefficients, which their prior charges. Held exactly: a stiff prior instead (w_mean_prior 1e4) measured the
+    # same but jitters under Adam, and a two-process fit then parts from a one-process one.
+    lr_mean: float = 0.0
     lr_basis: float = 5e-3
     lr_tex: float = 0.05
     # --- the template file's frame (deformable.frame): its up and forward axes; outputs are written in it ------
