@@ -22,6 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deformable.cameras import geodesic_deg  # noqa: E402
+from fitter.inputs.thirdparty import nearest_rotation  # noqa: E402
 
 
 def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -52,9 +53,7 @@ def rigid_rotation(X: np.ndarray, Y: np.ndarray, w: np.ndarray) -> np.ndarray:
     """
     w = w / w.sum()
     Xc, Yc = X - w @ X, Y - w @ Y
-    U, _, Vt = np.linalg.svd((Yc * w[:, None]).T @ Xc)
-    d = np.sign(np.linalg.det(U @ Vt))
-    return U @ np.diag([1.0, 1.0, d]) @ Vt
+    return nearest_rotation((Yc * w[:, None]).T @ Xc)
 
 
 def analyse(col: Path, run: Path | None) -> None:

@@ -57,6 +57,7 @@ __all__ = [
     "rotation_from_softras",
     "pixel_camera_from_softras",
     "relative_rotation_errors",
+    "nearest_rotation",
     "RotationAlignment",
     "align_rotations",
     "frame_rotation",
@@ -292,7 +293,7 @@ def relative_rotation_errors(R_pred: np.ndarray, R_gt: np.ndarray) -> dict:
     }
 
 
-def _procrustes(M: np.ndarray) -> np.ndarray:
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
     """The rotation nearest to M (polar factor with det +1)."""
     U, _, Vt = np.linalg.svd(M)
     d = np.sign(np.linalg.det(U @ Vt))
@@ -341,7 +342,7 @@ def align_rotations(R_pred: np.ndarray, R_gt: np.ndarray, robust: bool = True,
         return geodesic_deg(Rp, Rg @ Q)
 
     inl = np.ones(Rp.shape[0], dtype=bool)
-    Q = _procrustes(cand.sum(0))
+    Q = nearest_rotation(cand.sum(0))
     if robust:
         med = [np.median(errors(Qc)) for Qc in cand]
         Q = cand[int(np.argmin(med))]
@@ -349,7 +350,7 @@ def align_rotations(R_pred: np.ndarray, R_gt: np.ndarray, robust: bool = True,
             inl = errors(Q) < inlier_deg
             if not inl.any():
                 inl = np.ones_like(inl)
-            Q = _procrustes(cand[inl].sum(0))
+            Q = nearest_rotation(cand[inl].sum(0))
     return RotationAlignment(Q=Q, errors=errors(Q), inliers=inl)
 
 
