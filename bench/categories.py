@@ -18,6 +18,7 @@ seconds; and for every instance off by more than 45 degrees the reason (``failur
     .venv/bin/python bench/categories.py                    # 100 images of 160 px (the full suite)
     .venv/bin/python bench/categories.py --only cow,car --jobs 2
     .venv/bin/python bench/categories.py --seeds 0,1              # two fits per category: the chance spread
+    .venv/bin/python bench/categories.py --only horse_tilted,car_tilted   # under CUB's SfM cameras: leaning
 
 Collections and RUNs go under ``--work`` (default ``/tmp/cmfit_categories``); a finished RUN is reused unless
 ``--refit``. Results: ``bench/results/categories-<date>-<mode>.json`` (``-<date>-<HHMM>-<mode>`` when the day's
@@ -43,7 +44,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench import provenance  # noqa: E402
 
-from fitter.synthetic.category_suite import FULL, QUICK, SUITE, find_data_dir, make_category_collection  # noqa: E402
+from fitter.synthetic.category_suite import (FULL, QUICK, SUITE, find_data_dir, make_category_collection,  # noqa: E402
+                                             suite_category)
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -90,7 +92,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     from fitter.config import FitConfig
     from fitter.run import fit_collection
 
-    cat = next(c for c in SUITE if c.name == name)
+    cat = suite_category(name)
     settings = QUICK if mode == "quick" else FULL
     col = Path(work) / mode / name
     run = Path(work) / mode / (f"{name}_run" if seed == 0 else f"{name}_run_seed{seed}")
@@ -176,7 +178,8 @@ def seed_summary(results: list[dict]) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="32 images of 112 px per category instead of 100 of 160")
-    p.add_argument("--only", default=None, help="comma-separated categories (default: all)")
+    p.add_argument("--only", default=None, help="comma-separated categories (default: all nine); <category>_tilted "
+                   "is one under CUB's SfM cameras, leaning in its images")
     p.add_argument("--jobs", type=int, default=2, help="categories fitted at once, one thread each")
     p.add_argument("--threads", type=int, default=None, help="torch threads per fit (default: cores / jobs)")
     p.add_argument("--work", default="/tmp/cmfit_categories", help="collections and RUNs")
@@ -194,9 +197,11 @@ def main(argv=None) -> int:
         print("skipped: ../shared/data (the templates) is not here", file=sys.stderr)
         return 0
     names = [c.name for c in SUITE] if a.only is None else [n.strip() for n in a.only.split(",") if n.strip()]
-    unknown = sorted(set(names) - {c.name for c in SUITE})
-    if unknown:
-        p.error(f"unknown categories {unknown}; choose from {[c.name for c in SUITE]}")
+    for n in names:
+        try:
+            suite_category(n)
+        except (KeyError, FileNotFoundError) as e:
+            p.error(str(e).strip('"'))
     mode = "quick" if a.quick else "full"
     t0 = time.time()
     threads = a.threads or max(1, mp.cpu_count() // max(1, a.jobs))

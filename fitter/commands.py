@@ -58,6 +58,19 @@ def parse_grid(text: str) -> tuple[int, int]:
     return a, e
 
 
+def parse_roll(text: str) -> float | None:
+    """``--roll``: ``auto`` (None: decided from the masks) or degrees, 0 to 180."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        roll = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--roll expects auto or degrees (0 to 180), got {text!r}")
+    if not 0 <= roll <= 180:
+        raise argparse.ArgumentTypeError(f"--roll must be auto or 0 to 180 degrees, got {text}")
+    return roll
+
+
 def fit_parser() -> argparse.ArgumentParser:
     """The command line of ``scripts/fit_collection.py``; options that are FitConfig fields are absent from the
     parsed arguments unless typed (their defaults are FitConfig's or the ``--config`` file's)."""
@@ -78,10 +91,10 @@ def fit_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=parse_grid, default=SUPPRESS,
                    help="multiplex grid AZxEL (8x1 with --elevation 20 for cars)")
     p.add_argument("--elevation", type=float, default=SUPPRESS, help="fixed grid elevation in degrees")
-    p.add_argument("--roll", type=float, default=SUPPRESS,
-                   help="start each grid view at the in-plane roll, within +-ROLL degrees, whose template "
-                        "silhouette best matches the mask: for objects tilted in their images (60; default "
-                        f"{d.init_max_roll:g}, none; the fit warns when the masks look tilted)")
+    p.add_argument("--roll", type=parse_roll, default=SUPPRESS, metavar="auto|DEGREES",
+                   help="start each grid view at the in-plane roll, within +-DEGREES, whose template silhouette "
+                        "best matches the mask, for objects tilted in their images; 0: the unrolled grid (default "
+                        "auto: 60 when the masks look tilted, else 0)")
     p.add_argument("--prune", type=int, default=SUPPRESS,
                    help=f"hypotheses kept after pruning (default {d.prune_to}; at least 1)")
     p.add_argument("--size", type=int, default=SUPPRESS, help=f"final fitting resolution in pixels (default {d.size})")
@@ -129,8 +142,6 @@ def fit_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> Fit
     """
     if getattr(args, "refit_rounds", 0) < 0:
         parser.error(f"--refit-rounds must be at least 0, got {args.refit_rounds}")
-    if not 0 <= getattr(args, "roll", 0) <= 180:
-        parser.error(f"--roll must be 0 to 180 degrees, got {args.roll}")
     for name in ("rounds", "size", "prune"):
         v = getattr(args, name, None)
         if v is not None and v < 1:  # 0 would silently mean "no pruning" / "no rounds"

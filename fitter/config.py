@@ -82,9 +82,10 @@ class FitConfig:
     elevation: float | None = None   # fixed grid elevation in degrees (cars: 20 with grid (8, 1))
     # Each grid view starts at the roll (within +-init_max_roll degrees, 15-degree steps) whose template silhouette
     # best matches the mask (fitter.multiplex.silhouette_matched_cameras): the grid has no roll, but tilted
-    # objects (perched birds under CUB's cameras) need one. 0, the reference's grid, by default: it helps a tilted
-    # collection (the suite's bird) but costs upright ones (the demo, the sheep) more than it gains there.
-    init_max_roll: float = 0.0
+    # objects (perched birds under CUB's cameras) need one, and upright ones lose by it (the demo 4.7 -> 6.8).
+    # None: decided from the collection, 60 when its median fitter.multiplex.roll_dice_gain exceeds
+    # TILTED_ROLL_GAIN, else 0 (CollectionFitter.tilt); a number forces it, 0 the reference's unrolled grid.
+    init_max_roll: float | None = None
     # The initialisation renders a shrink-wrapped template's coarser icosphere level where its faces would be
     # sub-pixel (CollectionFitter.init_faces): the same silhouettes within the blur, at a fraction of the cost.
     # A kept or mirror-welded mesh has no such levels and is rendered whole.

@@ -31,11 +31,20 @@ __all__ = [
     "silhouette_matched_cameras",
     "roll_dice_gain",
     "TILTED_ROLL_GAIN",
+    "TILTED_MAX_ROLL",
+    "TILT_GRID",
 ]
 
-# A collection whose median roll_dice_gain exceeds this looks tilted in its images: halfway between the category
-# suite's upright collections (at most 0.013, the sheep; the demo 0.004) and its bird under CUB's cameras (0.035).
-TILTED_ROLL_GAIN = 0.025
+# The template's views the tilt is measured on, whatever the fit's grid: a roll also makes up for a grid's azimuth
+# and elevation steps, which on the 8x5 grid gave upright collections gains of up to 0.024, on this one 0.008.
+TILT_GRID = (16, 9)
+# A collection whose median roll_dice_gain on TILT_GRID exceeds this looks tilted in its images: upright
+# collections (the category suite's, the demo, shoes10, ners_car, the SoftRas renders) measured at most 0.008,
+# collections under CUB's SfM cameras at least 0.025 (the suite's bird; the horse 0.10, the car 0.032).
+TILTED_ROLL_GAIN = 0.015
+# The rolled starts' range for a collection found tilted (FitConfig.init_max_roll None): under CUB's cameras a
+# bird's up axis leans 36 degrees from the image's at the median.
+TILTED_MAX_ROLL = 60.0
 
 
 @dataclass

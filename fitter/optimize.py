@@ -54,6 +54,7 @@ from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_sh
                           smooth_modes, split_gradient, texture_logits, with_proportions)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
                               render_hypotheses, roll_dice_gain, silhouette_matched_cameras, softmin_weights,
+                              TILT_GRID, TILTED_MAX_ROLL, TILTED_ROLL_GAIN,
                               zero_offsets)
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.restarts import restart_hypotheses
@@ -144,6 +145,14 @@ class CollectionFitter:
         self.n_global = self.n if self.dist is None else self.dist.n_global   # instances of the whole fit
         self.offset = 0 if self.dist is None else self.dist.offset           # global index of local row 0
         self._init_faces: dict[int, torch.Tensor] = {}
+        # The collection's median roll_dice_gain, measured where the rolled starts are decided from it
+        # (init_max_roll None: self.cfg then holds the decision) or turned off (0: the run warns when it is large).
+        self.tilt: float | None = None
+        if config.init_max_roll is None or config.init_max_roll <= 0:
+            self.tilt = self.collection_roll_gain()
+        if config.init_max_roll is None:
+            self.cfg = dataclasses.replace(
+                config, init_max_roll=TILTED_MAX_ROLL if self.tilt > TILTED_ROLL_GAIN else 0.0)
 
     # ------------------------------------------------------------------------------------------------------------
     # data and shapes
@@ -202,9 +211,18 @@ class CollectionFitter:
         return FitState(round=0, model=model, instances=inst, multiplex=mp)
 
     def roll_gain(self) -> torch.Tensor:
-        """(N,) :func:`fitter.multiplex.roll_dice_gain` of the template's grid views against this fitter's masks."""
-        q = multiplex_grid(*self.cfg.grid, self.cfg.elevation, dtype=self.dtype, device=self.device)
+        """(N,) :func:`fitter.multiplex.roll_dice_gain` of the template's views on ``TILT_GRID`` (not the fit's
+        grid) against this fitter's masks."""
+        q = multiplex_grid(*TILT_GRID, dtype=self.dtype, device=self.device)
         return roll_dice_gain(self.full_verts(self.template_free), self.faces, q, self.at_size(64).masks)
+
+    def collection_roll_gain(self) -> float:
+        """The median :meth:`roll_gain` over the whole collection (every rank's instances in a distributed fit,
+        so that all ranks decide alike)."""
+        gain = self.roll_gain().cpu()
+        if self.dist is not None:
+            gain = torch.tensor([g for part in self.dist.gather_objects(gain.tolist()) for g in part])
+        return float(gain.median())
 
     def _camera_optimisers(self, K: int, lr_rot: float, mp: Multiplex | None = None) -> dict[str, RowAdam]:
         """Per-hypothesis optimisers: the camera offsets, the light and (when ``mp`` has them) its own codes."""

@@ -137,12 +137,17 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
         log.info("rasteriser: %s", rasteriser)
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress and main, gt_q=gt_q, dist=dist)
-    if main and config.init_max_roll <= 0:  # in a distributed fit, from rank 0's block of instances
-        tilt = float(fitter.roll_gain().median())
-        if tilt > TILTED_ROLL_GAIN:
-            warnings_.append(f"the masks match the template's views {tilt:.3f} dice better (median) when the views "
-                             "may roll in the image: the objects look tilted in their images; --roll 60 (init_max_roll) "
-                             "starts every grid view at its best roll")
+    asked_roll, config = config.init_max_roll, fitter.cfg  # init_max_roll None is decided from the masks
+    if main and fitter.tilt is not None:
+        if asked_roll is None:
+            log.info("tilt: the masks match the template's views %.3f dice better (median) when the views may roll "
+                     "in the image: %s", fitter.tilt,
+                     f"tilted, every grid view starts at its best roll within {config.init_max_roll:g} degrees"
+                     if config.init_max_roll > 0 else "upright, the grid views start unrolled")
+        elif fitter.tilt > TILTED_ROLL_GAIN:
+            warnings_.append(f"the masks match the template's views {fitter.tilt:.3f} dice better (median) when the "
+                             "views may roll in the image: the objects look tilted in their images, and --roll 0 "
+                             "(init_max_roll) keeps the grid views unrolled; leave --roll out to let the fit roll them")
             log.warning(warnings_[-1])
     ckpt, shards = out / "checkpoint.pt", out / "checkpoint"
     fingerprint = fit_fingerprint(config, all_ids, template_path)
@@ -197,7 +202,9 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                "restarts_improved": int(sum(e["improved"] for e in state.restarts)),
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
                "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
-               "rolled_back": rolled_back, "rasteriser": rasteriser}
+               "rolled_back": rolled_back, "rasteriser": rasteriser, "init_max_roll": config.init_max_roll}
+    if fitter.tilt is not None:
+        summary["median_roll_gain"] = round(fitter.tilt, 4)
     if dist is not None:
         summary["processes"] = dist.world
     if warnings_:

@@ -56,6 +56,13 @@ def test_fit_options_set_their_fields():
     assert cfg == want
 
 
+def test_roll_auto_overrides_a_config_files_roll(tmp_path):
+    f = _write(tmp_path / "c.json", {"init_max_roll": 0.0})
+    assert _fit_config(["col", "--config", str(f)]).init_max_roll == 0.0
+    assert _fit_config(["col", "--config", str(f), "--roll", "auto"]).init_max_roll is None
+    assert _fit_config(["col", "--roll", "AUTO"]) == FitConfig()
+
+
 def test_fit_config_file_is_kept_where_no_option_is_typed(tmp_path):
     f = _write(tmp_path / "c.json", {"texture": False, "free_texture": True, "restarts": False, "rounds": 5,
                                      "size": 96, "prune_to": 2, "w_mask": 3.0})

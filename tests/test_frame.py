@@ -156,3 +156,33 @@ def test_frame_warning_flags_a_y_up_car_read_as_z_up_and_not_when_declared():
     assert frame_warning(v, TemplateFrame("y", "z")) is None
     msg = frame_warning(v, TemplateFrame())
     assert msg is not None and "--up y --forward z" in msg
+
+
+def test_a_tilted_suite_row_leans_in_its_images_and_the_fit_rolls_its_starts(tmp_path, shared_data):
+    """``horse_tilted`` is the horse under CUB's SfM cameras: its masks match the template's grid views clearly
+    better rolled (the upright horse's do not), and a fit left to decide (init_max_roll None) rolls its starts."""
+    from fitter.config import FitConfig
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.multiplex import TILTED_MAX_ROLL, TILTED_ROLL_GAIN
+    from fitter.optimize import CollectionFitter
+    from fitter.synthetic.category_suite import suite_category
+
+    torch.set_num_threads(1)
+    tilted = suite_category("horse_tilted", shared_data)
+    assert tilted.sfm and tilted.template == suite_category("horse").template
+    with pytest.raises(KeyError, match="dog_tilted"):
+        suite_category("dog_tilted")
+    with pytest.raises(FileNotFoundError, match="cub_sfm"):
+        suite_category("horse_tilted", tmp_path)  # no SfM cameras there
+    decided = {}
+    for cat in (suite_category("horse"), tilted):
+        root = make_category_collection(cat, tmp_path / cat.name, SuiteSettings(n=12, size=64), shared_data)
+        col = load_collection(root)
+        data, _ = prepare(col, col.subset("all"), size=64, progress=False)
+        cfg = FitConfig(up=cat.up, forward=cat.forward)
+        fitter = CollectionFitter(load_template(col.template_path, frame=cfg.template_frame), data, cfg,
+                                  progress=False)
+        decided[cat.name] = (fitter.tilt, fitter.cfg.init_max_roll)
+    assert decided["horse"][0] < TILTED_ROLL_GAIN and decided["horse"][1] == 0.0, decided
+    assert decided["horse_tilted"][0] > 2 * TILTED_ROLL_GAIN and decided["horse_tilted"][1] == TILTED_MAX_ROLL, decided

@@ -27,6 +27,7 @@ from fitter.checkpoint import CheckpointError, read_checkpoint, write_checkpoint
 from fitter.inputs.collection import CollectionError, load_collection, write_cameras_json
 from fitter.config import FitConfig
 from fitter.inputs.preprocess import implausible, prepare
+from fitter.multiplex import TILTED_MAX_ROLL, TILTED_ROLL_GAIN
 from fitter.run import fit_collection
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -160,7 +161,7 @@ def test_prune_zero_is_a_usage_error(col, capsys):
     assert e.value.code == 2 and "--prune must be at least 1" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         _script("fit_collection").main([str(col), "--roll", "-15"])
-    assert e.value.code == 2 and "--roll must be 0 to 180 degrees" in capsys.readouterr().err
+    assert e.value.code == 2 and "--roll must be auto or 0 to 180 degrees" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -406,23 +407,48 @@ def test_malformed_cameras_json_warns_and_fits_without_evaluation(col, tmp_path)
     assert any("cameras.json" in w for w in summary["warnings"])
 
 
-def test_a_collection_tilted_in_its_images_is_told_of_init_max_roll(tmp_path):
-    def tilt(root: Path, degrees: float) -> Path:
-        for p in sorted((root / "masks").glob("*.png")):  # each ellipse turned about its own centre
-            m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-            ys, xs = np.nonzero(m)
-            turn = cv2.getRotationMatrix2D((float(xs.mean()), float(ys.mean())), degrees, 1.0)
-            cv2.imwrite(str(p), cv2.warpAffine(m, turn, m.shape[::-1], flags=cv2.INTER_NEAREST))
-        return root
+def _posed_collection(root: Path, roll_deg: float, n: int = 6) -> Path:
+    """n masks of a long shape with a raised tail (no silhouette of it is another view's turned in the image), seen
+    from grid views of different azimuths and elevations, each turned ``roll_deg`` in the image; the same mesh is
+    the template."""
+    from deformable.cameras import NDCCameras, multiplex_grid, quat_from_azelcr, quat_mul
+    from deformable.rasterizer import soft_rasterize
 
-    cfg = tiny_config(grid=(4, 3), prune_init_to=6)
-    upright = _fit(make_collection(tmp_path / "upright", n=6), tmp_path / "run_u", cfg)
-    assert not any("init_max_roll" in w for w in upright.get("warnings", []))
-    tilted = _fit(tilt(make_collection(tmp_path / "tilted", n=6), 40.0), tmp_path / "run_t", cfg)
-    assert any("look tilted" in w and "init_max_roll" in w for w in tilted["warnings"]), tilted.get("warnings")
-    # and with the rolled starts asked for, nothing more to suggest
-    rolled = _fit(tmp_path / "tilted", tmp_path / "run_r", dataclasses.replace(cfg, init_max_roll=60.0))
-    assert not any("init_max_roll" in w for w in rolled.get("warnings", []))
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    v, f = icosphere(2)
+    v = v * np.array([0.3, 1.0, 0.3])
+    v[:, 2] += 1.2 * np.clip(-v[:, 1] - 0.3, 0, None) + 0.8 * np.clip(v[:, 1] - 0.5, 0, None)  # tail up, head up
+    save_obj(root / "template.obj", v, f)
+    q = multiplex_grid(8, 5, None)[torch.tensor([11, 13, 17, 22, 26, 31, 36, 3])[:n]]
+    roll = torch.full((n,), math.radians(roll_deg))
+    q = quat_mul(quat_from_azelcr(torch.zeros(n), torch.zeros(n), roll), q)
+    cams = NDCCameras(torch.full((n,), 0.6), torch.zeros(n, 2), q)
+    verts = torch.tensor(v, dtype=torch.float32)[None].expand(n, -1, -1)
+    alpha = soft_rasterize(cams.project(verts), torch.tensor(f), 64, sigma=1e-5).alpha > 0.5
+    for k in range(n):
+        m = alpha[k].numpy()
+        img = np.full((64, 64, 3), 200, np.uint8)
+        img[m] = (40 + 20 * k, 90, 160)
+        cv2.imwrite(str(root / "images" / f"i{k}.png"), img)
+        cv2.imwrite(str(root / "masks" / f"i{k}.png"), m.astype(np.uint8) * 255)
+    return root
+
+
+def test_a_collection_tilted_in_its_images_starts_rolled(tmp_path):
+    cfg = tiny_config(grid=(4, 3), prune_init_to=6, size=64)  # the tilt is measured at 64 px
+    assert cfg.init_max_roll is None  # decided from the masks, as by default
+    upright = _fit(_posed_collection(tmp_path / "upright", 0.0), tmp_path / "run_u", cfg)
+    assert upright["init_max_roll"] == 0.0 and upright["median_roll_gain"] < 0.2 * TILTED_ROLL_GAIN
+    assert json.loads((tmp_path / "run_u" / "config.json").read_text())["init_max_roll"] == 0.0
+    tilted = _fit(_posed_collection(tmp_path / "tilted", 40.0), tmp_path / "run_t", cfg)
+    assert tilted["init_max_roll"] == TILTED_MAX_ROLL and tilted["median_roll_gain"] > 2 * TILTED_ROLL_GAIN
+    assert json.loads((tmp_path / "run_t" / "config.json").read_text())["init_max_roll"] == TILTED_MAX_ROLL
+    assert not any("look tilted" in w for w in tilted.get("warnings", []))
+    # with the unrolled grid forced, the run says that the objects look tilted
+    kept = _fit(tmp_path / "tilted", tmp_path / "run_0", dataclasses.replace(cfg, init_max_roll=0.0))
+    assert kept["init_max_roll"] == 0.0
+    assert any("look tilted" in w and "--roll 0" in w for w in kept["warnings"]), kept.get("warnings")
 
 
 def test_a_split_of_only_missing_ids_says_so(tmp_path):

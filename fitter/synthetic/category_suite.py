@@ -15,6 +15,8 @@ that shares nothing with the fitter's shape space, texture basis or soft rasteri
   per-pixel interpolated normals. Non-square images, off-centre objects, cameras with a few degrees of roll.
 * **Viewpoints**: azimuth over the full circle; elevations as real data sets show them (birds: CUB's own SfM
   cameras when ``../shared/data/cub_sfm`` is present, otherwise mostly -10 to 40; cars 0 to 30; animals -20 to 50).
+  ``<category>_tilted`` (:func:`suite_category`) is any category under CUB's SfM cameras instead: leaning in its
+  images as CUB's perched birds do, which the upright categories never are.
 
 Each category differs only in its template file and the file's declared frame (:mod:`deformable.frame`); the
 collection is written in that frame (template, ground-truth cameras and meshes), as a user's data would be.
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -42,7 +44,7 @@ from fitter.synthetic import (
 )
 from deformable.template import load_template
 
-__all__ = ["Category", "SUITE", "SuiteSettings", "QUICK", "FULL", "find_data_dir", "make_category_collection",
+__all__ = ["Category", "SUITE", "suite_category", "SuiteSettings", "QUICK", "FULL", "find_data_dir", "make_category_collection",
            "deform", "AppearancePlan", "appearance_plan", "region_albedo", "paint", "render_hard", "write_in_frame"]
 
 
@@ -81,6 +83,32 @@ SUITE: tuple[Category, ...] = (
     Category("aeroplane", "csm_aeroplane_final.off", "z", "-y", "rigid", (-10.0, 40.0)),
     Category("boot", "boot_genus12.obj", "y", "x", "rigid", (0.0, 40.0)),
 )
+
+
+TILTED_SUFFIX = "_tilted"
+
+
+def suite_category(name: str, data_dir: str | Path | None = None) -> Category:
+    """The suite's row ``name``, or for ``<row>_tilted`` that row under CUB's SfM cameras (``Category.sfm``).
+
+    The SfM cameras lean the object in its images (a bird's up axis 36 degrees from the image's at the median),
+    so a tilted row measures the rolled starts (``FitConfig.init_max_roll``) on a category other than the bird.
+
+    Raises:
+        KeyError: no such row.
+        FileNotFoundError: a tilted row without ``cub_sfm/anno_train.mat`` in the shared data folder.
+    """
+    rows = {c.name: c for c in SUITE}
+    if name in rows:
+        return rows[name]
+    base = name[:-len(TILTED_SUFFIX)] if name.endswith(TILTED_SUFFIX) else None
+    if base not in rows:
+        raise KeyError(f"no suite category {name!r}: one of {sorted(rows)}, or one of them + {TILTED_SUFFIX!r}")
+    data_dir = Path(data_dir) if data_dir is not None else find_data_dir()
+    if data_dir is None or not (data_dir / "cub_sfm" / "anno_train.mat").is_file():
+        raise FileNotFoundError(f"{name}: CUB's SfM cameras (cub_sfm/anno_train.mat in the shared data folder "
+                                f"{data_dir}) are not there")
+    return replace(rows[base], name=name, sfm=True)
 
 
 @dataclass(frozen=True)
