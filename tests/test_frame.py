@@ -177,12 +177,13 @@ def test_a_tilted_suite_row_leans_in_its_images_and_the_fit_rolls_its_starts(tmp
         suite_category("horse_tilted", tmp_path)  # no SfM cameras there
     decided = {}
     for cat in (suite_category("horse"), tilted):
-        root = make_category_collection(cat, tmp_path / cat.name, SuiteSettings(n=12, size=64), shared_data)
+        # 128 px: from 64-px images the upright horse measures 0.010 to 0.012, its masks too coarse to say
+        root = make_category_collection(cat, tmp_path / cat.name, SuiteSettings(n=12, size=128), shared_data)
         col = load_collection(root)
-        data, _ = prepare(col, col.subset("all"), size=64, progress=False)
+        data, _ = prepare(col, col.subset("all"), size=128, progress=False)
         cfg = FitConfig(up=cat.up, forward=cat.forward)
         fitter = CollectionFitter(load_template(col.template_path, frame=cfg.template_frame), data, cfg,
                                   progress=False)
         decided[cat.name] = (fitter.tilt, fitter.cfg.init_max_roll)
-    assert decided["horse"][0] < TILTED_ROLL_GAIN and decided["horse"][1] == 0.0, decided
+    assert decided["horse"][0] < 0.2 * TILTED_ROLL_GAIN and decided["horse"][1] == 0.0, decided
     assert decided["horse_tilted"][0] > 2 * TILTED_ROLL_GAIN and decided["horse_tilted"][1] == TILTED_MAX_ROLL, decided
