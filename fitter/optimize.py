@@ -145,12 +145,11 @@ class CollectionFitter:
         self.n_global = self.n if self.dist is None else self.dist.n_global   # instances of the whole fit
         self.offset = 0 if self.dist is None else self.dist.offset           # global index of local row 0
         self._init_faces: dict[int, torch.Tensor] = {}
-        # The collection's median roll_dice_gain, measured where the rolled starts are decided from it
-        # (init_max_roll None: self.cfg then holds the decision) or turned off (0: the run warns when it is large).
+        # The collection's median roll_dice_gain where the rolled starts are decided from it (init_max_roll None:
+        # self.cfg then holds the decision); None where the config fixed them.
         self.tilt: float | None = None
-        if config.init_max_roll is None or config.init_max_roll <= 0:
-            self.tilt = self.collection_roll_gain()
         if config.init_max_roll is None:
+            self.tilt = self.collection_roll_gain()
             self.cfg = dataclasses.replace(
                 config, init_max_roll=TILTED_MAX_ROLL if self.tilt > TILTED_ROLL_GAIN else 0.0)
 
@@ -219,10 +218,8 @@ class CollectionFitter:
     def collection_roll_gain(self) -> float:
         """The median :meth:`roll_gain` over the whole collection (every rank's instances in a distributed fit,
         so that all ranks decide alike)."""
-        gain = self.roll_gain().cpu()
-        if self.dist is not None:
-            gain = torch.tensor([g for part in self.dist.gather_objects(gain.tolist()) for g in part])
-        return float(gain.median())
+        gain = self.roll_gain()
+        return float((gain if self.dist is None else self.dist.gather_rows(gain)).median())
 
     def _camera_optimisers(self, K: int, lr_rot: float, mp: Multiplex | None = None) -> dict[str, RowAdam]:
         """Per-hypothesis optimisers: the camera offsets, the light and (when ``mp`` has them) its own codes."""

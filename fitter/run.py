@@ -138,14 +138,17 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
     torch.manual_seed(config.seed)
     fitter = CollectionFitter(tmpl, data, config, device=device, progress=progress and main, gt_q=gt_q, dist=dist)
     asked_roll, config = config.init_max_roll, fitter.cfg  # init_max_roll None is decided from the masks
-    if main and fitter.tilt is not None:
+    tilt = fitter.tilt  # measured by the fitter where it decided
+    if asked_roll is not None and asked_roll <= 0:  # turned off: measured here, to warn (every rank gathers)
+        tilt = fitter.collection_roll_gain()
+    if main and tilt is not None:
         if asked_roll is None:
             log.info("tilt: the masks match the template's views %.3f dice better (median) when the views may roll "
-                     "in the image: %s", fitter.tilt,
+                     "in the image: %s", tilt,
                      f"tilted, every grid view starts at its best roll within {config.init_max_roll:g} degrees"
                      if config.init_max_roll > 0 else "upright, the grid views start unrolled")
-        elif fitter.tilt > TILTED_ROLL_GAIN:
-            warnings_.append(f"the masks match the template's views {fitter.tilt:.3f} dice better (median) when the "
+        elif tilt > TILTED_ROLL_GAIN:
+            warnings_.append(f"the masks match the template's views {tilt:.3f} dice better (median) when the "
                              "views may roll in the image: the objects look tilted in their images, and --roll 0 "
                              "(init_max_roll) keeps the grid views unrolled; leave --roll out to let the fit roll them")
             log.warning(warnings_[-1])
@@ -203,8 +206,8 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
                "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
                "rolled_back": rolled_back, "rasteriser": rasteriser, "init_max_roll": config.init_max_roll}
-    if fitter.tilt is not None:
-        summary["median_roll_gain"] = round(fitter.tilt, 4)
+    if tilt is not None:
+        summary["median_roll_gain"] = round(tilt, 4)
     if dist is not None:
         summary["processes"] = dist.world
     if warnings_:
