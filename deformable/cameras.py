@@ -1,4 +1,4 @@
-"""Weak-perspective cameras, rotations and the camera-multiplex grid.
+"""Weak-perspective (and object-centred perspective) cameras, rotations and the camera-multiplex grid.
 
 Conventions (every other module follows them; docs/conventions.md#cameras states them for readers)
 --------------------------------------------------------------------------------------------------
@@ -16,6 +16,10 @@ Pixel coordinates
 
 Pixel camera (:class:`PixelCamera`, what ``cameras.json`` stores, in the original image)
     ``(col, row) = s * (R @ X)[:2] + t``, ``depth = s * (R @ X)[2]``.
+
+Perspective (a camera with a focal length ``f``; docs/conventions.md#perspective)
+    ``(col, row) = s * (R @ X)[:2] / (1 + s (R @ X)[2] / f) + t``: a pinhole camera of focal length ``f`` with the
+    object's origin at depth ``f / s`` on the ray through ``t``. Without ``f``, weak perspective.
 
 NDC of a square ``S x S`` render (what the rasteriser consumes)
     ``x = 2 * col / S - 1``, ``y = 2 * row / S - 1`` (y points *down*), so the image spans ``[-1, 1]^2`` and
@@ -217,27 +221,43 @@ def random_rotation_quats(n: int, generator: torch.Generator | None = None, dtyp
 # ----------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class NDCCameras:
-    """A batch of weak-perspective cameras in the NDC of square renders (the optimiser's and the networks' camera).
+    """A batch of cameras in the NDC of square renders (the optimiser's and the networks' camera): weak perspective,
+    or object-centred perspective when ``inv_focal`` is given.
 
-    ``x_ndc = s * (R(q) @ X)[:2] + t`` and ``z_ndc = s * (R(q) @ X)[2]`` (module docstring). Any leading batch
-    shape ``(...)``, the same for all three fields; :class:`PixelCamera` is the original-image twin that files hold,
-    and :meth:`CropTransform.camera_to_ndc` / :meth:`CropTransform.camera_from_ndc` convert between them.
+    Weak perspective: ``x_ndc = s * (R(q) @ X)[:2] + t`` and ``z_ndc = s * (R(q) @ X)[2]`` (module docstring).
+    Object-centred perspective (docs/conventions.md#perspective): a pinhole camera of focal length ``f`` (NDC)
+    sees the object's origin at depth ``f / s`` on the ray through ``t``, so ``x_ndc = s * X_c[:2] / (1 + k X_c[2])
+    + t`` with ``X_c = R(q) @ X`` and ``k = s / f = s * inv_focal``; the depth stays ``s * X_c[2]``. The
+    distance follows the scale: a camera that sees the object larger is nearer, and sees it in stronger
+    perspective. ``inv_focal`` 0 is weak perspective.
+
+    Any leading batch shape ``(...)``, the same for all fields; :class:`PixelCamera` is the original-image twin
+    that files hold, and :meth:`CropTransform.camera_to_ndc` / :meth:`CropTransform.camera_from_ndc` convert
+    between them (``inv_focal`` from :meth:`CropTransform.inv_focal_ndc`).
 
     Attributes:
         s: (...) scales.
         t: (..., 2) translations.
         q: (..., 4) rotation quaternions (not necessarily normalised while an optimiser moves them).
+        inv_focal: (...) one over the focal length in NDC, or None: weak perspective.
     """
 
     s: torch.Tensor
     t: torch.Tensor
     q: torch.Tensor
+    inv_focal: torch.Tensor | None = None
 
     def __post_init__(self):
         shape = tuple(self.s.shape)
         if tuple(self.t.shape) != shape + (2,) or tuple(self.q.shape) != shape + (4,):
             raise ValueError(f"NDCCameras: s {tuple(self.s.shape)}, t {tuple(self.t.shape)} and q "
                              f"{tuple(self.q.shape)} do not share a batch shape")
+        if self.inv_focal is not None and tuple(self.inv_focal.shape) != shape:
+            raise ValueError(f"NDCCameras: inv_focal {tuple(self.inv_focal.shape)} does not match s {shape}")
+
+    def with_poses(self, s: torch.Tensor, t: torch.Tensor, q: torch.Tensor) -> "NDCCameras":
+        """Cameras of other poses (the same batch shape) with these cameras' projection (their ``inv_focal``)."""
+        return NDCCameras(s, t, q, self.inv_focal)
 
     @property
     def shape(self) -> torch.Size:
@@ -248,57 +268,78 @@ class NDCCameras:
 
     def __getitem__(self, index) -> "NDCCameras":
         """Index the batch dimensions (an int, a slice, a mask or an index tensor, or a tuple of them)."""
-        return NDCCameras(self.s[index], self.t[index], self.q[index])
+        f = None if self.inv_focal is None else self.inv_focal[index]
+        return NDCCameras(self.s[index], self.t[index], self.q[index], f)
 
     def reshape(self, *shape: int) -> "NDCCameras":
         """The same cameras with batch shape ``shape``."""
-        return NDCCameras(self.s.reshape(*shape), self.t.reshape(*shape, 2), self.q.reshape(*shape, 4))
+        f = None if self.inv_focal is None else self.inv_focal.reshape(*shape)
+        return NDCCameras(self.s.reshape(*shape), self.t.reshape(*shape, 2), self.q.reshape(*shape, 4), f)
+
+    def expand(self, *shape: int) -> "NDCCameras":
+        """The same cameras broadcast to batch shape ``shape`` (``Tensor.expand`` of every field)."""
+        f = None if self.inv_focal is None else self.inv_focal.expand(*shape)
+        return NDCCameras(self.s.expand(*shape), self.t.expand(*shape, 2), self.q.expand(*shape, 4), f)
 
     def detach(self) -> "NDCCameras":
-        return NDCCameras(self.s.detach(), self.t.detach(), self.q.detach())
+        f = None if self.inv_focal is None else self.inv_focal.detach()
+        return NDCCameras(self.s.detach(), self.t.detach(), self.q.detach(), f)
 
     def to(self, *args, **kwargs) -> "NDCCameras":
         """``Tensor.to`` on every field (device and / or dtype)."""
-        return NDCCameras(self.s.to(*args, **kwargs), self.t.to(*args, **kwargs), self.q.to(*args, **kwargs))
+        f = None if self.inv_focal is None else self.inv_focal.to(*args, **kwargs)
+        return NDCCameras(self.s.to(*args, **kwargs), self.t.to(*args, **kwargs), self.q.to(*args, **kwargs), f)
 
     @staticmethod
     def cat(cameras: Sequence["NDCCameras"], dim: int = 0) -> "NDCCameras":
-        """Concatenate along batch dimension ``dim`` (non-negative)."""
+        """Concatenate along batch dimension ``dim`` (non-negative); all weak perspective, or all not."""
+        perspective = {c.inv_focal is not None for c in cameras}
+        if len(perspective) > 1:
+            raise ValueError("NDCCameras.cat: weak-perspective and perspective cameras cannot be mixed")
+        f = torch.cat([c.inv_focal for c in cameras], dim) if perspective == {True} else None
         return NDCCameras(torch.cat([c.s for c in cameras], dim), torch.cat([c.t for c in cameras], dim),
-                          torch.cat([c.q for c in cameras], dim))
+                          torch.cat([c.q for c in cameras], dim), f)
 
     def rotations(self) -> torch.Tensor:
         """(..., 3, 3) the rotation matrices ``R(q)``."""
         return quat_to_matrix(self.q)
 
     def project(self, verts: torch.Tensor) -> torch.Tensor:
-        """Weak-perspective projection into NDC, camera n projecting shape n.
+        """Projection into NDC (weak or object-centred perspective, class docstring), camera n projecting shape n.
 
         Args:
             verts: (N, V, 3) object-frame points, or (V, 3) shared by every camera; the cameras' batch shape is (N,).
         Returns:
-            (N, V, 3): ``(s R X + t, s (R X)_z)``.
+            (N, V, 3): ``(s R X / (1 + k (R X)_z) + t, s (R X)_z)``, ``k = s * inv_focal`` (0: weak perspective).
         """
         R = self.rotations()
         xc = torch.einsum("nij,nvj->nvi", R, verts.expand(R.shape[0], -1, -1) if verts.dim() == 2 else verts)
-        xy = self.s[:, None, None] * xc[..., :2] + self.t[:, None, :]
+        xy = self.s[:, None, None] * xc[..., :2]
+        if self.inv_focal is not None:
+            # A point nearer than a tenth of the object's distance would be behind or at the pinhole: such a
+            # focal length is not a photo's, and the clamp keeps the projection finite while the scale moves.
+            k = (self.s * self.inv_focal)[:, None]
+            xy = xy / (1.0 + k * xc[..., 2]).clamp_min(0.1)[..., None]
         z = self.s[:, None] * xc[..., 2]
-        return torch.cat((xy, z[..., None]), dim=-1)
+        return torch.cat((xy + self.t[:, None, :], z[..., None]), dim=-1)
 
     def flipped(self) -> "NDCCameras":
         """The reflection cameras (docs/conventions.md#reflection): rendering the x-mirrored object with them gives
-        the left-right mirrored image; ``t -> (-t_x, t_y)`` and ``q -> (w, x, -y, -z)``."""
-        return NDCCameras(self.s, self.t * self.t.new_tensor([-1.0, 1.0]),
+        the left-right mirrored image; ``t -> (-t_x, t_y)`` and ``q -> (w, x, -y, -z)`` (the depths are the
+        same, so this holds in perspective too)."""
+        return self.with_poses(self.s, self.t * self.t.new_tensor([-1.0, 1.0]),
                           self.q * self.q.new_tensor([1.0, 1.0, -1.0, -1.0]))
 
     def depth_reversed(self) -> "NDCCameras":
         """The depth-reversed twins ``R' = D R M`` (``D = diag(1, 1, -1)``, ``M = diag(-1, 1, 1)``), s and t kept:
         they project the x-mirrored object where these cameras project the object, with depth reversed, so a
         mirror-symmetric shape has the same silhouette under both (the weak-perspective ambiguity;
-        docs/conventions.md#reflection). ``q' = (0, 0, 1, 0) (x) (w, x, -y, -z)``: a half-turn about the camera's y
-        axis after the flip camera's rotation."""
+        docs/conventions.md#reflection; in perspective only nearly, the near and far parts trading sizes).
+        ``q' = (0, 0, 1, 0) (x) (w, x, -y, -z)``: a half-turn about the camera's y axis after the flip camera's
+        rotation."""
         half_turn_y = self.q.new_tensor([0.0, 0.0, 1.0, 0.0]).expand_as(self.q)
-        return NDCCameras(self.s, self.t, quat_mul(half_turn_y, self.q * self.q.new_tensor([1.0, 1.0, -1.0, -1.0])))
+        return self.with_poses(self.s, self.t,
+                               quat_mul(half_turn_y, self.q * self.q.new_tensor([1.0, 1.0, -1.0, -1.0])))
 
 
 def multiplex_grid(
@@ -396,19 +437,25 @@ def rotation_error_deg(q_pred: torch.Tensor, q_gt: torch.Tensor) -> torch.Tensor
 # ----------------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class PixelCamera:
-    """A weak-perspective camera in pixel coordinates of the original image (the ``cameras.json`` schema).
+    """A camera in pixel coordinates of the original image (the ``cameras.json`` schema): weak perspective, or
+    object-centred perspective with a focal length (:class:`NDCCameras`; docs/conventions.md#perspective).
 
-    ``(col, row) = s * (R @ X)[:2] + t``; see the module docstring.
+    ``(col, row) = s * X_c[:2] / (1 + s X_c[2] / focal) + t`` with ``X_c = R @ X`` (``focal`` None: weak
+    perspective, ``s * X_c[:2] + t``); ``depth = s * X_c[2]``. See the module docstring.
     """
 
     R: np.ndarray  # (3, 3)
     s: float
     t: np.ndarray  # (2,)
+    focal: float | None = None   # pixels; None: weak perspective
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """(V, 3) object points -> (V, 3) (col, row, depth)."""
         Xc = np.asarray(X, dtype=np.float64) @ np.asarray(self.R, dtype=np.float64).T
-        return np.concatenate((self.s * Xc[:, :2] + self.t, self.s * Xc[:, 2:]), axis=1)
+        xy = self.s * Xc[:, :2]
+        if self.focal is not None:   # the clamp of NDCCameras.project
+            xy = xy / np.maximum(1.0 + self.s * Xc[:, 2:] / self.focal, 0.1)
+        return np.concatenate((xy + self.t, self.s * Xc[:, 2:]), axis=1)
 
     def project_canvas_ndc(self, X: np.ndarray, side: float) -> np.ndarray:
         """Project object points into the NDC of a square canvas whose top-left corner is the image's.
@@ -428,25 +475,35 @@ class PixelCamera:
     def flipped(self, width: float) -> "PixelCamera":
         """Camera of the x-mirrored object in the left-right mirrored image of the given width."""
         M = np.diag([-1.0, 1.0, 1.0])
-        return PixelCamera(M @ self.R @ M, self.s, np.array([width - self.t[0], self.t[1]]))
+        return PixelCamera(M @ self.R @ M, self.s, np.array([width - self.t[0], self.t[1]]), self.focal)
 
     def depth_reversed(self) -> "PixelCamera":
         """The depth-reversed twin ``D R M`` (as :meth:`NDCCameras.depth_reversed`): the same silhouette for a
         mirror-symmetric object, opposite depth order."""
         R = np.diag([1.0, 1.0, -1.0]) @ np.asarray(self.R, dtype=np.float64) @ np.diag([-1.0, 1.0, 1.0])
-        return PixelCamera(R, self.s, np.asarray(self.t, dtype=np.float64).copy())
+        return PixelCamera(R, self.s, np.asarray(self.t, dtype=np.float64).copy(), self.focal)
+
+    def with_rotation(self, R: np.ndarray) -> "PixelCamera":
+        """The same camera (scale, translation, focal length) with rotation ``R`` (3, 3)."""
+        return PixelCamera(np.asarray(R, dtype=np.float64), self.s, np.asarray(self.t, dtype=np.float64), self.focal)
 
     def to_json(self) -> dict:
-        return {"R": np.asarray(self.R).tolist(), "s": float(self.s), "t": [float(v) for v in self.t]}
+        d = {"R": np.asarray(self.R).tolist(), "s": float(self.s), "t": [float(v) for v in self.t]}
+        if self.focal is not None:
+            d["focal"] = float(self.focal)
+        return d
 
     @staticmethod
     def from_json(d: dict) -> "PixelCamera":
         R = np.asarray(d["R"], dtype=np.float64).reshape(3, 3)
         t = np.asarray(d["t"], dtype=np.float64).reshape(2)
         s = float(d["s"])
+        focal = None if d.get("focal") is None else float(d["focal"])
         if not (np.all(np.isfinite(R)) and np.isfinite(s) and np.all(np.isfinite(t))):
             raise ValueError(f"camera has non-finite entries: {d}")
-        return PixelCamera(R, s, t)
+        if focal is not None and not (np.isfinite(focal) and focal > 0):
+            raise ValueError(f"camera focal length must be a positive number of pixels: {d}")
+        return PixelCamera(R, s, t, focal)
 
     @property
     def quaternion(self) -> np.ndarray:
@@ -479,6 +536,14 @@ class CropTransform:
         """(..., 2) crop (col, row) -> original (col, row)."""
         return np.asarray(pts, dtype=np.float64) / self.zoom + (self.x0, self.y0)
 
+    def inv_focal_ndc(self, focal: float | None) -> float:
+        """One over a focal length of ``focal`` original pixels in this crop's NDC (0 for None: weak perspective).
+
+        A crop-and-resize scales the focal length as it scales ``s``, so ``s * inv_focal`` (the object's inverse
+        distance, :class:`NDCCameras`) is the same in every crop and at every resolution.
+        """
+        return 0.0 if focal is None else self.side / (2.0 * float(focal))
+
     def camera_to_ndc(self, cam: PixelCamera) -> tuple[float, np.ndarray, np.ndarray]:
         """An original-image pixel camera as an NDC camera of this crop.
 
@@ -490,10 +555,11 @@ class CropTransform:
         t_ndc = 2.0 * k * (np.asarray(cam.t) - (self.x0, self.y0)) / self.size - 1.0
         return s_ndc, t_ndc, cam.quaternion
 
-    def camera_from_ndc(self, s: float, t: np.ndarray, q: np.ndarray) -> PixelCamera:
-        """Inverse of :meth:`camera_to_ndc`: an NDC camera of this crop as an original-image pixel camera."""
+    def camera_from_ndc(self, s: float, t: np.ndarray, q: np.ndarray, focal: float | None = None) -> PixelCamera:
+        """Inverse of :meth:`camera_to_ndc`: an NDC camera of this crop as an original-image pixel camera (of focal
+        length ``focal`` original pixels: the NDC camera's ``inv_focal`` is :meth:`inv_focal_ndc` of it)."""
         k = self.zoom
         s_pix = float(s) * self.size / (2.0 * k)
         t_pix = (np.asarray(t, dtype=np.float64) + 1.0) * self.size / (2.0 * k) + (self.x0, self.y0)
         R = quat_to_matrix(torch.as_tensor(np.asarray(q), dtype=torch.float64)).numpy()
-        return PixelCamera(R, s_pix, t_pix)
+        return PixelCamera(R, s_pix, t_pix, focal)

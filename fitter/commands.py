@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -47,7 +48,18 @@ FIT_DOC = ("Fit shape, texture and camera-multiplexes to a whole collection: "
 _FIT_FIELDS = {"up": "up", "forward": "forward", "grid": "grid", "elevation": "elevation", "size": "size",
                "rounds": "rounds", "refit_rounds": "refit_rounds", "seed": "seed", "prune": "prune_to", "texture": "texture",
                "free_texture": "free_texture", "restarts": "restarts", "batch_order": "batch_order",
-               "roll": "init_max_roll"}
+               "roll": "init_max_roll", "focal": "focal"}
+
+
+def parse_focal(text: str) -> float:
+    """``--focal``: the photos' focal length in pixels of the original images, a finite number above 0."""
+    try:
+        focal = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--focal expects a focal length in pixels, got {text!r}")
+    if not (math.isfinite(focal) and focal > 0):
+        raise argparse.ArgumentTypeError(f"--focal must be a focal length in pixels above 0, got {text}")
+    return focal
 
 
 def parse_grid(text: str) -> tuple[int, int]:
@@ -95,6 +107,9 @@ def fit_parser() -> argparse.ArgumentParser:
                    help="start each grid view at the in-plane roll, within +-DEGREES, whose template silhouette "
                         "best matches the mask, for objects tilted in their images; 0: the unrolled grid (default "
                         "auto: 60 when the masks look tilted, else 0)")
+    p.add_argument("--focal", type=parse_focal, default=SUPPRESS, metavar="PIXELS",
+                   help="the photos' focal length in pixels of the original images: perspective cameras for "
+                        "close-range photos (default: weak perspective; docs/conventions.md#perspective)")
     p.add_argument("--prune", type=int, default=SUPPRESS,
                    help=f"hypotheses kept after pruning (default {d.prune_to}; at least 1)")
     p.add_argument("--size", type=int, default=SUPPRESS, help=f"final fitting resolution in pixels (default {d.size})")

@@ -191,6 +191,12 @@ class FitConfig:
     lr_mean: float = 0.0
     lr_basis: float = 5e-3
     lr_tex: float = 0.05
+    # --- projection ------------------------------------------------------------------------------------------
+    # The photos' focal length in pixels of the original images (one camera for the collection). None: weak
+    # perspective, the reference's, right for objects far from the camera. Close-range photos (a car a few metres
+    # from a wide lens) are not: a weak-perspective fit takes the near end's magnification for a view from above.
+    # With it every camera is object-centred perspective (docs/conventions.md#perspective).
+    focal: float | None = None
     # --- the template file's frame (deformable.frame): its up and forward axes; outputs are written in it ------
     up: str = "z"
     forward: str = "-y"

@@ -61,6 +61,8 @@ class Multiplex:
         coef: (N, K, M) each hypothesis's own shape coefficients, or None: the hypotheses share the instance's
             (``FitConfig.hypothesis_codes``).
         tex_code: (N, K, Mt) each hypothesis's own texture codes, or None (as ``coef``).
+        inv_focal: (N, K) the cameras' one over the focal length in NDC (:class:`NDCCameras`; an instance's K are
+            equal), or None: weak perspective.
     """
 
     s: torch.Tensor
@@ -73,6 +75,7 @@ class Multiplex:
     light: torch.Tensor | None = None
     coef: torch.Tensor | None = None
     tex_code: torch.Tensor | None = None
+    inv_focal: torch.Tensor | None = None
 
     def __post_init__(self):
         if self.light is None:
@@ -101,12 +104,13 @@ class Multiplex:
         z = torch.zeros(n, k, dtype=s.dtype, device=s.device)
         return cls(s=s.clone(), t=t.clone(), q=q.clone(), mask_loss=z.clone(), pixel_loss=z.clone(),
                    weights=torch.full((n, k), 1.0 / k, dtype=s.dtype, device=s.device),
-                   poor_rounds=torch.zeros(n, k, dtype=torch.long, device=s.device))
+                   poor_rounds=torch.zeros(n, k, dtype=torch.long, device=s.device),
+                   inv_focal=None if cameras.inv_focal is None else cameras.inv_focal.clone())
 
     @property
     def cameras(self) -> NDCCameras:
-        """(N, K) the hypotheses as cameras (views of ``s``, ``t``, ``q``)."""
-        return NDCCameras(self.s, self.t, self.q)
+        """(N, K) the hypotheses as cameras (views of ``s``, ``t``, ``q`` and ``inv_focal``)."""
+        return NDCCameras(self.s, self.t, self.q, self.inv_focal)
 
     def tensors(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
@@ -253,8 +257,8 @@ def offset_cameras(cameras: NDCCameras, d_rot: torch.Tensor, d_trans: torch.Tens
     Returns:
         ``(s exp(d_scale), t + d_trans, axis_angle_to_quat(d_rot) q)``; q is not renormalised.
     """
-    return NDCCameras(cameras.s * torch.exp(d_scale), cameras.t + d_trans,
-                      quat_mul(axis_angle_to_quat(d_rot), cameras.q))
+    return cameras.with_poses(cameras.s * torch.exp(d_scale), cameras.t + d_trans,
+                              quat_mul(axis_angle_to_quat(d_rot), cameras.q))
 
 
 def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, settings: RenderSettings,

@@ -138,6 +138,8 @@ class CollectionFitter:
             raise ValueError(f"batch_order must be 'random' or 'stratified', got {config.batch_order!r}")
         if not all(0.0 < f < 1.0 for f in config.side_checks):
             raise ValueError(f"side_checks are fractions of the rounds, each in (0, 1), got {config.side_checks}")
+        if config.focal is not None and not (math.isfinite(config.focal) and config.focal > 0):
+            raise ValueError(f"focal is a focal length in pixels of the original images (> 0), got {config.focal}")
         self.n = len(data.ids)                      # instances held here (this rank's block)
         self.dist = dist if dist is not None and dist.world > 1 else None
         if self.dist is not None:
@@ -207,7 +209,17 @@ class CollectionFitter:
         else:
             s, t = moment_matched_scale_translation(verts, self.faces, q, masks)
             mp = Multiplex.from_grid(self.n, n_az, n_el, cfg.elevation, s, t, dtype=self.dtype, device=self.device)
+        mp.inv_focal = self.inv_focal(mp.k)
         return FitState(round=0, model=model, instances=inst, multiplex=mp)
+
+    def inv_focal(self, k: int) -> torch.Tensor | None:
+        """(N, K) every instance's one over ``cfg.focal`` in its crop's NDC (:meth:`CropTransform.inv_focal_ndc`),
+        for multiplexes of K hypotheses; None where the fit is weak perspective (``cfg.focal`` None)."""
+        if self.cfg.focal is None:
+            return None
+        f = torch.tensor([c.inv_focal_ndc(self.cfg.focal) for c in self.data.crops], dtype=self.dtype,
+                         device=self.device)
+        return f[:, None].expand(-1, k).clone()
 
     def roll_gain(self) -> torch.Tensor:
         """(N,) :func:`fitter.multiplex.roll_dice_gain` of the template's views on ``TILT_GRID`` (not the fit's

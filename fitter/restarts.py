@@ -116,6 +116,7 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
             normals = texel_normals(verts, faces, texels_per_edge(face_tex.shape[2]))
             lighting = Lighting(model.lights(mp.light[n:n + 1, b:b + 1]), normals)
         others = torch.cat((mp.q[n, :k], mp.q[n, k + 1:]))            # (K-1, 4)
+        inv_focal = None if mp.inv_focal is None else mp.inv_focal[n:n + 1, k:k + 1]     # (1, 1)
         mask = data.masks[n]
 
         def search_loss_tensor(cam: NDCCameras) -> torch.Tensor:
@@ -141,13 +142,13 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
                     search_loss_tensor(offset_cameras(cam, d_rot, d_trans, d_scale)).backward()
                     opt.step()
             out = offset_cameras(cam, d_rot.detach(), d_trans.detach(), d_scale.detach())
-            return NDCCameras(out.s, out.t, quat_normalize(out.q))
+            return out.with_poses(out.s, out.t, quat_normalize(out.q))
 
         def loss_of(x: np.ndarray):
             az, el, cr = (torch.tensor(float(v), dtype=dtype, device=device) for v in x)
             q = quat_mul(quat_from_azelcr(az, el, cr), qbase)[None]  # (1, 4)
             s, t = moment_matched_scale_translation(verts[0], faces, q, mask[None], image_size=size)
-            cam = NDCCameras(s, t, q[None])                           # (1, 1)
+            cam = NDCCameras(s, t, q[None], inv_focal)                # (1, 1)
             near = rotation_error_deg(q, others) if others.shape[0] else torch.zeros(1)
             repel = torch.relu(1.0 - near / (2.0 * cfg.restart_collapse_deg)).pow(2).sum()
             return search_loss(cam), float(repel), cam

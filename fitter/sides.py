@@ -38,7 +38,7 @@ def front_back_turn(cameras: NDCCameras) -> NDCCameras:
     """The cameras of the object facing the other way: ``R Rz(180)``, a half-turn about cmfit's up axis z before
     each camera's rotation (the same scale and translation)."""
     half_turn = cameras.q.new_tensor([0.0, 0.0, 0.0, 1.0]).expand_as(cameras.q)
-    return NDCCameras(cameras.s, cameras.t, quat_mul(cameras.q, half_turn))
+    return cameras.with_poses(cameras.s, cameras.t, quat_mul(cameras.q, half_turn))
 
 
 def _textured_losses(verts, faces, cams: NDCCameras, logits, light, normals, data: PreparedBatch, rows,
@@ -115,7 +115,7 @@ def align_to_masks(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras
                 mask_loss(alpha, data.masks[rows, None], data.dts[rows, None]).sum().backward()
             opt.step()
     out = offset_cameras(cameras, d_rot.detach(), d_trans.detach(), d_scale.detach())
-    return NDCCameras(out.s, out.t, quat_normalize(out.q))
+    return out.with_poses(out.s, out.t, quat_normalize(out.q))
 
 
 @torch.no_grad()

@@ -261,7 +261,8 @@ class Predictor:
                                seconds=time.perf_counter() - t0, refined_steps=steps)
 
     def _refine(self, image, mask, camera, pred, steps, hypotheses, progress):
-        cfg = self.fit_config
+        # weak perspective, as the networks are: a photo's focal length is not the RUN's collection's
+        cfg = dataclasses.replace(self.fit_config, focal=None)
         img, msk, dt, crop = prepare_sample(image, mask, size=cfg.size, padding=cfg.padding)
         data = PreparedBatch(ids=["image"], images=torch.from_numpy(img).permute(2, 0, 1)[None],
                              masks=torch.from_numpy(msk)[None], dts=torch.from_numpy(dt)[None], crops=[crop])

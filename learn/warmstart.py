@@ -94,7 +94,7 @@ def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, came
     z = torch.zeros(n, K, dtype=dt, device=dev)
     mp = Multiplex(s=s.to(dt).to(dev), t=t.to(dt).to(dev), q=q.to(dt).to(dev), mask_loss=z.clone(),
                    pixel_loss=z.clone(), weights=torch.full((n, K), 1.0 / K, dtype=dt, device=dev),
-                   poor_rounds=torch.zeros(n, K, dtype=torch.long, device=dev))
+                   poor_rounds=torch.zeros(n, K, dtype=torch.long, device=dev), inv_focal=fitter.inv_focal(K))
     if instances is None:
         instances = InstanceState.zeros(n, model, free_texture=fitter.cfg.free_texture)
     M = model.basis.shape[0]

@@ -147,3 +147,88 @@ def test_pixel_camera_json_rejects_nan():
     bad["s"] = float("nan")
     with pytest.raises(ValueError):
         PixelCamera.from_json(bad)
+
+
+def test_perspective_cameras_project_as_a_pinhole_camera_looking_at_the_object():
+    """A pinhole camera of focal length f with the object's origin on its optical axis at depth d is the pixel
+    camera (R, s = f / d, t = the principal point, focal f), and through a crop the NDC camera with inv_focal."""
+    g = torch.Generator().manual_seed(11)
+    R = quat_to_matrix(random_rotation_quats(1, g, dtype=torch.float64)[0]).numpy()
+    f, d, c = 420.0, 2.3, np.array([310.0, 240.0])
+    X = np.random.default_rng(1).normal(scale=0.5, size=(40, 3))
+    Xc = X @ R.T + (0.0, 0.0, d)
+    pinhole = c + f * Xc[:, :2] / Xc[:, 2:]
+    cam = PixelCamera(R, f / d, c, focal=f)
+    np.testing.assert_allclose(cam.project(X)[:, :2], pinhole, atol=1e-9)
+    assert np.abs(PixelCamera(R, f / d, c).project(X)[:, :2] - pinhole).max() > 5.0   # weak perspective is not it
+    crop = CropTransform(x0=150.0, y0=60.0, side=330.0, size=96)
+    s, t, q = crop.camera_to_ndc(cam)
+    ndc = NDCCameras(torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(q)[None],
+                     torch.tensor([crop.inv_focal_ndc(f)], dtype=torch.float64)).project(torch.as_tensor(X)[None])[0]
+    np.testing.assert_allclose((ndc[:, :2].numpy() + 1.0) * crop.size / 2.0, crop.to_crop(pinhole), atol=1e-9)
+    back = crop.camera_from_ndc(s, t, q, focal=f)
+    assert back.focal == f
+    np.testing.assert_allclose(back.project(X), cam.project(X), atol=1e-9)
+    # the object's inverse distance s * inv_focal is the same in any crop at any resolution
+    other = CropTransform(x0=0.0, y0=0.0, side=640.0, size=32)
+    assert math.isclose(other.camera_to_ndc(cam)[0] * other.inv_focal_ndc(f), s * crop.inv_focal_ndc(f))
+    assert crop.inv_focal_ndc(None) == 0.0
+    zero = NDCCameras(torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(q)[None], torch.zeros(1,
+                      dtype=torch.float64))
+    weak = NDCCameras(torch.tensor([s]), torch.as_tensor(t)[None], torch.as_tensor(q)[None])
+    assert torch.equal(zero.project(torch.as_tensor(X)[None]), weak.project(torch.as_tensor(X)[None]))
+
+
+def test_perspective_cameras_keep_their_focal_length_through_batch_operations_and_mirror_exactly():
+    from fitter.multiplex import offset_cameras, zero_offsets
+
+    g = torch.Generator().manual_seed(12)
+    q = random_rotation_quats(6, g, dtype=torch.float64).view(2, 3, 4)
+    s = torch.rand(2, 3, generator=g, dtype=torch.float64) + 0.5
+    t = torch.randn(2, 3, 2, generator=g, dtype=torch.float64) * 0.1
+    f = torch.rand(2, 3, generator=g, dtype=torch.float64) * 0.4
+    cams = NDCCameras(s, t, q, f)
+    assert torch.equal(cams[1, 2].inv_focal, f[1, 2]) and torch.equal(cams.reshape(-1).inv_focal, f.reshape(-1))
+    assert torch.equal(NDCCameras.cat([cams[:, :1], cams[:, 1:]], dim=1).inv_focal, f)
+    assert torch.equal(cams[:, :1].expand(2, 3).inv_focal, f[:, :1].expand(2, 3))
+    assert cams.detach().inv_focal is not None and cams.to(torch.float32).inv_focal.dtype == torch.float32
+    moved = offset_cameras(cams, *zero_offsets(2, 3, torch.float64, "cpu"))
+    assert torch.equal(moved.inv_focal, f)
+    assert torch.equal(cams.depth_reversed().inv_focal, f)
+    with pytest.raises(ValueError, match="mixed"):
+        NDCCameras.cat([cams[:, :1], NDCCameras(s[:, 1:], t[:, 1:], q[:, 1:])], dim=1)
+    with pytest.raises(ValueError, match="inv_focal"):
+        NDCCameras(s, t, q, f[:1])
+    # the reflection is exact in perspective: the depths, which set the magnification, are the same
+    flat = cams.reshape(-1)
+    X = torch.randn(6, 30, 3, generator=g, dtype=torch.float64) * 0.5
+    M = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    a, b = flat.project(X), flat.flipped().project(X * M)
+    torch.testing.assert_close(b[..., 0], -a[..., 0], atol=1e-12, rtol=0)
+    torch.testing.assert_close(b[..., 1:], a[..., 1:], atol=1e-12, rtol=0)
+    cam = PixelCamera(quat_to_matrix(q[0, 0]).numpy(), 80.0, np.array([40.0, 30.0]), focal=150.0)
+    pa, pb = cam.project(X[0].numpy()), cam.flipped(100.0).project((X[0] * M).numpy())
+    assert np.allclose(pb[:, 0], 100.0 - pa[:, 0]) and np.allclose(pb[:, 1:], pa[:, 1:])
+
+
+def test_perspective_projection_gradients_match_finite_differences():
+    g = torch.Generator().manual_seed(13)
+    X = torch.randn(1, 12, 3, generator=g, dtype=torch.float64) * 0.5
+    q0 = random_rotation_quats(1, g, dtype=torch.float64)
+    t0 = torch.tensor([[0.05, -0.1]], dtype=torch.float64)
+
+    def project(s, t, q, f):
+        return NDCCameras(s, t, q, f).project(X)
+
+    args = (torch.tensor([0.7], dtype=torch.float64, requires_grad=True), t0.clone().requires_grad_(True),
+            q0.clone().requires_grad_(True), torch.tensor([0.6], dtype=torch.float64, requires_grad=True))
+    assert torch.autograd.gradcheck(project, args, eps=1e-6, atol=1e-7)
+
+
+def test_pixel_camera_json_carries_a_focal_length_and_rejects_a_bad_one():
+    cam = PixelCamera(np.eye(3), 2.0, np.array([1.0, 2.0]), focal=500.0)
+    assert PixelCamera.from_json(cam.to_json()).focal == 500.0
+    assert "focal" not in PixelCamera(np.eye(3), 2.0, np.array([1.0, 2.0])).to_json()   # weak: the old schema
+    for bad in (0.0, -3.0, float("inf")):
+        with pytest.raises(ValueError, match="focal"):
+            PixelCamera.from_json(dict(cam.to_json(), focal=bad))

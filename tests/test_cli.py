@@ -63,6 +63,17 @@ def test_roll_auto_overrides_a_config_files_roll(tmp_path):
     assert _fit_config(["col", "--roll", "AUTO"]) == FitConfig()
 
 
+def test_focal_option_sets_perspective_cameras_and_refuses_a_bad_length(tmp_path, capsys):
+    assert _fit_config(["col"]).focal is None                              # weak perspective by default
+    assert _fit_config(["col", "--focal", "512.5"]).focal == 512.5
+    f = _write(tmp_path / "c.json", {"focal": 300.0})
+    assert _fit_config(["col", "--config", str(f)]).focal == 300.0
+    for bad in ("0", "-20", "inf", "wide"):
+        with pytest.raises(SystemExit):
+            _fit_config(["col", "--focal", bad])
+        assert "--focal" in capsys.readouterr().err
+
+
 def test_fit_config_file_is_kept_where_no_option_is_typed(tmp_path):
     f = _write(tmp_path / "c.json", {"texture": False, "free_texture": True, "restarts": False, "rounds": 5,
                                      "size": 96, "prune_to": 2, "w_mask": 3.0})

@@ -173,6 +173,14 @@ def test_cameras_json_roundtrip_and_errors(tmp_path):
     with pytest.raises(CollectionError, match="b_jpg.*non-finite"):
         read_cameras_json(tmp_path / "cameras.json")
     d["b_jpg"]["t"] = [1.0, 2.0]
+    d["b_jpg"]["focal"] = 480.0                             # a perspective camera (docs/conventions.md#perspective)
+    (tmp_path / "cameras.json").write_text(json.dumps(d))
+    assert read_cameras_json(tmp_path / "cameras.json")["b_jpg"].focal == 480.0
+    d["b_jpg"]["focal"] = -1.0
+    (tmp_path / "cameras.json").write_text(json.dumps(d))
+    with pytest.raises(CollectionError, match="b_jpg.*focal"):
+        read_cameras_json(tmp_path / "cameras.json")
+    del d["b_jpg"]["focal"]
     d["a_rgb"]["R"] = np.diag([1.0, 1.0, -1.0]).tolist()  # a reflection
     (tmp_path / "cameras.json").write_text(json.dumps(d))
     with pytest.raises(CollectionError, match="a_rgb.*not a rotation"):

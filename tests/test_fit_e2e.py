@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from deformable.cameras import NDCCameras, rotation_error_deg
+from deformable.cameras import NDCCameras, PixelCamera, rotation_error_deg
 from fitter.inputs.collection import read_cameras_json
 from fitter.config import FitConfig
 from fitter.run import fit_collection
@@ -607,3 +607,104 @@ def test_side_check_turns_back_the_turned_winners_and_leaves_the_others(collecti
     for name, x in state.instances.tensors().items():
         assert torch.equal(x[kept], before[name][kept]), name
         assert not x[turned].any(), name
+
+
+def _close_range_collection(root, focal: float, distance: float = 1.8, size: int = 96):
+    """Masks of a long shape (half-length 1, head and tail raised unequally: no view is its own turn) photographed
+    by a pinhole camera of focal length ``focal`` pixels from ``distance`` half-lengths, 3/4 and side views just
+    above the horizon, as cars are photographed; the same mesh is the template. Returns (root, true cameras)."""
+    import math
+
+    import cv2
+
+    from deformable.cameras import PixelCamera, quat_from_azelcr, quat_mul, base_quaternion, quat_to_matrix
+    from deformable.io import save_obj
+    from deformable.rasterizer import soft_rasterize
+    from deformable.template import icosphere
+
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    v, f = icosphere(2)
+    v = v * np.array([0.35, 1.0, 0.3])
+    v[:, 2] += 0.5 * np.clip(-v[:, 1] - 0.4, 0, None) + 0.25 * np.clip(v[:, 1] - 0.6, 0, None)
+    v -= v.mean(0)                   # centred as templates are loaded, so the cameras hold for its points
+    save_obj(root / "template.obj", v, f)
+    cams = {}
+    for k, az in enumerate((40.0, 130.0, -50.0, -140.0, 75.0, -105.0)):
+        el = 6.0 + 2.0 * k
+        q = quat_mul(quat_from_azelcr(torch.tensor(math.radians(az)), torch.tensor(math.radians(el)),
+                                      torch.tensor(0.0)), base_quaternion(torch.float64))
+        cam = PixelCamera(quat_to_matrix(q).numpy(), focal / distance, np.array([size / 2.0, size / 2.0]), focal)
+        ndc = torch.as_tensor(cam.project_canvas_ndc(v, size), dtype=torch.float32)[None]
+        m = (soft_rasterize(ndc, torch.as_tensor(f), size, sigma=1e-6).alpha[0] > 0.5).numpy()
+        img = np.full((size, size, 3), 200, np.uint8)
+        img[m] = (60, 90, 150)
+        cv2.imwrite(str(root / "images" / f"c{k}.png"), img)
+        cv2.imwrite(str(root / "masks" / f"c{k}.png"), m.astype(np.uint8) * 255)
+        cams[f"c{k}"] = PixelCamera(cam.R, cam.s, cam.t).to_json()     # the truth's rotation (files hold no focal)
+    (root / "cameras.json").write_text(json.dumps(cams))
+    return root
+
+
+def test_from_a_turned_start_the_mask_brings_a_close_range_camera_back_only_with_the_focal_length(tmp_path):
+    """The true shape, each true camera turned 8 degrees, refined on the mask loss (the fit's camera steps): in
+    perspective with the photos' focal length the cameras come back towards the truth; in weak perspective the
+    near end's magnification pulls them further away. (From the truth itself this mask loss at 64 px moves a
+    camera of this smooth, nearly symmetric shape by about 3 degrees, in either projection.)"""
+    import math
+
+    from deformable.cameras import quat_from_axis_angle, quat_mul
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.sides import align_to_masks
+
+    focal = 60.0
+    col = _close_range_collection(tmp_path / "col", focal)
+    gt = read_cameras_json(col / "cameras.json")
+    ids = sorted(gt)
+    data, _ = prepare(load_collection(col), ids, size=64, padding=0.05)
+    tmpl = load_template(col / "template.obj", subdivisions=1)
+    assert np.allclose(tmpl.centre, 0.0, atol=1e-9) and tmpl.scale == 1.0   # the cameras hold for its points
+    verts = torch.as_tensor(tmpl.verts, dtype=torch.float32)[None].expand(len(ids), -1, -1).contiguous()
+    ndc = [data.crops[n].camera_to_ndc(PixelCamera.from_json(dict(gt[i].to_json(), focal=focal)))
+           for n, i in enumerate(ids)]
+    s = torch.tensor([c[0] for c in ndc], dtype=torch.float32)
+    t = torch.tensor(np.stack([c[1] for c in ndc]), dtype=torch.float32)
+    q_true = torch.tensor(np.stack([c[2] for c in ndc]), dtype=torch.float32)
+    g = torch.Generator().manual_seed(0)
+    axes = torch.nn.functional.normalize(torch.randn(len(ids), 3, generator=g), dim=1)
+    q0 = quat_mul(quat_from_axis_angle(axes, torch.full((len(ids),), math.radians(8.0))), q_true)
+    inv_focal = torch.tensor([c.inv_focal_ndc(focal) for c in data.crops], dtype=torch.float32)
+    cfg = FitConfig()
+    errors = {}
+    for name, f in (("perspective", inv_focal), ("weak", None)):
+        start = NDCCameras(s, t, q0, f)[:, None]
+        # the truth renders as the photos in perspective: the start is the only error
+        out = align_to_masks(verts, tmpl.faces_tensor(), start, data, cfg, steps=60)
+        errors[name] = rotation_error_deg(out.q[:, 0], q_true).numpy()
+    assert np.median(errors["perspective"]) < 4.5 and errors["perspective"].max() < 8.0, errors
+    assert np.median(errors["weak"]) > 12.0, errors
+
+
+@pytest.mark.slow
+def test_a_focal_length_recovers_the_cameras_of_close_range_photos_that_weak_perspective_misses(tmp_path):
+    """The template is the true shape and held, the fit mask-only: what is left is the projection. Weak perspective
+    takes the near end's magnification for a turn of the camera; the photos' focal length removes it."""
+    focal = 60.0
+    col = _close_range_collection(tmp_path / "col", focal)
+    cfg = small_config(texture=False, shape_code_round=10 ** 6, grid=(8, 1), elevation=10.0, size=64,
+                       coarse_size=64, rounds=10, prune_round=2, init_sizes=(32, 64), init_steps=(20, 10),
+                       passes_per_round=8, restarts=False, init_max_roll=0.0, side_checks=())
+    weak = fit_collection(col, tmp_path / "weak", cfg, progress=False, report=False, write_instances=False)
+    cfg.focal = focal
+    persp = fit_collection(col, tmp_path / "persp", cfg, progress=False, report=False)
+    e_weak, e_persp = rotation_errors(col, tmp_path / "weak"), rotation_errors(col, tmp_path / "persp")
+    assert np.median(e_persp) < 7.0 and e_persp.max() < 20.0, e_persp
+    assert np.median(e_weak) > 15.0, e_weak
+    # the evaluation renders the fitted meshes with the cameras' focal length: they cover the masks
+    assert persp["metrics"]["masks"]["soft"] > 0.9, persp["metrics"]["masks"]
+    assert json.loads((tmp_path / "persp" / "config.json").read_text())["focal"] == focal
+    fitted = json.loads((tmp_path / "persp" / "cameras.json").read_text())
+    assert all(c["focal"] == focal for c in fitted.values())            # the cameras say how they project
+    assert "focal" not in next(iter(json.loads((tmp_path / "weak" / "cameras.json").read_text()).values()))

@@ -272,7 +272,15 @@ def _checked_camera(d: object, where: str) -> PixelCamera:
     det = np.linalg.det(R)
     if err > _ROTATION_TOL or det < 0:
         raise CollectionError(f"{where}: R is not a rotation (|R R^T - I| = {err:.2g}, det = {det:.3f})")
-    return PixelCamera(R, s, t)
+    focal = d.get("focal")
+    if focal is not None:
+        try:
+            focal = float(focal)
+        except (TypeError, ValueError):
+            raise CollectionError(f"{where}: focal must be a number of pixels, got {d['focal']!r:.50}") from None
+        if not (np.isfinite(focal) and focal > 0):
+            raise CollectionError(f"{where}: focal must be a positive number of pixels, got {focal}")
+    return PixelCamera(R, s, t, focal)
 
 
 def read_cameras_json(path: str | Path) -> dict[str, PixelCamera]:

@@ -300,7 +300,8 @@ def keypoint_transfer_pck(
         src_face[a], src_bary[a] = fa, ba
         misses += int((miss & vis[a]).sum())
 
-    # Weak perspective is affine, so projecting the barycentric mix of B's corners equals mixing their projections.
+    # Weak perspective is affine, so projecting the barycentric mix of B's corners equals mixing their projections
+    # (in perspective, nearly: a face spans a tiny range of depths).
     proj = np.stack([cameras[b].project(V[b])[:, :2] for b in range(N)])  # (N, V, 2)
     thr = alpha * box  # (N,)
     n_cmp = np.zeros(P, dtype=np.int64)

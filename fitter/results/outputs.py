@@ -285,21 +285,22 @@ def iter_instance_meshes(template, state, chunk: int = 64):
             yield r, verts[j], uv[j]
 
 
-def pixel_cameras(state, crops) -> list[list]:
-    """Every hypothesis of every instance as a PixelCamera of the original image: [instance][hypothesis]."""
+def pixel_cameras(state, crops, focal: float | None = None) -> list[list]:
+    """Every hypothesis of every instance as a PixelCamera of the original image: [instance][hypothesis]; of focal
+    length ``focal`` pixels where the fit was in perspective (``FitConfig.focal``)."""
     mp = state.multiplex
     s, t, q = mp.s.cpu().double().numpy(), mp.t.cpu().double().numpy(), mp.q.cpu().double().numpy()
-    return [[crops[i].camera_from_ndc(s[i, k], t[i, k], q[i, k]) for k in range(mp.k)] for i in range(mp.n)]
+    return [[crops[i].camera_from_ndc(s[i, k], t[i, k], q[i, k], focal) for k in range(mp.k)] for i in range(mp.n)]
 
 
 def camera_to_file(cam: PixelCamera, frame: TemplateFrame) -> PixelCamera:
     """A camera on cmfit-frame points as the same camera on the template file's frame."""
-    return PixelCamera(frame.rotation_to_file(cam.R), cam.s, cam.t)
+    return cam.with_rotation(frame.rotation_to_file(cam.R))
 
 
 def camera_from_file(cam: PixelCamera, frame: TemplateFrame) -> PixelCamera:
     """Inverse of :func:`camera_to_file`."""
-    return PixelCamera(frame.rotation_from_file(cam.R), cam.s, cam.t)
+    return cam.with_rotation(frame.rotation_from_file(cam.R))
 
 
 def finite_json(obj):
@@ -464,7 +465,7 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
     rolled_back = roll_back_non_finite(state, template_free_tensor(template, state), ids, last_finite)
     mp, model = state.multiplex, state.model
     frame = config.template_frame
-    cams = [[camera_to_file(c, frame) for c in row] for row in pixel_cameras(state, crops)]
+    cams = [[camera_to_file(c, frame) for c in row] for row in pixel_cameras(state, crops, config.focal)]
     to_file = frame.points_to_file
     best = mp.best().cpu().numpy()
     write_cameras_json(out / "cameras.json", {i: cams[n][best[n]] for n, i in enumerate(ids)})

@@ -549,15 +549,17 @@ def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt:
     ids = [shapes.ids[r] for r in rows_idx]
     verts = shapes.verts[rows_idx]
     B = len(ids)
-    inputs, R_best, s_best, t_best = [], [], [], []
+    inputs, R_best, s_best, t_best, inv_focal = [], [], [], [], []
     for r, i in zip(rows_idx, ids):
         cam = rf.cameras[i]
         got = _input_crop(gt, i, size, padding)
         if got is not None:
             s_ndc, t_ndc, _ = got[2].camera_to_ndc(cam)
+            inv_focal.append(got[2].inv_focal_ndc(cam.focal))
         else:  # no input image: frame the projected mesh itself, as the fitter framed the mask
             s1, t1 = frame_camera(shapes.verts[r][None].double(), torch.as_tensor(cam.quaternion)[None], padding)
             s_ndc, t_ndc = float(s1[0]), t1[0].numpy()
+            inv_focal.append(0.0)
         inputs.append(got)
         R_best.append(torch.as_tensor(cam.R, dtype=torch.float32))
         s_best.append(float(s_ndc))
@@ -583,7 +585,9 @@ def _section_instances(out: Path, rf: RunFiles, shapes: FittedShapes | None, gt:
             ts.append(t * k[:, None])
         # the best view shows the texture as fitted; novel views (and untextured meshes) get shading
         shade = torch.tensor([not textured] * B + [True] * (B * len(NOVEL_TURNS_DEG)))
-        cams = NDCCameras(torch.cat(ss), torch.cat(ts), matrix_to_quat(torch.cat(Rs)))
+        # the fitted view in the fit's projection (perspective where the fit had a focal length), novel views weak
+        f = torch.tensor(inv_focal + [0.0] * (B * len(NOVEL_TURNS_DEG)))
+        cams = NDCCameras(torch.cat(ss), torch.cat(ts), matrix_to_quat(torch.cat(Rs)), f if bool(f.any()) else None)
         rgb, alpha = render_meshes(verts.repeat(n_views, 1, 1), shapes.faces, cams, size,
                                    None if uv_images is None else uv_images.repeat(n_views, 1, 1, 1), shapes.sphere,
                                    shade=shade)
