@@ -69,15 +69,16 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("hypothesis_codes,proportions,side_check,mask_balance",
-                         [(False, False, (), 0.0), (True, False, (), 0.0), (False, True, (), 0.0),
-                          (False, False, (0.8,), 0.1)])
+@pytest.mark.parametrize("hypothesis_codes,proportions,side_check,mask_balance,focal",
+                         [(False, False, (), 0.0, None), (True, False, (), 0.0, None), (False, True, (), 0.0, None),
+                          (False, False, (0.8,), 0.1, None), (False, False, (0.8,), 0.0, 150.0)])
 def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions, side_check,
-                                               mask_balance):
+                                               mask_balance, focal):
     # the side check 0.8 falls on round 2 of 3, after the cut, and on none of the 2 rounds the "killed" run has;
-    # with mask_balance it weighs the mask by the weight of that round, which comes from the checkpoint's history
+    # with mask_balance it weighs the mask by the weight of that round, which comes from the checkpoint's history;
+    # with a focal length the cameras' inv_focal goes through the checkpoint
     cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes, proportions=proportions,
-               side_checks=side_check, mask_balance=mask_balance)
+               side_checks=side_check, mask_balance=mask_balance, focal=focal)
     full = tmp_path / "full"
     fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
                    write_instances=False)
@@ -91,6 +92,8 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_
     for i in a:
         for ha, hb in zip(a[i], b[i]):
             assert np.allclose(ha["R"], hb["R"], atol=1e-6) and abs(ha["weight"] - hb["weight"]) < 1e-6
+    if focal is not None:
+        assert all(h["focal"] == focal for hs in b.values() for h in hs)
     if mask_balance:    # each round from the second weighs the mask by the previous round's losses, below w_mask
         from fitter.losses import balanced_mask_weight
 
@@ -696,7 +699,7 @@ def test_a_focal_length_recovers_the_cameras_of_close_range_photos_that_weak_per
     cfg = small_config(texture=False, shape_code_round=10 ** 6, grid=(8, 1), elevation=10.0, size=64,
                        coarse_size=64, rounds=10, prune_round=2, init_sizes=(32, 64), init_steps=(20, 10),
                        passes_per_round=8, restarts=False, init_max_roll=0.0, side_checks=())
-    weak = fit_collection(col, tmp_path / "weak", cfg, progress=False, report=False, write_instances=False)
+    fit_collection(col, tmp_path / "weak", cfg, progress=False, report=False, write_instances=False)
     cfg.focal = focal
     persp = fit_collection(col, tmp_path / "persp", cfg, progress=False, report=False)
     e_weak, e_persp = rotation_errors(col, tmp_path / "weak"), rotation_errors(col, tmp_path / "persp")
