@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 from deformable.frame import AXES, TemplateFrame
 from fitter import cli
-from fitter.config import FitConfig
+from fitter.config import FitConfig, check_focal
 
 __all__ = [
     "evaluate_main",
@@ -54,12 +53,9 @@ _FIT_FIELDS = {"up": "up", "forward": "forward", "grid": "grid", "elevation": "e
 def parse_focal(text: str) -> float:
     """``--focal``: the photos' focal length in pixels of the original images, a finite number above 0."""
     try:
-        focal = float(text)
+        return check_focal(float(text))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--focal expects a focal length in pixels, got {text!r}")
-    if not (math.isfinite(focal) and focal > 0):
-        raise argparse.ArgumentTypeError(f"--focal must be a focal length in pixels above 0, got {text}")
-    return focal
+        raise argparse.ArgumentTypeError(f"--focal expects a focal length in pixels (a number above 0), got {text!r}")
 
 
 def parse_grid(text: str) -> tuple[int, int]:

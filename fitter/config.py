@@ -8,13 +8,26 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from deformable.frame import TemplateFrame
 from deformable.rasterizer import RenderSettings
 
-__all__ = ["FitConfig", "blur_sigma"]
+__all__ = ["FitConfig", "blur_sigma", "check_focal"]
+
+
+def check_focal(focal: object) -> float:
+    """``FitConfig.focal`` as a float: a focal length in pixels, finite and above 0.
+
+    Raises:
+        ValueError: anything else (a string, a boolean, 0, a negative or non-finite number).
+    """
+    if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
+        raise ValueError(f"focal is a focal length in pixels of the original images (a number above 0), "
+                         f"got {focal!r:.50}")
+    return float(focal)
 
 
 def blur_sigma(sigma_128: float, size: int) -> float:
@@ -258,6 +271,8 @@ class FitConfig:
         for key in ("uv_size", "grid", "init_sizes", "init_steps", "side_checks"):
             if key in d and d[key] is not None:
                 d[key] = tuple(d[key])
+        if d.get("focal") is not None:
+            d["focal"] = check_focal(d["focal"])
         return cls(**d)
 
     @classmethod

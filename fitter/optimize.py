@@ -47,7 +47,7 @@ from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template, coarse_faces, icosphere_level
 from deformable.shading import Lighting, SurfaceNormals
 from deformable.uv import face_texel_uv, sample_face_textures
-from fitter.config import FitConfig
+from fitter.config import FitConfig, check_focal
 from fitter.distributed import DistContext
 from fitter.losses import balanced_mask_weight, deformation_loss, laplacian_loss, mask_loss, soft_iou
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
@@ -138,8 +138,8 @@ class CollectionFitter:
             raise ValueError(f"batch_order must be 'random' or 'stratified', got {config.batch_order!r}")
         if not all(0.0 < f < 1.0 for f in config.side_checks):
             raise ValueError(f"side_checks are fractions of the rounds, each in (0, 1), got {config.side_checks}")
-        if config.focal is not None and not (math.isfinite(config.focal) and config.focal > 0):
-            raise ValueError(f"focal is a focal length in pixels of the original images (> 0), got {config.focal}")
+        if config.focal is not None:
+            check_focal(config.focal)
         self.n = len(data.ids)                      # instances held here (this rank's block)
         self.dist = dist if dist is not None and dist.world > 1 else None
         if self.dist is not None:

@@ -72,6 +72,9 @@ def test_focal_option_sets_perspective_cameras_and_refuses_a_bad_length(tmp_path
         with pytest.raises(SystemExit):
             _fit_config(["col", "--focal", bad])
         assert "--focal" in capsys.readouterr().err
+    for bad in ("wide", True, -5, float("nan")):      # in a config file: refused by name, not deep in the fit
+        with pytest.raises(ValueError, match="focal"):
+            FitConfig.from_json({"focal": bad})
 
 
 def test_fit_config_file_is_kept_where_no_option_is_typed(tmp_path):
