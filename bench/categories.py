@@ -19,6 +19,7 @@ seconds; and for every instance off by more than 45 degrees the reason (``failur
     .venv/bin/python bench/categories.py --only cow,car --jobs 2
     .venv/bin/python bench/categories.py --seeds 0,1              # two fits per category: the chance spread
     .venv/bin/python bench/categories.py --only horse_tilted,car_tilted   # under CUB's SfM cameras: leaning
+    .venv/bin/python bench/categories.py --only car_close --focal-from-data --work DIR   # close up, in perspective
 
 Collections and RUNs go under ``--work`` (default ``/tmp/cmfit_categories``); a finished RUN is reused unless
 ``--refit``. Results: ``bench/results/categories-<date>-<mode>.json`` (``-<date>-<HHMM>-<mode>`` when the day's
@@ -81,9 +82,10 @@ def failure_classes(log_rows: list[dict], final_err: np.ndarray, final_oracle: n
 
 
 def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, overrides: dict | None = None,
-            seed: int = 0, rescore: bool = False) -> dict:
+            seed: int = 0, rescore: bool = False, focal_from_data: bool = False) -> dict:
     """Build (or reuse) the collection of one category, fit it with the defaults (and ``seed``) and score it
-    (a reused RUN with its summary's metrics, or with ``rescore`` with today's :func:`evaluate_run`)."""
+    (a reused RUN with its summary's metrics, or with ``rescore`` with today's :func:`evaluate_run`); with
+    ``focal_from_data`` a close-range row is fitted with its photos' focal length (``meta.json``'s ``focal_px``)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -98,6 +100,9 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
     run = Path(work) / mode / (f"{name}_run" if seed == 0 else f"{name}_run_seed{seed}")
     if not (col / "meta.json").is_file():
         make_category_collection(cat, col, settings)
+    focal = json.loads((col / "meta.json").read_text()).get("focal_px")
+    if focal_from_data and focal is not None:
+        overrides = {**(overrides or {}), "focal": focal}
     t0 = time.time()
     fitted = refit or not (run / "summary.json").is_file()
     if fitted:
@@ -191,6 +196,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default=None, help="comma-separated fit seeds (FitConfig.seed); several measure how "
                    "much a category's numbers move by chance (RUN folders <category>_run_seed<k> for k > 0; default: "
                    "the --config's seed, else 0)")
+    p.add_argument("--focal-from-data", action="store_true", help="fit a close-range row (<category>_close) with "
+                   "its photos' focal length (--focal), as a user who knows the camera would; give it its own --work")
     p.add_argument("--no-save", action="store_true", help="print only; write nothing to bench/results")
     a = p.parse_args(argv)
     if find_data_dir() is None:
@@ -211,7 +218,8 @@ def main(argv=None) -> int:
             p.error("give the fit seeds with --seeds or in --config, not both")
         seeds = ([int(x) for x in a.seeds.split(",") if x.strip()] if a.seeds is not None
                  else [int((overrides or {}).get("seed", 0))])
-        futs = {(n, k): ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides, k, a.rescore)
+        futs = {(n, k): ex.submit(fit_one, n, mode, a.work, a.refit, threads, overrides, k, a.rescore,
+                                  a.focal_from_data)
                 for k in seeds for n in names}
         results = []
         for n, k in futs:

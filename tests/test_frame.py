@@ -187,3 +187,38 @@ def test_a_tilted_suite_row_leans_in_its_images_and_the_fit_rolls_its_starts(tmp
         decided[cat.name] = (fitter.tilt, fitter.cfg.init_max_roll)
     assert decided["horse"][0] < 0.2 * TILTED_ROLL_GAIN and decided["horse"][1] == 0.0, decided
     assert decided["horse_tilted"][0] > 2 * TILTED_ROLL_GAIN and decided["horse_tilted"][1] == TILTED_MAX_ROLL, decided
+
+
+def test_a_close_range_suite_row_is_photographed_in_perspective(tmp_path, shared_data):
+    """``car_close`` is the car seen by a pinhole camera whose focal length is the image's longer side: its
+    cameras say so, its masks are the perspective projection's (not the weak one's), and its objects stay inside
+    the images."""
+    import cv2
+
+    from deformable.io import load_mesh
+    from fitter.inputs.collection import read_cameras_json
+    from fitter.synthetic.category_suite import CLOSE_FOCAL, render_hard, suite_category
+
+    close = suite_category("car_close", shared_data)
+    assert close.focal == CLOSE_FOCAL and close.template == suite_category("car").template
+    assert suite_category("car").focal is None
+    root = make_category_collection(close, tmp_path / "c", SuiteSettings(n=4, size=96), shared_data)
+    meta = json.loads((root / "meta.json").read_text())
+    assert meta["focal_px"] == CLOSE_FOCAL * 96
+    cams = read_cameras_json(root / "cameras.json")
+    frame = close.frame
+    for i, cam in cams.items():
+        assert cam.focal == CLOSE_FOCAL * 96
+        V, F = load_mesh(root / "gt" / f"{i}.obj")[:2]
+        V = frame.points_from_file(V)
+        c = cam.with_rotation(frame.rotation_from_file(cam.R))
+        mask = cv2.imread(str(root / "masks" / f"{i}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        H, W = mask.shape
+        iou = {}
+        for name, camera in (("perspective", c), ("weak", PixelCamera(c.R, c.s, c.t))):
+            cover = (render_hard(V, F, camera, H, W)[0] >= 0).astype(np.float64)     # as the generator filters
+            face = cv2.resize(cover, (W, H), interpolation=cv2.INTER_AREA) > 0.5
+            iou[name] = (face & mask).sum() / (face | mask).sum()
+        assert iou["perspective"] > 0.99 and iou["weak"] < 0.95, iou
+        ys, xs = np.nonzero(mask)
+        assert xs.min() > 0 and ys.min() > 0 and xs.max() < W - 1 and ys.max() < H - 1   # inside the image

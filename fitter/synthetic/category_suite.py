@@ -17,6 +17,10 @@ that shares nothing with the fitter's shape space, texture basis or soft rasteri
   cameras when ``../shared/data/cub_sfm`` is present, otherwise mostly -10 to 40; cars 0 to 30; animals -20 to 50).
   ``<category>_tilted`` (:func:`suite_category`) is any category under CUB's SfM cameras instead: leaning in its
   images as CUB's perched birds do, which the upright categories never are.
+* **Projection**: weak perspective, as the fitter's default cameras. ``<category>_close`` is any category
+  photographed close up instead: a pinhole camera whose focal length is the image's longer side (a 53-degree
+  field of view across it), so the object, filling half to 85% of the image, is 2.4 to 4 half-lengths away and its
+  near end is magnified 1.7 to 2.4 times as much as its far end (docs/conventions.md#perspective).
 
 Each category differs only in its template file and the file's declared frame (:mod:`deformable.frame`); the
 collection is written in that frame (template, ground-truth cameras and meshes), as a user's data would be.
@@ -57,6 +61,8 @@ class Category:
         kind: "bird", "quadruped" or "rigid" (which pose deformations apply).
         elevation: (lo, hi) degrees where most views lie; 15% are drawn up to 15 degrees beyond.
         sfm: draw the rotations from CUB's SfM cameras when available (birds).
+        focal: the photos' focal length in units of the image's longer side (one camera for the collection), or
+            None: weak perspective.
     """
 
     name: str
@@ -66,6 +72,7 @@ class Category:
     kind: str
     elevation: tuple[float, float]
     sfm: bool = False
+    focal: float | None = None
 
     @property
     def frame(self) -> TemplateFrame:
@@ -86,10 +93,15 @@ SUITE: tuple[Category, ...] = (
 
 
 TILTED_SUFFIX = "_tilted"
+CLOSE_SUFFIX = "_close"
+# The close-range rows' focal length over the image's longer side: a phone's wide lens, a car photographed from a
+# few metres (ners_car's photos: 0.65 of their longer side).
+CLOSE_FOCAL = 1.0
 
 
 def suite_category(name: str, data_dir: str | Path | None = None) -> Category:
-    """The suite's row ``name``, or for ``<row>_tilted`` that row under CUB's SfM cameras (``Category.sfm``).
+    """The suite's row ``name``; for ``<row>_tilted`` that row under CUB's SfM cameras (``Category.sfm``), for
+    ``<row>_close`` photographed close up (``Category.focal``: :data:`CLOSE_FOCAL`).
 
     The SfM cameras lean the object in its images (a bird's up axis 36 degrees from the image's at the median),
     so a tilted row measures the rolled starts (``FitConfig.init_max_roll``) on a category other than the bird.
@@ -101,9 +113,12 @@ def suite_category(name: str, data_dir: str | Path | None = None) -> Category:
     rows = {c.name: c for c in SUITE}
     if name in rows:
         return rows[name]
+    if name.endswith(CLOSE_SUFFIX) and name[:-len(CLOSE_SUFFIX)] in rows:
+        return replace(rows[name[:-len(CLOSE_SUFFIX)]], name=name, focal=CLOSE_FOCAL)
     base = name[:-len(TILTED_SUFFIX)] if name.endswith(TILTED_SUFFIX) else None
     if base not in rows:
-        raise KeyError(f"no suite category {name!r}: one of {sorted(rows)}, or one of them + {TILTED_SUFFIX!r}")
+        raise KeyError(f"no suite category {name!r}: one of {sorted(rows)}, or one of them + {TILTED_SUFFIX!r} "
+                       f"or {CLOSE_SUFFIX!r}")
     data_dir = Path(data_dir) if data_dir is not None else find_data_dir()
     if data_dir is None or not (data_dir / "cub_sfm" / "anno_train.mat").is_file():
         raise FileNotFoundError(f"{name}: CUB's SfM cameras (cub_sfm/anno_train.mat in the shared data folder "
@@ -377,6 +392,30 @@ def _shade(V_rest, V, F, cam, H, W, albedo_fn, light, ambient, background):
 # ----------------------------------------------------------------------------------------------------------------
 # Collections
 # ----------------------------------------------------------------------------------------------------------------
+def _framed_in_perspective(verts: np.ndarray, cam: PixelCamera, H: int, W: int, focal: float,
+                           margin: float) -> PixelCamera:
+    """The weak-perspective framing ``cam`` of a mesh as a pinhole camera of focal length ``focal`` pixels: the
+    scale shrunk until the magnified near end fits inside the image's margin, the box shifted inside it.
+
+    Args:
+        verts: (V, 3) the instance's mesh; cam: its weak-perspective framing; H, W: the image's size.
+    """
+    s, t = cam.s, np.asarray(cam.t, dtype=np.float64)
+    for _ in range(4):
+        persp = PixelCamera(cam.R, s, t, focal)
+        xy = persp.project(verts)[:, :2]
+        lo, hi = xy.min(0), xy.max(0)
+        room = np.array([W, H], dtype=np.float64) - 2 * margin
+        k = min(1.0, *(room / np.maximum(hi - lo, 1e-9)))
+        s, t = s * k * (0.99 if k < 1 else 1.0), t
+        xy = PixelCamera(cam.R, s, t, focal).project(verts)[:, :2]
+        lo, hi = xy.min(0), xy.max(0)
+        t = t + np.maximum(margin - lo, 0.0) - np.maximum(hi - (np.array([W, H]) - margin), 0.0)
+        if k >= 1.0:
+            break
+    return PixelCamera(cam.R, float(s), t, float(focal))
+
+
 def _normalised_template(path: Path, frame: TemplateFrame) -> tuple[np.ndarray, np.ndarray]:
     """The file's own mesh in cmfit's frame, centred and scaled as the fitter will centre and scale it.
 
@@ -449,6 +488,8 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
         short = int(round(long_side * r.uniform(0.7, 1.0)))
         H, W = (short, long_side) if r.uniform() < 0.6 else (long_side, short)
         cam = fit_camera_to_image(Vd, R, H, W, r, dist)
+        if category.focal is not None:
+            cam = _framed_in_perspective(Vd, cam, H, W, category.focal * settings.size, dist.margin_px)
         style = styles[int(r.integers(0, len(styles)))]
         photo = photos[int(r.integers(0, len(photos)))] if style == "photo" else None
         paint_rng_seed = int(r.integers(0, 2 ** 31))
@@ -465,7 +506,7 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
         cv2.imwrite(str(out / "images" / f"{iid}.png"), cv2.cvtColor((img * 255).round().astype(np.uint8),
                                                                       cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(out / "masks" / f"{iid}.png"), ((alpha > 0.5) * 255).astype(np.uint8))
-        cam_file = PixelCamera(frame.rotation_to_file(cam.R), cam.s, cam.t)
+        cam_file = cam.with_rotation(frame.rotation_to_file(cam.R))
         cams[iid] = cam_file
         save_obj(out / "gt" / f"{iid}.obj", frame.points_to_file(Vd), F)
         meta.append({"id": iid, "style": style, "overlay": overlay, "pose": pose, "image_hw": [H, W], "ambient": ambient,
@@ -474,6 +515,7 @@ def make_category_collection(category: Category, out: str | Path, settings: Suit
     (out / "meta.json").write_text(json.dumps({
         "generator": "fitter.synthetic.category_suite", "category": asdict(category), "settings": asdict(settings),
         "frame": frame.to_json(), "rotations": "CUB SfM" if sfm is not None else "grid angles",
+        "focal_px": None if category.focal is None else category.focal * settings.size,
         "instances": meta}, indent=1))
     return out
 
