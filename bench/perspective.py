@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -69,7 +68,7 @@ def focal_px(annotations: Path, collection: Path) -> float:
     """The photos' focal length in pixels (NeRS's field of view spans the shorter side; one for all photos)."""
     import cv2
 
-    from fitter.inputs.thirdparty import read_ners_annotations
+    from fitter.inputs.thirdparty import fov_focal_px, read_ners_annotations
 
     anns = read_ners_annotations(annotations)
     fovs = {float(a["camera_optimized"]["fov"]) for a in anns.values()}
@@ -77,7 +76,7 @@ def focal_px(annotations: Path, collection: Path) -> float:
         raise ValueError(f"expected one field of view for the collection, got {sorted(fovs)}")
     img = next((collection / "images").iterdir())
     h, w = cv2.imread(str(img)).shape[:2]
-    return 0.5 * min(h, w) / math.tan(math.radians(fovs.pop()) / 2.0)
+    return fov_focal_px(fovs.pop(), h, w)
 
 
 def compare(collection: Path, run: Path) -> list[dict]:

@@ -75,6 +75,7 @@ __all__ = [
     "rotation_angle_deg",
     "geodesic_deg",
     "random_rotation_quats",
+    "check_focal",
 ]
 
 
@@ -216,6 +217,18 @@ def random_rotation_quats(n: int, generator: torch.Generator | None = None, dtyp
     return torch.where(q[:, :1] < 0, -q, q)
 
 
+def check_focal(focal: object) -> float:
+    """A focal length in pixels as a float: a number, finite and above 0 (docs/conventions.md#perspective).
+
+    Raises:
+        ValueError: anything else (a string, a boolean, 0, a negative or non-finite number).
+    """
+    if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
+        raise ValueError(f"focal is a focal length in pixels of the original images (a number above 0), "
+                         f"got {focal!r:.50}")
+    return float(focal)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Projection, reflection, the multiplex grid
 # ----------------------------------------------------------------------------------------------------------------
@@ -275,11 +288,6 @@ class NDCCameras:
         """The same cameras with batch shape ``shape``."""
         f = None if self.inv_focal is None else self.inv_focal.reshape(*shape)
         return NDCCameras(self.s.reshape(*shape), self.t.reshape(*shape, 2), self.q.reshape(*shape, 4), f)
-
-    def expand(self, *shape: int) -> "NDCCameras":
-        """The same cameras broadcast to batch shape ``shape`` (``Tensor.expand`` of every field)."""
-        f = None if self.inv_focal is None else self.inv_focal.expand(*shape)
-        return NDCCameras(self.s.expand(*shape), self.t.expand(*shape, 2), self.q.expand(*shape, 4), f)
 
     def detach(self) -> "NDCCameras":
         f = None if self.inv_focal is None else self.inv_focal.detach()
@@ -498,11 +506,9 @@ class PixelCamera:
         R = np.asarray(d["R"], dtype=np.float64).reshape(3, 3)
         t = np.asarray(d["t"], dtype=np.float64).reshape(2)
         s = float(d["s"])
-        focal = None if d.get("focal") is None else float(d["focal"])
+        focal = None if d.get("focal") is None else check_focal(float(d["focal"]))
         if not (np.all(np.isfinite(R)) and np.isfinite(s) and np.all(np.isfinite(t))):
             raise ValueError(f"camera has non-finite entries: {d}")
-        if focal is not None and not (np.isfinite(focal) and focal > 0):
-            raise ValueError(f"camera focal length must be a positive number of pixels: {d}")
         return PixelCamera(R, s, t, focal)
 
     @property

@@ -15,9 +15,10 @@ import json
 import sys
 from pathlib import Path
 
+from deformable.cameras import check_focal
 from deformable.frame import AXES, TemplateFrame
 from fitter import cli
-from fitter.config import FitConfig, check_focal
+from fitter.config import FitConfig
 
 __all__ = [
     "evaluate_main",

@@ -8,26 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from deformable.cameras import check_focal
 from deformable.frame import TemplateFrame
 from deformable.rasterizer import RenderSettings
 
-__all__ = ["FitConfig", "blur_sigma", "check_focal"]
-
-
-def check_focal(focal: object) -> float:
-    """``FitConfig.focal`` as a float: a focal length in pixels, finite and above 0.
-
-    Raises:
-        ValueError: anything else (a string, a boolean, 0, a negative or non-finite number).
-    """
-    if isinstance(focal, bool) or not isinstance(focal, (int, float)) or not math.isfinite(focal) or focal <= 0:
-        raise ValueError(f"focal is a focal length in pixels of the original images (a number above 0), "
-                         f"got {focal!r:.50}")
-    return float(focal)
+__all__ = ["FitConfig", "blur_sigma"]
 
 
 def blur_sigma(sigma_128: float, size: int) -> float:

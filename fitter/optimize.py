@@ -42,12 +42,12 @@ from dataclasses import dataclass
 
 import torch
 
-from deformable.cameras import NDCCameras, multiplex_grid, quat_normalize, rotation_error_deg
+from deformable.cameras import NDCCameras, check_focal, multiplex_grid, quat_normalize, rotation_error_deg
 from deformable.laplacian import graph_laplacian, to_torch_sparse
 from deformable.template import Template, coarse_faces, icosphere_level
 from deformable.shading import Lighting, SurfaceNormals
 from deformable.uv import face_texel_uv, sample_face_textures
-from fitter.config import FitConfig, check_focal
+from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.losses import balanced_mask_weight, deformation_loss, laplacian_loss, mask_loss, soft_iou
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,

@@ -190,7 +190,6 @@ def test_perspective_cameras_keep_their_focal_length_through_batch_operations_an
     cams = NDCCameras(s, t, q, f)
     assert torch.equal(cams[1, 2].inv_focal, f[1, 2]) and torch.equal(cams.reshape(-1).inv_focal, f.reshape(-1))
     assert torch.equal(NDCCameras.cat([cams[:, :1], cams[:, 1:]], dim=1).inv_focal, f)
-    assert torch.equal(cams[:, :1].expand(2, 3).inv_focal, f[:, :1].expand(2, 3))
     assert cams.detach().inv_focal is not None and cams.to(torch.float32).inv_focal.dtype == torch.float32
     moved = offset_cameras(cams, *zero_offsets(2, 3, torch.float64, "cpu"))
     assert torch.equal(moved.inv_focal, f)

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from deformable import atomic
-from deformable.cameras import PixelCamera
+from deformable.cameras import PixelCamera, check_focal
 from fitter.inputs.keypoints import cub_parts_to_keypoints, read_keypoints_json
 
 __all__ = [
@@ -275,11 +275,9 @@ def _checked_camera(d: object, where: str) -> PixelCamera:
     focal = d.get("focal")
     if focal is not None:
         try:
-            focal = float(focal)
+            focal = check_focal(float(focal))
         except (TypeError, ValueError):
-            raise CollectionError(f"{where}: focal must be a number of pixels, got {d['focal']!r:.50}") from None
-        if not (np.isfinite(focal) and focal > 0):
-            raise CollectionError(f"{where}: focal must be a positive number of pixels, got {focal}")
+            raise CollectionError(f"{where}: focal must be a positive number of pixels, got {d['focal']!r:.50}") from None
     return PixelCamera(R, s, t, focal)
 
 

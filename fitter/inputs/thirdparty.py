@@ -90,7 +90,9 @@ def rotation_from_pytorch3d(R_p3d: np.ndarray) -> np.ndarray:
     return P3D_TO_CMFIT @ np.swapaxes(R, -1, -2)
 
 
-def _focal_px(fov_deg: float, height: int, width: int) -> float:
+def fov_focal_px(fov_deg: float, height: int, width: int) -> float:
+    """The focal length in pixels of a field of view ``fov_deg`` across the image's shorter side (PyTorch3D's
+    ``FoVPerspectiveCameras``)."""
     return 0.5 * min(height, width) / math.tan(math.radians(fov_deg) / 2.0)
 
 
@@ -156,7 +158,7 @@ def pixel_camera_from_pytorch3d(R_p3d: np.ndarray, T: np.ndarray, fov_deg: float
     T = np.asarray(T, dtype=np.float64).reshape(3)
     if not T[2] > 0:
         raise ValueError(f"PyTorch3D camera has the world origin behind it (T_z = {T[2]:.4g})")
-    f = _focal_px(fov_deg, height, width)
+    f = fov_focal_px(fov_deg, height, width)
     R = rotation_from_pytorch3d(R_p3d)
     if along_ray:
         R = ray_alignment(P3D_TO_CMFIT @ T) @ R

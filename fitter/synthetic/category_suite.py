@@ -400,17 +400,20 @@ def _framed_in_perspective(verts: np.ndarray, cam: PixelCamera, H: int, W: int, 
     Args:
         verts: (V, 3) the instance's mesh; cam: its weak-perspective framing; H, W: the image's size.
     """
+    size = np.array([W, H], dtype=np.float64)
+
+    def box(s: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xy = PixelCamera(cam.R, s, t, focal).project(verts)[:, :2]
+        return xy.min(0), xy.max(0)
+
     s, t = cam.s, np.asarray(cam.t, dtype=np.float64)
     for _ in range(4):
-        persp = PixelCamera(cam.R, s, t, focal)
-        xy = persp.project(verts)[:, :2]
-        lo, hi = xy.min(0), xy.max(0)
-        room = np.array([W, H], dtype=np.float64) - 2 * margin
-        k = min(1.0, *(room / np.maximum(hi - lo, 1e-9)))
-        s, t = s * k * (0.99 if k < 1 else 1.0), t
-        xy = PixelCamera(cam.R, s, t, focal).project(verts)[:, :2]
-        lo, hi = xy.min(0), xy.max(0)
-        t = t + np.maximum(margin - lo, 0.0) - np.maximum(hi - (np.array([W, H]) - margin), 0.0)
+        lo, hi = box(s, t)
+        k = min(1.0, *((size - 2 * margin) / np.maximum(hi - lo, 1e-9)))
+        if k < 1.0:
+            s = s * k * 0.99
+            lo, hi = box(s, t)
+        t = t + np.maximum(margin - lo, 0.0) - np.maximum(hi - (size - margin), 0.0)
         if k >= 1.0:
             break
     return PixelCamera(cam.R, float(s), t, float(focal))
