@@ -3,7 +3,8 @@
 Each category differs only in its template file and the file's declared frame (``fitter.synthetic.category_suite``). Prints
 and writes a table: rotation error mean / median, the fraction beyond 45 degrees, the oracle (the best of the
 kept hypotheses), azimuth / elevation Wasserstein, soft mask IoU, shape error (and the undeformed template's),
-seconds; and for every instance off by more than 45 degrees the reason (``failure classes``):
+stretch (the median over the instances of each fitted mesh's largest edge stretch: spikes), seconds; and for
+every instance off by more than 45 degrees the reason (``failure classes``):
 
 * ``never found``: no hypothesis of the initial 40 was within 30 degrees of the truth;
 * ``lost``: one was, but none of the kept hypotheses is at the end;
@@ -134,24 +135,44 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
                            for h in mp_json[i]) for i in ids])
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     cams, masks, shape = m.get("cameras") or {}, m.get("masks") or {}, m.get("shape") or {}
+    stretch = max_edge_stretch(run, ids)
     return {
         "category": name, "seed": seed, "template": cat.template, "frame": {"up": cat.up, "forward": cat.forward},
         "n": len(ids), "rotation_mean": float(err.mean()), "rotation_median": float(np.median(err)),
         "beyond_45": float((err > 45).mean()), "oracle_mean": float(oracle.mean()),
         "w_az": cams.get("w_az"), "w_el": cams.get("w_el"), "iou": masks.get("soft"),
         "shape": shape.get("mean"), "shape_template": shape.get("template_mean"),
+        "stretch": None if not stretch else float(np.median(stretch)),
         "seconds": summary.get("seconds"), "fit_seconds_this_call": round(time.time() - t0, 1),
         "failures": failure_classes(rows, err, oracle, twin_err, front_back_err=front_back_err),
         "errors": {i: round(float(e), 2) for i, e in zip(ids, err)},
     }
 
 
+def max_edge_stretch(run: Path, ids: list[str]) -> list[float]:
+    """Each fitted mesh's largest edge stretch from the fitted template (:func:`fitter.results.metrics.edge_stretch`):
+    a spike shows as several; the generator's own instances measure 1.1 (aeroplane) to 2.0 (horse) at the median.
+    Empty where the RUN wrote no meshes."""
+    from deformable.io import load_mesh
+    from fitter.results.metrics import edge_stretch
+
+    if not (run / "model" / "template.obj").is_file():
+        return []
+    rest = load_mesh(run / "model" / "template.obj")[0]
+    out = []
+    for i in ids:
+        if (run / "instances" / f"{i}.obj").is_file():
+            verts, faces = load_mesh(run / "instances" / f"{i}.obj")[:2]
+            out.append(float(edge_stretch(verts, faces, rest).max()))
+    return out
+
+
 def format_table(results: list[dict]) -> str:
     def f(x, spec=".1f"):
         return "n/a" if x is None else format(x, spec)
 
-    head = ("| category | mean | median | > 45 | oracle | W az | W el | IoU | shape (template) | s | "
-            "never found / lost / beaten |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| category | mean | median | > 45 | oracle | W az | W el | IoU | shape (template) | stretch | s | "
+            "never found / lost / beaten |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in results:
         fc = r["failures"]
@@ -159,7 +180,8 @@ def format_table(results: list[dict]) -> str:
         lines.append(f"| {name} | {f(r['rotation_mean'])} | {f(r['rotation_median'])} | "
                      f"{100 * r['beyond_45']:.0f}% | {f(r['oracle_mean'])} | {f(r['w_az'])} | {f(r['w_el'])} | "
                      f"{f(r['iou'], '.3f')} | {f(r['shape'], '.4f')} ({f(r['shape_template'], '.4f')}) | "
-                     f"{f(r['seconds'], '.0f')} | {fc['never_found']} / {fc['lost']} / {fc['beaten']} |")
+                     f"{f(r.get('stretch'), '.2f')} | {f(r['seconds'], '.0f')} | "
+                     f"{fc['never_found']} / {fc['lost']} / {fc['beaten']} |")
     return head + "\n".join(lines) + "\n"
 
 

@@ -70,6 +70,11 @@ class FitConfig:
     texels: int = 3                  # texels per face edge T
     texture: bool = True             # False: U-CMR noTex (mask loss only)
     free_texture: bool = False       # per-instance UV images without the shared basis (ablation)
+    # The written textures (RUN/instances/<id>.png) are each instance's own, fitted to its image under its final
+    # camera (fitter.bake), once the low-rank texture has done its part in choosing the cameras; 0: the low-rank
+    # textures as fitted. Nothing else of the fit changes.
+    bake_steps: int = 60
+    bake_uv_size: tuple[int, int] = (32, 64)
     # Renders are albedo times Lambertian shading under each hypothesis's own light (deformable.shading): the
     # texture no longer bakes the shading in, and the shading tells a camera from its depth-reversed twin.
     # False: unshaded renders (the reference's).
@@ -164,6 +169,8 @@ class FitConfig:
     w_glap: float = 0.5
     w_def: float = 0.2
     w_residual: float = 2.0
+    w_stretch: float = 0.0           # edges stretched beyond stretch_free times the template's pay (spikes)
+    stretch_free: float = 2.0
     w_coef: float = 0.01
     w_mean_prior: float = 1.0        # keeps a learned mean shape near the template (fixes the scale gauge)
     w_tex_code: float = 0.01
@@ -256,7 +263,7 @@ class FitConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown config keys: {unknown}")
-        for key in ("uv_size", "grid", "init_sizes", "init_steps", "side_checks"):
+        for key in ("uv_size", "bake_uv_size", "grid", "init_sizes", "init_steps", "side_checks"):
             if key in d and d[key] is not None:
                 d[key] = tuple(d[key])
         if d.get("focal") is not None:

@@ -16,6 +16,7 @@ __all__ = [
     "ssim_loss",
     "box_filter",
     "laplacian_loss",
+    "edge_stretch_loss",
     "deformation_loss",
     "soft_iou",
 ]
@@ -150,6 +151,22 @@ def laplacian_loss(L: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
     flat = verts.permute(1, 0, 2).reshape(V, N * 3)
     LV = (torch.sparse.mm(L, flat) if L.is_sparse else L @ flat).reshape(V, N, 3)
     return (LV.pow(2).sum(-1) + 1e-12).sqrt().mean()
+
+
+def edge_stretch_loss(verts: torch.Tensor, edges: torch.Tensor, rest_lengths: torch.Tensor,
+                      threshold: float) -> torch.Tensor:
+    """Mean over edges of ``relu(l / l0 - threshold)^2``: nothing for edges up to ``threshold`` times their rest
+    length, and a steeply growing price beyond, where a mesh grows a spike (a few vertices drawn far out to
+    cover a thin part of an outline) rather than deforming.
+
+    Args:
+        verts: (N, V, 3); edges: (E, 2) long; rest_lengths: (E,) > 0; threshold: the free stretch factor.
+    Returns:
+        () scalar (mean over instances and edges).
+    """
+    d = verts[:, edges[:, 0]] - verts[:, edges[:, 1]]
+    ratio = (d.pow(2).sum(-1) + 1e-12).sqrt() / rest_lengths
+    return torch.relu(ratio - threshold).pow(2).mean()
 
 
 def deformation_loss(delta: torch.Tensor) -> torch.Tensor:

@@ -43,15 +43,17 @@ from dataclasses import dataclass
 import torch
 
 from deformable.cameras import NDCCameras, check_focal, multiplex_grid, quat_normalize, rotation_error_deg
-from deformable.laplacian import graph_laplacian, to_torch_sparse
+from deformable.laplacian import graph_laplacian, to_torch_sparse, unique_edges
 from deformable.template import Template, coarse_faces, icosphere_level
 from deformable.shading import Lighting, SurfaceNormals
 from deformable.uv import face_texel_uv, sample_face_textures
+from fitter.bake import bake_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
-from fitter.losses import balanced_mask_weight, deformation_loss, laplacian_loss, mask_loss, soft_iou
+from fitter.losses import (balanced_mask_weight, deformation_loss, edge_stretch_loss, laplacian_loss, mask_loss,
+                           soft_iou)
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          smooth_modes, split_gradient, texture_logits, with_proportions)
+                          smooth_modes, split_gradient, state_shapes, texture_logits, with_proportions)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
                               render_hypotheses, roll_dice_gain, silhouette_matched_cameras, softmin_weights,
                               TILT_GRID, TILTED_MAX_ROLL, TILTED_ROLL_GAIN,
@@ -128,6 +130,9 @@ class CollectionFitter:
         self.template_free = torch.as_tensor(template.free_verts(), dtype=self.dtype, device=self.device)
         self.laplacian = graph_laplacian(template.faces, len(template.verts))      # scipy, for the initial basis
         self.L = to_torch_sparse(self.laplacian, self.dtype, self.device)
+        self.edges = torch.as_tensor(unique_edges(template.faces), dtype=torch.long, device=self.device)
+        tv = torch.as_tensor(template.verts, dtype=self.dtype, device=self.device)
+        self.edge_lengths = (tv[self.edges[:, 0]] - tv[self.edges[:, 1]]).norm(dim=-1).clamp_min(1e-9)
         sphere = torch.as_tensor(template.sphere, dtype=self.dtype, device=self.device)
         self.texel_uv = face_texel_uv(sphere, self.faces, config.texels)
         self.normals = SurfaceNormals(self.faces, len(template.verts), config.texels, self.dtype, self.device)
@@ -562,6 +567,8 @@ class CollectionFitter:
         delta = self.full_verts(free - (model.mean if mean is None else mean))
         reg = cfg.w_glap * laplacian_loss(self.L, verts) + cfg.w_def * deformation_loss(delta) \
             + cfg.w_residual * deformation_loss(self.full_verts(residual))
+        if cfg.w_stretch > 0:
+            reg = reg + cfg.w_stretch * edge_stretch_loss(verts, self.edges, self.edge_lengths, cfg.stretch_free)
         if coef.shape[1] > 0:
             reg = reg + cfg.w_coef * coef.pow(2).sum(1).mean()
         if cfg.texture:
@@ -713,6 +720,23 @@ class CollectionFitter:
             for o in inst_opt.values():
                 o.reset(rows)
         return events
+
+    @torch.no_grad()
+    def baked_textures(self, state: FitState) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """This rank's instances' textures baked under their winners and their pixel losses before and after
+        (:func:`fitter.bake.bake_textures`), or None when the fit has no texture."""
+        cfg = self.cfg
+        if not cfg.texture:
+            return None
+        mp, model, inst = state.multiplex, state.model, state.instances
+        rows, b = torch.arange(self.n, device=self.device), mp.best()
+        verts = self.full_verts(state_shapes(model, inst))
+        light = model.lights(mp.light[rows, b]) if cfg.shading else None
+        normals = self.normals.texel_normals(verts) if cfg.shading else None
+        init = inst.tex_free if inst.tex_free is not None else texture_logits(model.tex_mean, model.tex_basis,
+                                                                              inst.tex_code)
+        return bake_textures(verts, self.faces, mp.best_cameras(), light, normals, init, self.at_size(cfg.size), cfg,
+                             self.texel_uv)
 
     def start_refit(self, state: FitState) -> None:
         """The refit's start (``FitConfig.refit_rounds``): every instance keeps only its winning hypothesis (camera

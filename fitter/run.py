@@ -182,21 +182,33 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                 ckpt.unlink()
 
     state = fitter.fit(state, on_round=on_round)
+    # Non-finite state is replaced before anything reads it (the bake, the files); each rank rolls back its own
+    # rows against its own tracker, and rank 0 writes the gathered, finite state.
+    rolled_back = roll_back_non_finite(state, fitter.template_free, list(data.ids), last_finite)
+    t_bake = time.time()
+    baked = fitter.baked_textures(state) if write_instances and config.bake_steps > 0 else None
+    textures, bake_losses = (None, None) if baked is None else baked
+    bake_seconds = time.time() - t_bake
+    if bake_losses is not None and main:
+        log.info("baked %d instance textures under their cameras in %.1f s (pixel loss %.4f -> %.4f, median)",
+                 len(bake_losses), bake_seconds, float(bake_losses[:, 0].median()),
+                 float(bake_losses[:, 1].median()))
     if dist is None:
-        rolled_back = write_run(out, tmpl, data.crops, state, data.ids, config, skipped,
-                                write_instances=write_instances, last_finite=last_finite)
+        write_run(out, tmpl, data.crops, state, data.ids, config, skipped, write_instances=write_instances,
+                  textures=textures)
         if file_meshes:
             write_file_meshes(out, tmpl, state, data.ids, config, write_instances=write_instances)
     else:
-        # each rank rolls back its own rows against its own tracker; rank 0 writes the gathered, finite state
-        local = roll_back_non_finite(state, fitter.template_free, list(data.ids), last_finite)
-        reports = dist.gather_objects(local)
+        reports = dist.gather_objects(rolled_back)
         rolled_back = {"model": reports[0]["model"], "instances": [i for r in reports for i in r["instances"]],
                        "hypotheses": sum(r["hypotheses"] for r in reports)}
         full = gather_state(state, dist)
         crops = [c for part in dist.gather_objects(list(data.crops)) for c in part]
+        if textures is not None:
+            textures, bake_losses = dist.gather_rows(textures), dist.gather_rows(bake_losses)
         if main:
-            write_run(out, tmpl, crops, full, all_ids, config, skipped, write_instances=write_instances)
+            write_run(out, tmpl, crops, full, all_ids, config, skipped, write_instances=write_instances,
+                      textures=textures)
             if file_meshes:
                 write_file_meshes(out, tmpl, full, all_ids, config, write_instances=write_instances)
     summary = {"collection": str(Path(collection_dir).resolve()), "instances": len(all_ids), "skipped": len(skipped), "split": split,
@@ -206,6 +218,11 @@ def fit_collection(collection_dir: str | Path, out_dir: str | Path, config: FitC
                "restarts_beat_best": int(sum(e["beats_best"] for e in state.restarts)),
                "restarts_final_best": int(sum(e["final_best"] for e in state.restarts)),
                "rolled_back": rolled_back, "rasteriser": rasteriser, "init_max_roll": config.init_max_roll}
+    if bake_losses is not None:  # how far the written textures follow the photos (the fit's pixel loss, median)
+        summary["bake"] = {"steps": config.bake_steps, "uv_size": list(config.bake_uv_size),
+                           "seconds": round(bake_seconds, 1),
+                           "pixel_low_rank": round(float(bake_losses[:, 0].median()), 5),
+                           "pixel_baked": round(float(bake_losses[:, 1].median()), 5)}
     if tilt is not None:
         summary["median_roll_gain"] = round(tilt, 4)
     if dist is not None:

@@ -274,6 +274,9 @@ class Predictor:
         best = int(state.multiplex.best()[0])
         cam = pixel_cameras(state, fitter.data.crops)[0][best]
         verts, uv = instance_meshes(fitter.template, state)
+        baked = fitter.baked_textures(state) if cfg.bake_steps > 0 else None   # the photo's own colours (fitter.bake)
+        if baked is not None:
+            uv = baked[0]
         return cam, verts[0].cpu().numpy(), uv[0].permute(1, 2, 0).cpu().numpy()
 
     # ------------------------------------------------------------------------------------------------------------

@@ -61,6 +61,10 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
                  "config.json", "checkpoint.pt"):
         assert (run / name).exists(), name
     assert len(list((run / "instances").glob("*.obj"))) == 20
+    # the written textures are baked under the final cameras (fitter.bake), closer to the images than the fit's
+    from PIL import Image
+    assert Image.open(next((run / "instances").glob("*.png"))).size == tuple(reversed(FitConfig().bake_uv_size))
+    assert summary["bake"]["pixel_baked"] < 0.8 * summary["bake"]["pixel_low_rank"], summary["bake"]
     # residuals stay frozen at zero before config.residual_round; the basis carries every deformation
     fitted = np.load(run / "model" / "model.npz")
     assert not np.any(fitted["residual"]) and np.abs(fitted["coef"]).max() > 0
@@ -711,3 +715,43 @@ def test_a_focal_length_recovers_the_cameras_of_close_range_photos_that_weak_per
     fitted = json.loads((tmp_path / "persp" / "cameras.json").read_text())
     assert all(c["focal"] == focal for c in fitted.values())            # the cameras say how they project
     assert "focal" not in next(iter(json.loads((tmp_path / "weak" / "cameras.json").read_text()).values()))
+
+
+def test_the_stretch_prior_charges_a_spike_and_nothing_for_a_moderate_deformation(collection):
+    """The fitter's shape priors with ``w_stretch``: a free vertex drawn out five times its edges' length pays
+    ``w_stretch`` times :func:`fitter.losses.edge_stretch_loss` on top of the other priors; the template stretched
+    by 30% along one axis pays nothing more."""
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import prepare
+    from fitter.losses import edge_stretch_loss
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    cfg = small_config()
+    data, _ = prepare(col, col.subset("all")[:2], size=32, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    model = fitter.initial_state().model
+    mean = model.mean
+    stretched = mean * torch.tensor([1.0, 1.3, 1.0])
+    spiked = mean.clone()
+    tip = int(mean[:, 2].argmin())
+    spiked[tip, 2] -= 5.0 * float(fitter.edge_lengths.median())
+    free = torch.stack([stretched, spiked])
+    coef = torch.zeros(2, 0)
+    code = torch.zeros(2, cfg.n_tex_modes)
+    residual = torch.zeros_like(free)
+
+    def priors(w: float, rows) -> float:
+        fitter.cfg.w_stretch = w
+        verts = fitter.full_verts(free[rows])
+        return float(fitter._instance_regularisers(verts, free[rows], coef[rows], residual[rows], code[rows], model))
+
+    try:
+        assert priors(1.0, [0]) == pytest.approx(priors(0.0, [0]), abs=1e-7)
+        spike_cost = priors(1.0, [1]) - priors(0.0, [1])
+        verts = fitter.full_verts(free[[1]])
+        expected = float(edge_stretch_loss(verts, fitter.edges, fitter.edge_lengths, cfg.stretch_free))
+        assert expected > 0 and spike_cost == pytest.approx(expected, rel=1e-4)
+    finally:
+        fitter.cfg.w_stretch = FitConfig().w_stretch

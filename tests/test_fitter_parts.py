@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from deformable.cameras import NDCCameras, quat_from_axis_angle, rotation_error_deg
-from fitter.losses import balanced_mask_weight, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
+from fitter.losses import balanced_mask_weight, edge_stretch_loss, mask_loss, pixel_l1_loss, soft_iou, ssim_loss
 from fitter.model import (InstanceState, MorphableModel, fold_proportions, grow_basis, instance_shapes,
                           proportion_scales, split_gradient, state_shapes)
 from fitter.multiplex import Multiplex, axis_angle_to_quat, softmin_weights
@@ -46,6 +46,31 @@ def test_balanced_mask_weight_follows_the_residuals_between_a_twentieth_of_w_mas
     assert balanced_mask_weight(1e-9, 0.12, 0.1, 10.0) == 10.0          # a perfect silhouette: at most w_mask
     assert balanced_mask_weight(0.004, 0.0, 0.1, 10.0) == 0.5           # no pixel residual: not below w_mask / 20
     assert balanced_mask_weight(0.0, 0.12, 0.1, 4.0) == 4.0
+
+
+def test_edge_stretch_loss_is_free_up_to_the_threshold_and_quadratic_beyond():
+    # a triangle whose edges are 1, 1 and sqrt(2); its third vertex drawn out along y by a factor 4
+    rest = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    edges = torch.tensor([[0, 1], [1, 2], [0, 2]])
+    l0 = (rest[edges[:, 0]] - rest[edges[:, 1]]).norm(dim=-1)
+    scaled = torch.stack([rest * 1.9, rest])              # every edge 1.9 times longer (free at 2), and at rest
+    assert edge_stretch_loss(scaled, edges, l0, 2.0).item() == 0.0
+    spike = rest.clone()
+    spike[2, 1] = 4.0
+    ratio = torch.tensor([1.0, math.sqrt(17.0) / math.sqrt(2.0), 4.0])
+    expected = torch.relu(ratio - 2.0).pow(2).mean()
+    v = spike[None].clone().requires_grad_(True)
+    loss = edge_stretch_loss(v, edges, l0, 2.0)
+    assert torch.isclose(loss, expected, rtol=1e-5)
+    # the gradient against central differences, on the spike's tip
+    loss.backward()
+    eps = 1e-3
+    for c in range(3):
+        d = torch.zeros_like(spike)
+        d[2, c] = eps
+        fd = (edge_stretch_loss((spike + d)[None], edges, l0, 2.0) - edge_stretch_loss((spike - d)[None], edges, l0,
+                                                                                      2.0)) / (2 * eps)
+        assert abs(v.grad[0, 2, c].item() - fd.item()) < 1e-3, (c, v.grad[0, 2], fd)
 
 
 def test_pixel_losses_zero_for_identical_and_positive_otherwise():

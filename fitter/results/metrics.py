@@ -57,6 +57,7 @@ __all__ = [
     "point_mesh_distance",
     "point_mesh_distance_reference",
     "shape_error",
+    "edge_stretch",
     "evaluate_cameras",
 ]
 
@@ -482,6 +483,26 @@ def shape_error(verts_a, faces_a, verts_b, faces_b, n_samples: int = 4000, seed:
     d_ab = point_mesh_distance(pa, vb, fb).mean()
     d_ba = point_mesh_distance(pb, va, fa).mean()
     return float(0.5 * (d_ab + d_ba) / extent)
+
+
+def edge_stretch(verts, faces, rest_verts) -> np.ndarray:
+    """How far a mesh's edges are drawn out from a rest mesh of the same topology: each unique edge's length over
+    its rest length, divided by the median of those ratios (so the mesh's own scale drops out). A spike, a few
+    vertices drawn far out to cover a thin part of an outline, shows as a few ratios of several; a smooth
+    deformation of the rest shape keeps them near 1.
+
+    Args:
+        verts: (V, 3) the mesh; faces: (F, 3); rest_verts: (V, 3) the rest mesh (e.g. a fit's template).
+    Returns:
+        (E,) float64 ratios.
+    """
+    from deformable.laplacian import unique_edges
+
+    v, r = np.asarray(verts, dtype=np.float64), np.asarray(rest_verts, dtype=np.float64)
+    e = unique_edges(np.asarray(faces))
+    ratio = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / np.maximum(
+        np.linalg.norm(r[e[:, 0]] - r[e[:, 1]], axis=1), 1e-12)
+    return ratio / np.median(ratio)
 
 
 # ----------------------------------------------------------------------------------------------------------------

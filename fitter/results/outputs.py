@@ -6,7 +6,8 @@
     RUN/model/mean.obj|.png   the mean shape with the mean texture
     RUN/model/model.npz       mean shape, basis, coefficients, residuals, texture mean/basis/codes, symmetry, ambient,
                               the instances' proportions (``stretch``, with ``FitConfig.proportions``)
-    RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png
+    RUN/instances/<id>.obj    each fitted instance (template frame) with its texture <id>.png (baked under its
+                              final camera, fitter.bake; the low-rank one with ``bake_steps`` 0)
     RUN/template.json         the template: its file, frame (up / forward), whether it was homogenised, notes, and the
                               placement of the meshes (scale, centre: a file point is mesh / scale + R^T centre)
     RUN/model/mean_file.obj, RUN/instances_file/<id>.obj
@@ -64,7 +65,7 @@ __all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "lo
 log = logging.getLogger(__name__)
 
 # Settings a resume may change: how far to go, not what the state is.
-_RESUMABLE = ("rounds", "refit_rounds")
+_RESUMABLE = ("rounds", "refit_rounds", "bake_steps", "bake_uv_size")  # settings the state does not depend on
 
 
 def fit_fingerprint(config, ids: list[str], template_path: str | Path | None) -> dict:
@@ -450,13 +451,16 @@ def roll_back_non_finite(state, template_free: torch.Tensor, ids: list[str], las
 
 
 def write_run(out: Path, template, crops: list, state, ids: list[str], config, skipped,
-              write_instances: bool = True, last_finite: FiniteTracker | None = None) -> dict:
+              write_instances: bool = True, last_finite: FiniteTracker | None = None,
+              textures: torch.Tensor | None = None) -> dict:
     """Write the RUN folder described in the module docstring.
 
     Args:
         template: the fitted :class:`~deformable.template.Template`.
         crops: each instance's crop of its original image (``PreparedBatch.crops``), in the order of ``ids``.
         state: the :class:`~fitter.optimize.FitState` of those instances.
+        textures: (N, 3, H, W) the instances' written textures in [0, 1] (baked, :mod:`fitter.bake`), or None:
+            the low-rank textures of the state. A non-finite one is replaced by its low-rank texture.
     Returns:
         What :func:`roll_back_non_finite` replaced (``last_finite``: the fit's :class:`FiniteTracker`).
     """
@@ -502,6 +506,8 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
     if write_instances:
         (out / "instances").mkdir(exist_ok=True)
         for r, verts, uv in iter_instance_meshes(template, state):
+            if textures is not None and bool(torch.isfinite(textures[r]).all()):
+                uv = textures[r]
             save_obj(out / "instances" / f"{ids[r]}.obj", to_file(verts.cpu().numpy()), faces,
                      texture=uv.permute(1, 2, 0).cpu().numpy(), sphere=sphere)
     atomic.write_json(out / "config.json", config.to_json(), indent=2)
