@@ -381,3 +381,17 @@ def test_evaluate_cameras_perturbed():
 def test_evaluate_cameras_disjoint():
     r = M.evaluate_cameras(_cams(_random_R(3), "a"), _cams(_random_R(4), "b"))
     assert r["n"] == 0 and r["missing"] == 4 and r["extra"] == 3 and r["rotation_mean"] is None
+
+
+def test_edge_stretch_ignores_the_mesh_scale_and_finds_a_spike():
+    from deformable.template import icosphere
+    from fitter.results.metrics import edge_stretch
+
+    v, f = icosphere(2)
+    assert np.allclose(edge_stretch(2.5 * v, f, v), 1.0)
+    spiked = v.copy()
+    spiked[0] *= 3.0                       # one vertex drawn out to three times the radius
+    r = edge_stretch(spiked, f, v)
+    assert r.max() > 5.0 and np.median(r) == pytest.approx(1.0)
+    degree = len(np.unique(f[(f == 0).any(1)])) - 1
+    assert (r > 3).sum() == degree                      # the spike's own edges, and no other
