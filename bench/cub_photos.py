@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     rows = {}
     for name in PHOTOS:
         verts, faces = load_mesh(run / "instances" / f"{name}.obj")[:2]
-        r = edge_stretch(np.asarray(verts), np.asarray(rest), np.asarray(faces))
+        r = edge_stretch(verts, faces, rest)
         az, el = azel_from_rotations(np.asarray(cams[name].R)[None])[0]
         rows[name] = {"max_stretch": round(float(r.max()), 2), "edges_beyond_3": round(float((r > 3).mean()), 4),
                       "azimuth": round(float(az), 1), "elevation": round(float(el), 1)}

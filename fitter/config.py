@@ -169,8 +169,11 @@ class FitConfig:
     w_glap: float = 0.5
     w_def: float = 0.2
     w_residual: float = 2.0
-    w_stretch: float = 0.0           # edges stretched beyond stretch_free times the template's pay (spikes)
-    stretch_free: float = 2.0
+    # Edges drawn out beyond stretch_free times their template length pay (fitter.losses.edge_stretch_loss): the
+    # unsquared priors leave spikes cheap, and the suite's fits grew them (edges 6 to 14 times their median
+    # stretch) where its instances reach 1.1 to 3; 3 leaves the generator's own deformations free.
+    w_stretch: float = 1.0
+    stretch_free: float = 3.0
     w_coef: float = 0.01
     w_mean_prior: float = 1.0        # keeps a learned mean shape near the template (fixes the scale gauge)
     w_tex_code: float = 0.01
