@@ -151,7 +151,7 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
 
 def max_edge_stretch(run: Path, ids: list[str]) -> list[float]:
     """Each fitted mesh's largest edge stretch from the fitted template (:func:`fitter.results.metrics.edge_stretch`):
-    a spike shows as several; the generator's own instances measure 1.1 (aeroplane) to 2.0 (horse) at the median.
+    a spike shows as several; the generator's own instances measure 1.1 (aeroplane) to 3.0 (bear) at the median.
     Empty where the RUN wrote no meshes."""
     from deformable.io import load_mesh
     from fitter.results.metrics import edge_stretch

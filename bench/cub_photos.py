@@ -9,7 +9,7 @@ default central box, and for ``birdie2`` a box inside its white letterbox bands,
 bands for the bird). The collection goes to OUT/collection (derived files, never into the repository) and is
 fitted with ``bird_ucmr555.obj`` into OUT/run, report included (OUT/run/report/instances.png).
 
-Printed, per photo and as medians:
+Printed per photo (``--json`` adds the median largest stretch):
 * **spikes**: each fitted mesh's edge lengths against the fitted template's, as ratios divided by their median
   (so a mesh's own scale drops out); the largest ratio and the fraction of edges beyond 3 times the median. A
   spike is a few vertices drawn far out, so a few edges stretched many times;
@@ -92,6 +92,7 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
+
 
 if __name__ == "__main__":
     raise SystemExit(main())

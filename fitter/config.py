@@ -170,7 +170,7 @@ class FitConfig:
     w_def: float = 0.2
     w_residual: float = 2.0
     # Edges drawn out beyond stretch_free times their template length pay (fitter.losses.edge_stretch_loss): the
-    # unsquared priors leave spikes cheap, and the suite's fits grew them (edges 6 to 14 times their median
+    # unsquared priors leave spikes cheap, and the suite's fits grew them (edges 4 to 14 times their median
     # stretch) where its instances reach 1.1 to 3; 3 leaves the generator's own deformations free.
     w_stretch: float = 1.0
     stretch_free: float = 3.0

@@ -35,6 +35,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from deformable.cameras import PixelCamera, matrix_to_quat, rotation_error_deg, viewpoint_azel
+from deformable.laplacian import unique_edges
 from deformable.template import closest_points_on_triangles
 from deformable.template import sample_surface as _sample_surface
 
@@ -496,8 +497,6 @@ def edge_stretch(verts, faces, rest_verts) -> np.ndarray:
     Returns:
         (E,) float64 ratios.
     """
-    from deformable.laplacian import unique_edges
-
     v, r = np.asarray(verts, dtype=np.float64), np.asarray(rest_verts, dtype=np.float64)
     e = unique_edges(np.asarray(faces))
     ratio = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / np.maximum(
