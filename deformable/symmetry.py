@@ -87,8 +87,15 @@ class Symmetry:
             partner = np.concatenate((self.plane, self.right))  # for to_free: each free vertex's mirror partner
             mirror = np.ones(3)
             mirror[self.axis] = -1.0
+            # the antisymmetric completion: a right vertex takes minus its partner's mirror, an on-plane vertex
+            # keeps only its component along the axis (the rest of it would not be antisymmetric)
+            odd = np.zeros((self.n_verts, 3))
+            odd[self.plane, self.axis] = 1.0
+            odd[self.left] = 1.0
+            odd[self.right] = -1.0
+            odd[self.right, self.axis] = 1.0
             cache[key] = tuple(torch.from_numpy(a).to(device) for a in (src, own, partner)) + tuple(
-                torch.from_numpy(a).to(device=device, dtype=dtype) for a in (sign, mirror))
+                torch.from_numpy(a).to(device=device, dtype=dtype) for a in (sign, mirror, odd))
         return cache[key]
 
     def to_full(self, free: torch.Tensor) -> torch.Tensor:
@@ -102,8 +109,26 @@ class Symmetry:
         """
         if free.shape[-2] != self.n_free or free.shape[-1] != 3:
             raise ValueError(f"to_full expects (..., {self.n_free}, 3), got {tuple(free.shape)}")
-        src, _, _, sign, _ = self._maps(free.device, free.dtype)
+        src, _, _, sign, _, _ = self._maps(free.device, free.dtype)
         return free[..., src, :] * sign
+
+    def to_full_odd(self, free: torch.Tensor) -> torch.Tensor:
+        """Full *antisymmetric* displacement field from free vertices; differentiable.
+
+        The mirror image of ``to_full(S) + to_full_odd(A)`` is ``to_full(S) - to_full_odd(A)``
+        (:meth:`mirror_shape`): a left leg swung forward with its right partner swung back, a turn of the head to
+        one side.
+
+        Args:
+            free: (..., P+L, 3), rows ordered ``[plane; left]``.
+        Returns:
+            (..., V, 3): ``full[left] = free[P:]``, ``full[right] = -mirror(free[P:])``, on-plane vertices keep
+            only their axis component.
+        """
+        if free.shape[-2] != self.n_free or free.shape[-1] != 3:
+            raise ValueError(f"to_full_odd expects (..., {self.n_free}, 3), got {tuple(free.shape)}")
+        src, _, _, _, _, odd = self._maps(free.device, free.dtype)
+        return free[..., src, :] * odd
 
     def to_free(self, full: torch.Tensor) -> torch.Tensor:
         """Symmetric projection of a full shape onto the free vertices; differentiable.
@@ -118,7 +143,7 @@ class Symmetry:
         """
         if full.shape[-2] != self.n_verts or full.shape[-1] != 3:
             raise ValueError(f"to_free expects (..., {self.n_verts}, 3), got {tuple(full.shape)}")
-        _, own, partner, _, m = self._maps(full.device, full.dtype)
+        _, own, partner, _, m, _ = self._maps(full.device, full.dtype)
         return 0.5 * (full[..., own, :] + full[..., partner, :] * m)
 
     def symmetrize(self, full: torch.Tensor) -> torch.Tensor:

@@ -30,8 +30,8 @@ __all__ = ["bake_textures"]
 
 def bake_textures(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, light: torch.Tensor | None,
                   normals: torch.Tensor | None, init_logits: torch.Tensor, data: PreparedBatch, cfg: FitConfig,
-                  texel_uv: torch.Tensor, steps: int | None = None,
-                  size: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  texel_uv: torch.Tensor, steps: int | None = None, size: tuple[int, int] | None = None,
+                  mirrored: tuple[torch.Tensor, torch.Tensor | None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Each instance's UV texture fitted to its own image (module doc).
 
     Args:
@@ -46,6 +46,9 @@ def bake_textures(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras,
         texel_uv: (F, T*T, 2) the texel centres' UV coordinates.
         steps: Adam steps (default ``cfg.bake_steps``); size: (H, W) of the baked UV images (default
             ``cfg.bake_uv_size``).
+        mirrored: the instances' mirror images and their texel normals, ``((N, V, 3), (N, F, T*T, 3) or None)``,
+            for the flip-camera term when their shapes are not symmetric (``FitConfig.asymmetry``); None: each
+            shape is its own mirror image.
     Returns:
         (N, 3, H, W) textures in [0, 1], and (N, 2) each instance's pixel loss (the fit's, flip included) under
         its low-rank texture and under the baked one.
@@ -62,7 +65,10 @@ def bake_textures(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras,
         logits = init[rows].clone().requires_grad_(True)
         opt = torch.optim.Adam([logits], lr=cfg.lr_tex)
         lighting = None if light is None else Lighting(light[rows, None], normals[rows])
-        args = (verts[rows], faces, cams[rows], settings, data, rows, cfg.w_ssim, texel_uv, lighting)
+        flip_shapes = None
+        if mirrored is not None:
+            flip_shapes = (mirrored[0][rows], None if light is None else Lighting(light[rows, None], mirrored[1][rows]))
+        args = (verts[rows], faces, cams[rows], settings, data, rows, cfg.w_ssim, texel_uv, lighting, flip_shapes)
         with torch.enable_grad():
             for step in range(steps):
                 opt.zero_grad()
@@ -79,7 +85,9 @@ def bake_textures(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras,
     return torch.sigmoid(out), losses
 
 
-def _pixel_losses(logits, verts, faces, cams, settings, data, rows, w_ssim, texel_uv, lighting) -> torch.Tensor:
+def _pixel_losses(logits, verts, faces, cams, settings, data, rows, w_ssim, texel_uv, lighting,
+                  flip_shapes) -> torch.Tensor:
     """(B,) the fit's pixel loss, flip included, of UV logits (B, 3, H, W) on shapes (B, V, 3) under cameras (B, 1)."""
     face_tex = sample_face_textures(torch.sigmoid(logits), texel_uv)
-    return hypothesis_losses(verts, faces, cams, settings, face_tex, data, rows, w_ssim, True, lighting)[1][:, 0]
+    return hypothesis_losses(verts, faces, cams, settings, face_tex, data, rows, w_ssim, True, lighting,
+                             flip_shapes)[1][:, 0]

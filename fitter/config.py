@@ -49,6 +49,13 @@ class FitConfig:
     # not a turn of the camera, so without it the camera takes up most of an instance's aspect (bench/shape_aspect.py).
     # Off: it lowers the suite's medians but not its means, and the demo's instances, with no such scales, lose.
     proportions: bool = False
+    # Each instance has its own asymmetric pose (InstanceState.asym: the basis shapes applied with opposite signs
+    # on the two halves, fitter.model.asymmetric_pose), priced as the symmetric coefficients are, from round
+    # asymmetry_round on. A symmetric shape cannot swing one leg without its partner, and in a side view the
+    # camera's azimuth takes up what the legs' difference shows.
+    asymmetry: bool = False
+    asymmetry_round: int = 0
+    w_asym: float = 0.01
     n_tex_modes: int = 2             # texture basis size
     # Instance texture codes are learned from this round on (before: frozen at 0, every instance renders the
     # category's mean texture). A code fitted under an instance's current best camera favours that camera, so

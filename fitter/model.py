@@ -1,10 +1,14 @@
 """The morphable model of a category (shared) and the per-instance state (sharded over instances).
 
 Shapes live in the symmetric parametrisation of :mod:`deformable.symmetry`: only [on-plane; left] vertices
-are stored ("free" vertices, ``P + L`` of them) and the right half is their mirror, so every mean shape, basis
-shape and instance is exactly bilaterally symmetric by construction.
+are stored ("free" vertices, ``P + L`` of them) and the right half is their mirror, so every mean shape and basis
+shape is exactly bilaterally symmetric by construction; an instance is too, unless it has an asymmetric pose
+(``asym``): the basis shapes applied with one sign on the left half and the other on the right (``odd``, the
+antisymmetric completion, ``r`` a smooth ramp from 0 on the plane to 1 on each side), so a category that
+articulates (a quadruped's legs swung each on its own) is not explained by a turned camera.
 
     instance shape   V_i = mirror( diag(exp(stretch_i)) (V_mean + sum_m coef_im B_m + residual_i) )
+                           + odd( r * sum_m asym_im B_m )                    (FitConfig.asymmetry)
     instance texture T_i = sigmoid( T_mean + sum_m code_im T_m )      (UV image, logit space)
 
 Shared state (:class:`MorphableModel`) steps on gradients a distributed run all-reduces; per-instance state
@@ -17,7 +21,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "proportion_scales", "with_proportions", "state_shapes",
+__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "asymmetric_pose", "state_verts", "proportion_scales", "with_proportions", "state_shapes",
            "fold_proportions", "texture_logits", "instance_textures", "grow_basis", "smooth_modes", "split_gradient"]
 
 
@@ -117,6 +121,8 @@ class InstanceState:
         tex_free: (N, 3, H, W) per-instance UV logits (only for the ``free_texture`` ablation) or None.
         stretch: (N, 3) the instances' proportions: log scales along the template's x, y, z axes, of which only
             the part with zero mean is used (a uniform scale is the camera's; ``FitConfig.proportions``), or None.
+        asym: (N, M) the instances' asymmetric poses: coefficients of the basis shapes' antisymmetric versions
+            (:func:`asymmetric_pose`; ``FitConfig.asymmetry``), or None.
     """
 
     coef: torch.Tensor
@@ -124,10 +130,11 @@ class InstanceState:
     tex_code: torch.Tensor
     tex_free: torch.Tensor | None = None
     stretch: torch.Tensor | None = None
+    asym: torch.Tensor | None = None
 
     @classmethod
     def zeros(cls, n: int, model: MorphableModel, free_texture: bool = False,
-              proportions: bool = False) -> "InstanceState":
+              proportions: bool = False, asymmetry: bool = False) -> "InstanceState":
         dtype, device = model.mean.dtype, model.mean.device
         tex_free = None
         if free_texture:
@@ -138,6 +145,7 @@ class InstanceState:
             tex_code=torch.zeros(n, model.tex_basis.shape[0], dtype=dtype, device=device),
             tex_free=tex_free,
             stretch=torch.zeros(n, 3, dtype=dtype, device=device) if proportions else None,
+            asym=torch.zeros(n, model.basis.shape[0], dtype=dtype, device=device) if asymmetry else None,
         )
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -176,6 +184,38 @@ def state_shapes(model: MorphableModel, inst: InstanceState, rows: torch.Tensor 
     nA = model.n_active
     return instance_shapes(model.mean, model.basis[:nA], inst.coef[rows, :nA], inst.residual[rows],
                            None if inst.stretch is None else inst.stretch[rows])
+
+
+def asymmetric_pose(mean: torch.Tensor, basis: torch.Tensor, asym: torch.Tensor, symmetry) -> torch.Tensor:
+    """Antisymmetric displacements of instances: each basis shape applied with ``+asym`` on the left half and
+    ``-asym`` (mirrored) on the right.
+
+    The basis shapes are blended across the mirror plane by a smooth ramp of the mean shape's mirror-axis
+    coordinate (0 on the plane, 1 from a quarter of the half-width on), so the field is smooth where the two
+    halves meet.
+
+    Args:
+        mean: (P+L, 3) the mean shape (its mirror-axis coordinate sets the ramp; no gradient reaches it);
+        basis: (M, P+L, 3); asym: (B, M); symmetry: the template's :class:`deformable.symmetry.Symmetry`.
+    Returns:
+        (B, V, 3) full-vertex displacements, antisymmetric (:meth:`~deformable.symmetry.Symmetry.to_full_odd`).
+    """
+    x = mean.detach()[:, symmetry.axis].abs()
+    u = (x / (0.25 * x.max().clamp_min(1e-12))).clamp(0.0, 1.0)
+    ramp = u * u * (3.0 - 2.0 * u)
+    return symmetry.to_full_odd(torch.einsum("bm,mvc->bvc", asym, basis) * ramp[:, None])
+
+
+def state_verts(model: MorphableModel, inst: InstanceState, symmetry, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, V, 3) full vertices of a fit's instances ``rows`` (default all): :func:`state_shapes` completed by the
+    template's symmetry, plus each instance's asymmetric pose when it has one."""
+    verts = symmetry.to_full(state_shapes(model, inst, rows))
+    if inst.asym is None:
+        return verts
+    if rows is None:
+        rows = torch.arange(inst.coef.shape[0], device=inst.coef.device)
+    nA = model.n_active
+    return verts + asymmetric_pose(model.mean, model.basis[:nA], inst.asym[rows, :nA], symmetry)
 
 
 def texture_logits(tex_mean: torch.Tensor, tex_basis: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
@@ -246,7 +286,7 @@ def fold_proportions(model: MorphableModel, inst: InstanceState) -> InstanceStat
     plain = instance_shapes(model.mean, model.basis[:model.n_active], inst.coef[:, :model.n_active],
                             torch.zeros_like(inst.residual))
     return InstanceState(coef=inst.coef, residual=state_shapes(model, inst) - plain, tex_code=inst.tex_code,
-                         tex_free=inst.tex_free)
+                         tex_free=inst.tex_free, asym=inst.asym)
 
 
 @torch.no_grad()

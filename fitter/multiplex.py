@@ -314,7 +314,7 @@ def render_hypotheses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
 
 def hypothesis_losses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCameras, settings: RenderSettings,
                       face_textures: torch.Tensor | None, data: PreparedBatch, rows: torch.Tensor, w_ssim: float,
-                      flip: bool, lighting: Lighting | None = None):
+                      flip: bool, lighting: Lighting | None = None, flip_shapes=None):
     """The fit's per-hypothesis mask and pixel losses (docs/conventions.md#losses) of every instance ``rows`` of
     ``data`` under each of its hypotheses.
 
@@ -323,6 +323,8 @@ def hypothesis_losses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
         data: the crops at ``settings.image_size``; rows: (B,) the rendered instances' rows of it.
         w_ssim: the SSIM term's weight in the pixel loss.
         flip: average in the flip-camera pixel loss (docs/conventions.md#reflection).
+        flip_shapes: ``(verts, lighting)`` of the instances' mirror images (an asymmetric pose mirrored) for the
+            flip-camera render, or None: ``verts`` and ``lighting`` (a symmetric shape is its own mirror image).
     Returns:
         mask loss (B, K), pixel loss (B, K) (zeros without textures) and the silhouettes (B, K, S, S).
     """
@@ -334,7 +336,8 @@ def hypothesis_losses(verts: torch.Tensor, faces: torch.Tensor, cameras: NDCCame
     images = data.images[rows].permute(0, 2, 3, 1)[:, None]                    # (B, 1, S, S, 3)
     lp = pixel_l1_loss(rgb, images, masks) + w_ssim * ssim_loss(rgb, images, masks)
     if flip:
-        _, rgb_f = render_hypotheses(verts, faces, cameras, settings, face_textures, flip=True, lighting=lighting)
+        v_f, light_f = (verts, lighting) if flip_shapes is None else flip_shapes
+        _, rgb_f = render_hypotheses(v_f, faces, cameras, settings, face_textures, flip=True, lighting=light_f)
         images_f, masks_f = images.flip(-2), masks.flip(-1)
         lp_f = pixel_l1_loss(rgb_f, images_f, masks_f) + w_ssim * ssim_loss(rgb_f, images_f, masks_f)
         lp = 0.5 * (lp + lp_f)

@@ -53,7 +53,8 @@ from fitter.distributed import DistContext
 from fitter.losses import (balanced_mask_weight, deformation_loss, edge_stretch_loss, laplacian_loss, mask_loss,
                            soft_iou)
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          smooth_modes, split_gradient, state_shapes, texture_logits, with_proportions)
+                          smooth_modes, split_gradient, state_shapes, state_verts, texture_logits,
+                          with_proportions, asymmetric_pose)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
                               render_hypotheses, roll_dice_gain, silhouette_matched_cameras, softmin_weights,
                               TILT_GRID, TILTED_MAX_ROLL, TILTED_ROLL_GAIN,
@@ -79,6 +80,7 @@ class BatchObjective:
             (``hypothesis_codes``: rows of the ``Multiplex``'s).
         residual: (B, P+L, 3); tex_free: (B, 3, H, W) or None; light: (B, K, 3) or None (unshaded).
         stretch: (B, 3) the instances' proportions (``FitConfig.proportions``) or None.
+        asym: (B, M) the instances' asymmetric poses (``FitConfig.asymmetry``) or None.
         offsets: the cameras' (B, K, 3) rotation, (B, K, 2) translation and (B, K) scale offsets.
         mask_loss, pixel_loss: (B, K) each hypothesis's; weighing_pixel_loss: (B, K) the detached pixel loss the
             softmin weighs (``category_texture_weights``: under the mean texture).
@@ -97,6 +99,7 @@ class BatchObjective:
     weighing_pixel_loss: torch.Tensor
     alpha: torch.Tensor
     stretch: torch.Tensor | None = None
+    asym: torch.Tensor | None = None
 
 
 def _progress(iterable, enabled: bool, **kw):
@@ -120,6 +123,8 @@ class CollectionFitter:
 
     def __init__(self, template: Template, data: PreparedBatch, config: FitConfig, device: str | torch.device = "cpu",
                  progress: bool = True, gt_q: torch.Tensor | None = None, dist: DistContext | None = None):
+        if config.asymmetry and config.hypothesis_codes:
+            raise ValueError("asymmetry is not supported with hypothesis_codes (each hypothesis's own codes)")
         self.cfg = config
         self.device = torch.device(device)
         self.dtype = torch.float32
@@ -204,7 +209,8 @@ class CollectionFitter:
             model = self.initial_model()
         if cfg.shading and cfg.collection_ambient and model.ambient is None:
             model.ambient = torch.zeros((), dtype=self.dtype, device=self.device)   # half ambient, as a light's
-        inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture, proportions=cfg.proportions)
+        inst = InstanceState.zeros(self.n, model, free_texture=cfg.free_texture, proportions=cfg.proportions,
+                                   asymmetry=cfg.asymmetry)
         n_az, n_el = cfg.grid
         q = multiplex_grid(n_az, n_el, cfg.elevation, dtype=self.dtype, device=self.device)
         verts, masks = self.full_verts(self.template_free), self.at_size(64).masks
@@ -263,6 +269,8 @@ class CollectionFitter:
             opt["tex_free"] = RowAdam(tuple(state.instances.tex_free.shape), cfg.lr_tex, **kw)
         if state.instances.stretch is not None:
             opt["stretch"] = RowAdam(tuple(state.instances.stretch.shape), cfg.lr_stretch, **kw)
+        if state.instances.asym is not None:
+            opt["asym"] = RowAdam(tuple(state.instances.asym.shape), cfg.lr_coef, **kw)
         return opt
 
     def _shared_optimiser(self, model: MorphableModel) -> torch.optim.Adam:
@@ -377,12 +385,14 @@ class CollectionFitter:
         code = codes.tex_code[rows].clone().requires_grad_(True)
         tex_free = None if inst.tex_free is None else inst.tex_free[rows].clone().requires_grad_(True)
         stretch = None if inst.stretch is None else inst.stretch[rows].clone().requires_grad_(True)
+        asym = None if inst.asym is None else inst.asym[rows].clone().requires_grad_(True)
         d_rot, d_trans, d_scale = zero_offsets(B, K, self.dtype, self.device)
         light = mp.light[rows].clone().requires_grad_(True) if use_tex and cfg.shading else None
         p = mp.weights[rows]                                                    # (B, K), last pass's, detached
         cams = offset_cameras(mp.cameras[rows], d_rot, d_trans, d_scale)
         # a collection ambient learns from the softmin-weighted loss, as the rest of the shared model
         render_light = None if light is None else model.lights(light, p)
+        flip_shapes = None          # the instances' mirror images for the flip-camera term, where not symmetric
         if own_codes:
             # each hypothesis's codes take its own loss's gradient, the shared model and the residual the
             # softmin-weighted one (module doc), through every term below
@@ -421,16 +431,17 @@ class CollectionFitter:
             # the priors judge the deformation from the mean before the proportions, which they leave free
             free = with_proportions(shape, stretch)
             verts = self.full_verts(free)                                       # (B, V, 3)
-            # Camera gradient from each hypothesis's own loss; shape gradient weighted by p_k (see module doc).
-            V = verts.shape[1]
-            v_cam = verts.detach()[:, None].expand(B, K, V, 3)
-            v_shape = verts[:, None].expand(B, K, V, 3)
-            v_mix = v_cam + p[..., None, None] * (v_shape - v_shape.detach())
+            mirrored = None
+            if asym is not None:
+                odd = asymmetric_pose(model.mean, model.basis[:nA], asym[:, :nA], self.sym)
+                verts, mirrored = verts + odd, verts - odd
             face_tex = None
             if use_tex:
                 face_tex = self._weighted_instance_textures(model, code, tex_free, p)
-            lighting = None if light is None else Lighting(render_light, self.normals.texel_normals(verts), p)
-        lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting)
+            v_mix, lighting = self._mixed(verts, p, render_light)
+            if mirrored is not None:
+                flip_shapes = self._mixed(mirrored, p, render_light)
+        lm, lp, alpha = self._hypothesis_losses(v_mix, cams, face_tex, d, rows, size, flip, lighting, flip_shapes)
         lk = (cfg.w_mask if w_mask is None else w_mask) * lm + (cfg.w_pixel * lp if use_tex else 0.0)
         lp_weigh = lp.detach()
         if use_tex and weigh_pixels and cfg.category_texture_weights:
@@ -443,11 +454,13 @@ class CollectionFitter:
             reg = self._instance_regularisers(verts, shape, flat, res_mix, code.flatten(0, 1), model, mean_mix) * K
         else:
             reg = self._instance_regularisers(verts, shape, coef[:, :nA], residual, code, model)
+            if asym is not None:
+                reg = reg + cfg.w_asym * asym[:, :nA].pow(2).sum(1).mean() + cfg.w_def * deformation_loss(odd)
         if light is not None and mean_light is not None:
             lk = lk + cfg.w_light_prior * (light - mean_light).pow(2).sum(-1)
         total = (lk.sum() + reg * B) / self.n_global
         return BatchObjective(total, coef, residual, code, tex_free, light, (d_rot, d_trans, d_scale), lm, lp,
-                              lp_weigh, alpha, stretch)
+                              lp_weigh, alpha, stretch, asym)
 
     def _pass(self, state: FitState, size: int, flip: bool, pass_seed: int, cam_opt, inst_opt, shared_opt,
               weigh_pixels: bool = True, w_mask: float | None = None) -> dict:
@@ -475,6 +488,8 @@ class CollectionFitter:
                 inst.residual[rows] += inst_opt["residual"].update(rows, obj.residual.grad)
                 if obj.stretch is not None:
                     inst.stretch[rows] += inst_opt["stretch"].update(rows, obj.stretch.grad)
+                if obj.asym is not None:
+                    inst.asym[rows] += inst_opt["asym"].update(rows, obj.asym.grad)
                 if cfg.texture and obj.tex_free is None:
                     codes.tex_code[rows] += code_opt["tex_code"].update(rows, obj.code.grad)
                 if obj.tex_free is not None:
@@ -548,16 +563,28 @@ class CollectionFitter:
         ft = ft[:, None].expand(-1, p.shape[1], *ft.shape[1:])
         return ft.detach() + p[..., None, None, None] * (ft - ft.detach())
 
+    def _mixed(self, verts: torch.Tensor, p: torch.Tensor, light: torch.Tensor | None):
+        """(B, K, V, 3) vertices whose camera gradient is each hypothesis's own and whose shape gradient is
+        weighted by the softmin weights ``p`` (B, K) (module doc), and their :class:`Lighting` (None unshaded)."""
+        B, K = p.shape
+        V = verts.shape[1]
+        v_cam = verts.detach()[:, None].expand(B, K, V, 3)
+        v_shape = verts[:, None].expand(B, K, V, 3)
+        lighting = None if light is None else Lighting(light, self.normals.texel_normals(verts), p)
+        return v_cam + p[..., None, None] * (v_shape - v_shape.detach()), lighting
+
     def _hypothesis_losses(self, verts, cameras: NDCCameras, face_tex, d: PreparedBatch, rows, size: int,
-                           flip: bool, lighting: Lighting | None = None):
+                           flip: bool, lighting: Lighting | None = None, flip_shapes=None):
         """Per-hypothesis mask and pixel losses, (B, K) each, and the (B, K, S, S) silhouettes.
 
         Args:
             verts: (B, K, V, 3); cameras: (B, K); face_tex: (B, K, F, T*T, 3) or None;
             lighting: the hypotheses' lights and the instances' normals (shaded renders) or None.
+            flip_shapes: ``(verts, lighting)`` of the instances' mirror images for the flip-camera term, or None:
+                the shapes are symmetric, their own mirror images.
         """
         return hypothesis_losses(verts, self.faces, cameras, self.cfg.render_settings(size), face_tex, d, rows,
-                                 self.cfg.w_ssim, flip, lighting)
+                                 self.cfg.w_ssim, flip, lighting, flip_shapes)
 
     def _instance_regularisers(self, verts, free, coef, residual, code, model: MorphableModel,
                                mean: torch.Tensor | None = None) -> torch.Tensor:
@@ -585,8 +612,9 @@ class CollectionFitter:
         cam_opt["rot"].lr, cam_opt["trans"].lr, cam_opt["scale"].lr, cam_opt["light"].lr = \
             f * cfg.lr_cam_rot, f * cfg.lr_cam_trans, f * cfg.lr_cam_scale, f * cfg.lr_light
         base = {"coef": cfg.lr_coef, "residual": cfg.lr_residual, "tex_code": cfg.lr_tex_code, "tex_free": cfg.lr_tex,
-                "stretch": cfg.lr_stretch}
-        held_before = {"coef": cfg.shape_code_round, "residual": cfg.residual_round, "tex_code": cfg.tex_code_round}
+                "stretch": cfg.lr_stretch, "asym": cfg.lr_coef}
+        held_before = {"coef": cfg.shape_code_round, "residual": cfg.residual_round, "tex_code": cfg.tex_code_round,
+                       "asym": cfg.asymmetry_round}
         for opt in (inst_opt, cam_opt):
             for name, o in opt.items():
                 if name in base:
@@ -730,13 +758,17 @@ class CollectionFitter:
             return None
         mp, model, inst = state.multiplex, state.model, state.instances
         rows, b = torch.arange(self.n, device=self.device), mp.best()
-        verts = self.full_verts(state_shapes(model, inst))
+        verts = state_verts(model, inst, self.sym)
         light = model.lights(mp.light[rows, b]) if cfg.shading else None
         normals = self.normals.texel_normals(verts) if cfg.shading else None
+        mirrored = None
+        if inst.asym is not None:
+            m = self.sym.mirror_shape(verts)
+            mirrored = (m, self.normals.texel_normals(m) if cfg.shading else None)
         init = inst.tex_free if inst.tex_free is not None else texture_logits(model.tex_mean, model.tex_basis,
                                                                               inst.tex_code)
         return bake_textures(verts, self.faces, mp.best_cameras(), light, normals, init, self.at_size(cfg.size), cfg,
-                             self.texel_uv)
+                             self.texel_uv, mirrored=mirrored)
 
     def start_refit(self, state: FitState) -> None:
         """The refit's start (``FitConfig.refit_rounds``): every instance keeps only its winning hypothesis (camera
@@ -745,7 +777,7 @@ class CollectionFitter:
         state.multiplex.coef = state.multiplex.tex_code = None
         state.model = self.initial_model()
         state.instances = InstanceState.zeros(self.n, state.model, free_texture=self.cfg.free_texture,
-                                              proportions=self.cfg.proportions)
+                                              proportions=self.cfg.proportions, asymmetry=self.cfg.asymmetry)
         if self.cfg.hypothesis_codes:
             state.multiplex.start_own_codes(state.instances.coef, state.instances.tex_code)
 

@@ -26,7 +26,7 @@ from deformable.uv import sample_face_textures
 from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.inputs.preprocess import PreparedBatch
-from fitter.model import instance_textures, state_shapes
+from fitter.model import instance_textures, state_verts
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, normalised_losses,
                               offset_cameras, zero_offsets)
 from fitter.state import FitState
@@ -101,8 +101,7 @@ def restart_hypotheses(state: FitState, data: PreparedBatch, cfg: FitConfig, fac
         if not 0 <= n < mp.n:                                         # the instance lives
             continue
         rows = torch.tensor([n], device=device)
-        free = state_shapes(model, inst, rows)
-        verts = symmetry.to_full(free)                                # (1, V, 3)
+        verts = state_verts(model, inst, symmetry, rows)              # (1, V, 3)
         face_tex = None
         if cfg.texture:
             tex_free = None if inst.tex_free is None else inst.tex_free[rows]

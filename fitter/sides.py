@@ -27,7 +27,7 @@ from fitter.config import FitConfig
 from fitter.distributed import DistContext
 from fitter.inputs.preprocess import PreparedBatch
 from fitter.losses import mask_loss
-from fitter.model import state_shapes
+from fitter.model import state_verts
 from fitter.multiplex import hypothesis_losses, offset_cameras, render_hypotheses, zero_offsets
 from fitter.state import FitState
 
@@ -137,7 +137,9 @@ def side_objectives(state: FitState, data: PreparedBatch, cfg: FitConfig, faces:
     rows, b = torch.arange(mp.n, device=mp.q.device), mp.best()
     winners = mp.best_cameras()
     light = model.lights(mp.light[rows, b])                                   # (N, 3)
-    own = symmetry.to_full(state_shapes(model, inst))                         # (N, V, 3)
+    # (N, V, 3); the texture's flip term renders an asymmetric pose as it is, not mirrored: the texture is only
+    # the rivals' common reference, and both are scored under the symmetric mean shape below
+    own = state_verts(model, inst, symmetry)
     mean = symmetry.to_full(model.mean[None]).expand_as(own).contiguous()
     flat = model.tex_mean.mean(dim=(1, 2), keepdim=True).expand_as(model.tex_mean)
     logits = collection_texture(own, faces, winners, light, data, cfg, texel_uv, flat, cfg.side_check_steps, flip,
@@ -183,7 +185,7 @@ def side_check(state: FitState, data: PreparedBatch, cfg: FitConfig, faces: torc
         k = int(b[n])
         mp.q[n, k], mp.s[n, k], mp.t[n, k] = cams.q[n, 1], cams.s[n, 1], cams.t[n, 1]
         mp.poor_rounds[n, k] = 0
-        for x in (inst.coef, inst.residual, inst.tex_code, inst.stretch):
+        for x in (inst.coef, inst.residual, inst.tex_code, inst.stretch, inst.asym):
             if x is not None:
                 x[n] = 0
         if inst.tex_free is not None:

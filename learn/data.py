@@ -104,6 +104,7 @@ def load_targets(run_dir: str | Path, device="cpu") -> tuple[MorphableModel, Run
         raise ValueError(f"{run / 'cameras.json'}: no camera for fitted ids {missing[:5]}")
     if inst.stretch is not None:    # f has no proportions of its own: its residual target carries them
         inst = fold_proportions(model, inst)
+    # f predicts symmetric shapes: an asymmetric pose (FitConfig.asymmetry) is left to test-time refinement
     return model, RunTargets(ids=list(ids), cameras=[cams[i] for i in ids], instances=inst)
 
 

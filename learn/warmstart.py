@@ -108,7 +108,8 @@ def fit_state_from_cameras(fitter: CollectionFitter, model: MorphableModel, came
     inst = InstanceState(coef=instances.coef.to(dt).to(dev).clone(), residual=instances.residual.to(dt).to(dev).clone(),
                          tex_code=instances.tex_code.to(dt).to(dev).clone(),
                          tex_free=None if instances.tex_free is None else instances.tex_free.to(dt).to(dev).clone(),
-                         stretch=_proportions(instances, n, fitter.cfg.proportions, dt, dev))
+                         stretch=_proportions(instances, n, fitter.cfg.proportions, dt, dev),
+                         asym=_asymmetry(instances, n, M, fitter.cfg.asymmetry, dt, dev))
     return FitState(round=0, model=model, instances=inst, multiplex=mp)
 
 
@@ -120,6 +121,18 @@ def _proportions(instances: InstanceState, n: int, fitted: bool, dtype, device) 
     if instances.stretch is not None:
         return instances.stretch.to(dtype).to(device).clone()
     return torch.zeros(n, 3, dtype=dtype, device=device)
+
+
+def _asymmetry(instances: InstanceState, n: int, M: int, fitted: bool, dtype, device) -> torch.Tensor | None:
+    """(n, M) the instances' asymmetric poses to refine when the fit has them (``FitConfig.asymmetry``): theirs
+    when given, else zeros (f predicts symmetric shapes); None when the fit has none."""
+    if not fitted:
+        return None
+    if instances.asym is not None:
+        if instances.asym.shape != (n, M):
+            raise ValueError(f"instance asymmetric poses {tuple(instances.asym.shape)}: expected ({n}, {M})")
+        return instances.asym.to(dtype).to(device).clone()
+    return torch.zeros(n, M, dtype=dtype, device=device)
 
 
 def test_time_config(base: FitConfig, **overrides) -> FitConfig:

@@ -78,11 +78,12 @@ def test_fitter_recovers_known_cameras(collection, tmp_path):
                           (False, False, (0.8,), 0.1, None), (False, False, (0.8,), 0.0, 150.0)])
 def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_codes, proportions, side_check,
                                                mask_balance, focal):
+    # the proportions' row also fits asymmetric poses (both per-instance shape unknowns outside the basis codes)
     # the side check 0.8 falls on round 2 of 3, after the cut, and on none of the 2 rounds the "killed" run has;
     # with mask_balance it weighs the mask by the weight of that round, which comes from the checkpoint's history;
     # with a focal length the cameras' inv_focal goes through the checkpoint
     cfg = dict(rounds=3, prune_round=1, restart_every=1, hypothesis_codes=hypothesis_codes, proportions=proportions,
-               side_checks=side_check, mask_balance=mask_balance, focal=focal)
+               asymmetry=proportions, asymmetry_round=1, side_checks=side_check, mask_balance=mask_balance, focal=focal)
     full = tmp_path / "full"
     fit_collection(collection, full, small_config(**cfg), progress=False, report=False, evaluate=False,
                    write_instances=False)
@@ -130,6 +131,16 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_
         model, targets = load_targets(part)
         assert targets.instances.stretch is None
         assert torch.allclose(state_shapes(model, targets.instances), state_shapes(model, inst), atol=1e-5)
+        # the asymmetric poses, learned from round 1, went through the checkpoint into model.npz and the meshes
+        from fitter.model import state_verts
+        from fitter.results.outputs import load_run_template
+
+        asym = part_ckpt["instances"]["asym"]
+        assert torch.allclose(asym, full_ckpt["instances"]["asym"], atol=1e-6) and asym.abs().max() > 1e-4
+        model, _, inst = load_run_model(part)
+        assert torch.allclose(inst.asym, asym[:, :model.n_active])
+        sym = load_run_template(part).symmetry
+        assert sym.max_asymmetry(state_verts(model, inst, sym)[0]) > 1e-5
 
 
 def test_shared_model_steps_once_per_mini_batch(collection, tmp_path):
@@ -568,6 +579,52 @@ def test_proportions_recover_the_axis_scales_of_silhouettes_under_known_cameras(
     fitter.cfg = dataclasses.replace(cfg, w_mask=0.0, w_glap=0.0)
     obj = fitter._batch_objective(state, rows, 48, False, False, None)
     assert float(obj.total.detach()) < 1e-5 and float(found.abs().max()) > 0.1      # (only the norms' epsilon)
+
+
+def test_asymmetric_poses_recover_antisymmetric_silhouettes_under_known_cameras(collection):
+    """``asymmetry``: masks of the template posed asymmetrically (its basis shapes with opposite signs on the two
+    halves) under known cameras; descending the silhouette loss on the instances' poses alone recovers them, which
+    no symmetric shape can fit."""
+    import dataclasses
+
+    from deformable.template import load_template
+    from fitter.inputs.collection import load_collection
+    from fitter.inputs.preprocess import mask_distance_transform, prepare
+    from fitter.model import asymmetric_pose
+    from fitter.multiplex import render_hypotheses
+    from fitter.optimize import CollectionFitter
+
+    col = load_collection(collection)
+    cfg = small_config(grid=(1, 1), prune_init_to=1, prune_to=1, texture=False, shading=False, asymmetry=True,
+                       w_glap=0.0, w_def=0.0, w_asym=0.0, w_stretch=0.0)
+    data, _ = prepare(col, col.subset("all")[:4], size=48, padding=cfg.padding, progress=False)
+    fitter = CollectionFitter(load_template(col.template_path), data, cfg, progress=False)
+    state = fitter.initial_state()
+    mp, inst, model = state.multiplex, state.instances, state.model
+    mp.q[:] = torch.nn.functional.normalize(torch.tensor([[0.9, 0.2, 0.3, 0.1], [0.8, -0.3, 0.2, 0.4],
+                                                         [0.7, 0.4, -0.3, 0.2], [0.9, -0.1, -0.4, -0.2]]), dim=-1)[:, None]
+    truth = torch.tensor([[0.8, -0.5], [-0.6, 0.7], [0.5, 0.6], [-0.7, -0.4]])
+    basis = model.basis[:model.n_active].detach()
+    with torch.no_grad():
+        symmetric = fitter.full_verts(fitter.template_free)[None].expand(4, -1, -1)
+        verts = symmetric + asymmetric_pose(model.mean, basis, truth, fitter.sym)
+        alpha, _ = render_hypotheses(verts[:, None], fitter.faces, mp.cameras, cfg.render_settings(48))
+    masks = alpha[:, 0]
+    fitter._sizes[48] = dataclasses.replace(fitter.at_size(48), masks=masks,
+                                           dts=torch.stack([mask_distance_transform(m) for m in masks]))
+    rows = torch.arange(4)
+    start = fitter._batch_objective(state, rows, 48, False, False, None).mask_loss.detach()
+    opt = fitter._instance_optimisers(state)["asym"]
+    opt.lr = 0.02
+    for _ in range(150):
+        obj = fitter._batch_objective(state, rows, 48, False, False, None)
+        obj.total.backward()
+        inst.asym[rows] += opt.update(rows, obj.asym.grad)
+    found = inst.asym[:, :model.n_active]
+    assert (found - truth).abs().max() < 0.05, (found, truth)
+    assert torch.all(torch.sign(found) == torch.sign(truth))
+    end = fitter._batch_objective(state, rows, 48, False, False, None).mask_loss.detach()
+    assert torch.all(end < 0.2 * start), (start, end)
 
 
 @pytest.mark.slow

@@ -167,6 +167,37 @@ def test_proportions_scale_the_axes_by_factors_whose_product_is_one():
     assert torch.allclose(state_shapes(model, folded), state_shapes(model, inst), atol=1e-6)
 
 
+def test_asymmetric_poses_apply_the_basis_with_opposite_signs_on_the_two_halves():
+    from fitter.model import asymmetric_pose, state_verts
+
+    verts, _, sym = _icosphere_symmetry()
+    g = torch.Generator().manual_seed(5)
+    mean = torch.as_tensor(verts[np.concatenate((sym.plane, sym.left))], dtype=torch.float64)
+    basis = sym.to_free(torch.randn(3, sym.n_verts, 3, generator=g, dtype=torch.float64))
+    coef, asym = torch.randn(4, 3, generator=g, dtype=torch.float64), torch.randn(4, 3, generator=g, dtype=torch.float64)
+    model = MorphableModel(mean=mean, basis=basis, n_active=2, tex_mean=torch.zeros(3, 2, 2, dtype=torch.float64),
+                           tex_basis=torch.zeros(1, 3, 2, 2, dtype=torch.float64))
+    inst = InstanceState(coef=coef, residual=torch.zeros(4, sym.n_free, 3, dtype=torch.float64),
+                         tex_code=torch.zeros(4, 1), asym=asym)
+    full = state_verts(model, inst, sym)
+    symmetric = sym.to_full(state_shapes(model, inst))
+    odd = full - symmetric
+    assert torch.allclose(odd, asymmetric_pose(mean, basis[:2], asym[:, :2], sym))     # the active modes only
+    # mirroring the instance negates its asymmetric pose, and a zero pose is the symmetric shape
+    mirrored = InstanceState(coef=coef, residual=inst.residual, tex_code=inst.tex_code, asym=-asym)
+    assert torch.allclose(sym.mirror_shape(full), state_verts(model, mirrored, sym), atol=1e-12)
+    zero = InstanceState(coef=coef, residual=inst.residual, tex_code=inst.tex_code, asym=torch.zeros_like(asym))
+    assert torch.equal(state_verts(model, zero, sym), symmetric)
+    # the basis acts unchanged away from the plane and fades to nothing on it
+    x = torch.as_tensor(verts[:, 0])
+    far = torch.as_tensor(sym.left)[x[sym.left] > 0.25 * x.max()]
+    field = sym.to_full(torch.einsum("bm,mvc->bvc", asym[:, :2], basis[:2]))
+    assert torch.allclose(odd[:, far], field[:, far])
+    assert torch.all(odd[:, sym.plane] == 0)
+    rows = torch.tensor([3, 1])
+    assert torch.allclose(state_verts(model, inst, sym, rows), full[rows])
+
+
 def test_axis_angle_quaternion_and_its_gradient_at_zero():
     omega = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
     q = axis_angle_to_quat(omega)

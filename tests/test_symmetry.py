@@ -56,6 +56,24 @@ def test_to_free_is_the_orthogonal_symmetric_projection():
     assert abs(float(((y - p) * z).sum())) < 1e-10
 
 
+def test_to_full_odd_is_antisymmetric_and_completes_any_shape():
+    """Every full shape is one symmetric and one antisymmetric part; mirroring negates the antisymmetric one."""
+    _, _, s = _sym()
+    g = torch.Generator().manual_seed(2)
+    S = s.to_full(torch.randn(3, s.n_free, 3, generator=g, dtype=torch.float64))
+    A = s.to_full_odd(torch.randn(3, s.n_free, 3, generator=g, dtype=torch.float64))
+    assert torch.allclose(s.mirror_shape(S + A), S - A, atol=1e-12)
+    assert torch.all(A[:, s.plane, 1:] == 0)        # an on-plane vertex only moves across the plane
+    assert torch.allclose(s.symmetrize(A), torch.zeros_like(A), atol=1e-12)   # orthogonal to the symmetric shapes
+    # a turn about the vertical axis is antisymmetric: the odd completion of its left half rebuilds it exactly
+    v = torch.as_tensor(_sym()[0], dtype=torch.float64)
+    yaw = torch.stack((-v[:, 1], v[:, 0], torch.zeros_like(v[:, 0])), dim=-1)
+    free_rows = torch.as_tensor(np.concatenate((s.plane, s.left)))
+    assert torch.allclose(s.to_full_odd(yaw[free_rows]), yaw, atol=1e-12)
+    with pytest.raises(ValueError, match="to_full_odd expects"):
+        s.to_full_odd(torch.zeros(s.n_verts, 3))
+
+
 def test_to_full_gradients():
     _, _, s = _sym(k=1)
     free = torch.randn(s.n_free, 3, dtype=torch.float64, requires_grad=True)

@@ -49,7 +49,7 @@ from deformable.io import load_mesh, save_obj
 from deformable.transfer import bind_to_surface, interpolate, transfer
 from fitter.checkpoint import CheckpointError, read_checkpoint, sha256_file, sha256_text, write_checkpoint
 from fitter.inputs.collection import CollectionError, read_cameras_json, write_cameras_json
-from fitter.model import InstanceState, MorphableModel, instance_textures, state_shapes
+from fitter.model import InstanceState, MorphableModel, instance_textures, state_verts
 from fitter.multiplex import Multiplex
 from fitter.state import FitState
 from deformable.symmetry import Symmetry
@@ -269,10 +269,10 @@ def instance_meshes(template, state, rows: torch.Tensor | None = None):
     model, inst = state.model, state.instances
     if rows is None:
         rows = torch.arange(inst.coef.shape[0], device=inst.coef.device)
-    free = state_shapes(model, inst, rows)
+    verts = state_verts(model, inst, template.symmetry, rows)
     tex_free = None if inst.tex_free is None else inst.tex_free[rows]
     uv = instance_textures(model.tex_mean, model.tex_basis, inst.tex_code[rows], tex_free)
-    return template.symmetry.to_full(free), uv
+    return verts, uv
 
 
 def iter_instance_meshes(template, state, chunk: int = 64):
@@ -501,6 +501,8 @@ def write_run(out: Path, template, crops: list, state, ids: list[str], config, s
         arrays["ambient"] = model.ambient.detach().cpu().numpy()
     if inst.stretch is not None:
         arrays["stretch"] = inst.stretch.cpu().numpy()
+    if inst.asym is not None:
+        arrays["asym"] = inst.asym[:, :model.n_active].cpu().numpy()
     atomic.atomic_write(out / "model" / "model.npz", lambda f: np.savez_compressed(f, **arrays))
     write_template_json(out, template, frame)
     if write_instances:
@@ -548,7 +550,8 @@ def load_run_model(run_dir: str | Path, device="cpu"):
         model = MorphableModel(mean=t("mean"), basis=basis, n_active=basis.shape[0], tex_mean=t("tex_mean"),
                                tex_basis=t("tex_basis"), ambient=t("ambient") if "ambient" in z.files else None)
         inst = InstanceState(coef=coef, residual=t("residual"), tex_code=t("tex_code"),
-                             stretch=t("stretch") if "stretch" in z.files else None)
+                             stretch=t("stretch") if "stretch" in z.files else None,
+                             asym=t("asym") if "asym" in z.files else None)
     if coef.dim() != 2 or coef.shape != (len(ids), basis.shape[0]):
         raise ValueError(f"{path}: coefficients {tuple(coef.shape)} for {len(ids)} ids and {basis.shape[0]} modes")
     return model, ids, inst

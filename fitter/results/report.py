@@ -39,7 +39,7 @@ from deformable import atomic
 from deformable.cameras import (NDCCameras, PixelCamera, base_quaternion, matrix_to_quat, quat_from_axis_angle,
                                 quat_from_azelcr, quat_mul, quat_to_matrix)
 from deformable.frame import TemplateFrame
-from fitter.model import instance_textures, state_shapes
+from fitter.model import instance_textures, state_verts
 from fitter.results.outputs import (RunFiles, camera_from_file, load_run_frame, load_run_model, load_run_template,
                                     read_run_files)
 from fitter.inputs.collection import CollectionError, load_collection
@@ -118,8 +118,7 @@ def read_fitted_shapes(run_dir: str | Path) -> FittedShapes:
 
     model, ids, inst = load_run_model(run_dir)
     tmpl = load_run_template(run_dir)
-    free = state_shapes(model, inst)
-    return FittedShapes(ids=ids, verts=tmpl.symmetry.to_full(free), faces=torch.as_tensor(tmpl.faces, dtype=torch.long),
+    return FittedShapes(ids=ids, verts=state_verts(model, inst, tmpl.symmetry), faces=torch.as_tensor(tmpl.faces, dtype=torch.long),
                         sphere=torch.as_tensor(tmpl.sphere, dtype=torch.float32), tex_mean=model.tex_mean,
                         tex_basis=model.tex_basis, tex_code=inst.tex_code)
 
