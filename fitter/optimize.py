@@ -53,8 +53,8 @@ from fitter.distributed import DistContext
 from fitter.losses import (balanced_mask_weight, deformation_loss, edge_stretch_loss, laplacian_loss, mask_loss,
                            soft_iou)
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          smooth_modes, split_gradient, state_shapes, state_verts, texture_logits,
-                          with_proportions, asymmetric_pose)
+                          smooth_modes, split_gradient, state_verts, texture_logits, with_proportions,
+                          asymmetric_pose)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
                               render_hypotheses, roll_dice_gain, silhouette_matched_cameras, softmin_weights,
                               TILT_GRID, TILTED_MAX_ROLL, TILTED_ROLL_GAIN,

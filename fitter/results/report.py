@@ -118,7 +118,8 @@ def read_fitted_shapes(run_dir: str | Path) -> FittedShapes:
 
     model, ids, inst = load_run_model(run_dir)
     tmpl = load_run_template(run_dir)
-    return FittedShapes(ids=ids, verts=state_verts(model, inst, tmpl.symmetry), faces=torch.as_tensor(tmpl.faces, dtype=torch.long),
+    return FittedShapes(ids=ids, verts=state_verts(model, inst, tmpl.symmetry),
+                        faces=torch.as_tensor(tmpl.faces, dtype=torch.long),
                         sphere=torch.as_tensor(tmpl.sphere, dtype=torch.float32), tex_mean=model.tex_mean,
                         tex_basis=model.tex_basis, tex_code=inst.tex_code)
 
