@@ -51,10 +51,11 @@ class FitConfig:
     proportions: bool = False
     # Each instance has its own asymmetric pose (InstanceState.asym: the basis shapes applied with opposite signs
     # on the two halves, fitter.model.asymmetric_pose), priced as the symmetric coefficients are, from round
-    # asymmetry_round on. A symmetric shape cannot swing one leg without its partner, and in a side view the
-    # camera's azimuth takes up what the legs' difference shows.
+    # asymmetry_round on: a symmetric shape cannot swing one leg without its partner. Off: the suite gains a little
+    # at both seeds and its shapes come closer, but the demo (symmetric instances) loses; from round 0 the extra
+    # freedom fits wrong sides too (bench/results/defaults.md).
     asymmetry: bool = False
-    asymmetry_round: int = 0
+    asymmetry_round: int = 20
     w_asym: float = 0.01
     n_tex_modes: int = 2             # texture basis size
     # Instance texture codes are learned from this round on (before: frozen at 0, every instance renders the
