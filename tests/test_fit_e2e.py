@@ -117,8 +117,8 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_
         assert (coef[:, :, None] - coef[:, None]).abs().amax(-1).amax((1, 2)).min() > 0
     if proportions:     # the proportions went through the checkpoint into model.npz; f's targets carry them
         from fitter.checkpoint import read_checkpoint
-        from fitter.model import state_shapes
-        from fitter.results.outputs import load_run_model
+        from fitter.model import state_shapes, state_verts
+        from fitter.results.outputs import load_run_model, load_run_template
         from learn.data import load_targets
 
         full_ckpt, _ = read_checkpoint(full / "checkpoint.pt", "fit")
@@ -131,13 +131,10 @@ def test_resume_gives_the_uninterrupted_result(collection, tmp_path, hypothesis_
         model, targets = load_targets(part)
         assert targets.instances.stretch is None
         assert torch.allclose(state_shapes(model, targets.instances), state_shapes(model, inst), atol=1e-5)
-        # the asymmetric poses, learned from round 1, went through the checkpoint into model.npz and the meshes
-        from fitter.model import state_verts
-        from fitter.results.outputs import load_run_template
-
+        # the asymmetric poses, learned from round 1, went through the checkpoint into model.npz, and the shapes
+        # read back from it are asymmetric
         asym = part_ckpt["instances"]["asym"]
         assert torch.allclose(asym, full_ckpt["instances"]["asym"], atol=1e-6) and asym.abs().max() > 1e-4
-        model, _, inst = load_run_model(part)
         assert torch.allclose(inst.asym, asym[:, :model.n_active])
         sym = load_run_template(part).symmetry
         assert sym.max_asymmetry(state_verts(model, inst, sym)[0]) > 1e-5

@@ -64,8 +64,8 @@ __all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "lo
 
 log = logging.getLogger(__name__)
 
-# Settings a resume may change: how far to go, not what the state is.
-_RESUMABLE = ("rounds", "refit_rounds", "bake_steps", "bake_uv_size")  # settings the state does not depend on
+# Settings a resume may change: how far to go and how the textures are written, not what the state is.
+_RESUMABLE = ("rounds", "refit_rounds", "bake_steps", "bake_uv_size")
 
 
 def fit_fingerprint(config, ids: list[str], template_path: str | Path | None) -> dict:
