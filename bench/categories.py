@@ -150,21 +150,12 @@ def fit_one(name: str, mode: str, work: str, refit: bool, threads: int, override
 
 
 def max_edge_stretch(run: Path, ids: list[str]) -> list[float]:
-    """Each fitted mesh's largest edge stretch from the fitted template (:func:`fitter.results.metrics.edge_stretch`):
-    a spike shows as several; the generator's own instances measure 1.1 (aeroplane) to 3.0 (bear) at the median.
-    Empty where the RUN wrote no meshes."""
-    from deformable.io import load_mesh
-    from fitter.results.metrics import edge_stretch
+    """Each fitted mesh's largest edge stretch (:func:`fitter.results.outputs.read_run_edge_stretch`): the
+    generator's own instances measure 1.1 (aeroplane) to 3.0 (bear) at the median. Empty where the RUN wrote no
+    meshes."""
+    from fitter.results.outputs import read_run_edge_stretch
 
-    if not (run / "model" / "template.obj").is_file():
-        return []
-    rest = load_mesh(run / "model" / "template.obj")[0]
-    out = []
-    for i in ids:
-        if (run / "instances" / f"{i}.obj").is_file():
-            verts, faces = load_mesh(run / "instances" / f"{i}.obj")[:2]
-            out.append(float(edge_stretch(verts, faces, rest).max()))
-    return out
+    return [float(r.max()) for r in read_run_edge_stretch(run, ids).values()]
 
 
 def format_table(results: list[dict]) -> str:

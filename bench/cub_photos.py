@@ -60,22 +60,20 @@ def main(argv=None) -> int:
     if not (data / "photos").is_dir():
         print(f"skipped: {data / 'photos'} is absent (the third-party data folder)")
         return 0
-    from deformable.io import load_mesh
     from fitter.config import FitConfig
-    from fitter.results.metrics import azel_from_rotations, edge_stretch
-    from fitter.results.outputs import read_run_cameras
+    from fitter.results.metrics import azel_from_rotations
+    from fitter.results.outputs import read_run_cameras, read_run_edge_stretch
     from fitter.run import fit_collection
 
     col = make_collection(data, out / "collection")
     cfg = FitConfig.load(args.config) if args.config else FitConfig()
     run = out / "run"
     summary = fit_collection(col, run, cfg, template=data / "templates" / "bird_ucmr555.obj", progress=False)
-    rest = load_mesh(run / "model" / "template.obj")[0]
+    stretch = read_run_edge_stretch(run, list(PHOTOS))
     cams = read_run_cameras(run)
     rows = {}
     for name in PHOTOS:
-        verts, faces = load_mesh(run / "instances" / f"{name}.obj")[:2]
-        r = edge_stretch(verts, faces, rest)
+        r = stretch[name]
         az, el = azel_from_rotations(np.asarray(cams[name].R)[None])[0]
         rows[name] = {"max_stretch": round(float(r.max()), 2), "edges_beyond_3": round(float((r > 3).mean()), 4),
                       "azimuth": round(float(az), 1), "elevation": round(float(el), 1)}

@@ -210,13 +210,26 @@ def asymmetric_pose(mean: torch.Tensor, basis: torch.Tensor, asym: torch.Tensor,
 def state_verts(model: MorphableModel, inst: InstanceState, symmetry, rows: torch.Tensor | None = None) -> torch.Tensor:
     """(B, V, 3) full vertices of a fit's instances ``rows`` (default all): :func:`state_shapes` completed by the
     template's symmetry, plus each instance's asymmetric pose when it has one."""
+    return state_verts_and_mirror(model, inst, symmetry, rows)[0]
+
+
+def state_verts_and_mirror(model: MorphableModel, inst: InstanceState, symmetry,
+                           rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The instances' full vertices (:func:`state_verts`) and their mirror images: the symmetric part minus the
+    asymmetric pose, as the fit's flip-camera term renders them.
+
+    Returns:
+        (B, V, 3) vertices and (B, V, 3) mirror images, or None for the mirror where the instances have no pose
+        (a symmetric shape is its own mirror image).
+    """
     verts = symmetry.to_full(state_shapes(model, inst, rows))
     if inst.asym is None:
-        return verts
+        return verts, None
     if rows is None:
         rows = torch.arange(inst.coef.shape[0], device=inst.coef.device)
     nA = model.n_active
-    return verts + asymmetric_pose(model.mean, model.basis[:nA], inst.asym[rows, :nA], symmetry)
+    odd = asymmetric_pose(model.mean, model.basis[:nA], inst.asym[rows, :nA], symmetry)
+    return verts + odd, verts - odd
 
 
 def texture_logits(tex_mean: torch.Tensor, tex_basis: torch.Tensor, code: torch.Tensor) -> torch.Tensor:

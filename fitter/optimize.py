@@ -53,7 +53,7 @@ from fitter.distributed import DistContext
 from fitter.losses import (balanced_mask_weight, deformation_loss, edge_stretch_loss, laplacian_loss, mask_loss,
                            soft_iou)
 from fitter.model import (InstanceState, MorphableModel, grow_basis, instance_shapes, instance_textures,
-                          smooth_modes, split_gradient, state_verts, texture_logits, with_proportions,
+                          smooth_modes, split_gradient, state_verts_and_mirror, texture_logits, with_proportions,
                           asymmetric_pose)
 from fitter.multiplex import (Multiplex, hypothesis_losses, moment_matched_scale_translation, offset_cameras,
                               render_hypotheses, roll_dice_gain, silhouette_matched_cameras, softmin_weights,
@@ -758,13 +758,12 @@ class CollectionFitter:
             return None
         mp, model, inst = state.multiplex, state.model, state.instances
         rows, b = torch.arange(self.n, device=self.device), mp.best()
-        verts = state_verts(model, inst, self.sym)
+        verts, mirror = state_verts_and_mirror(model, inst, self.sym)
         light = model.lights(mp.light[rows, b]) if cfg.shading else None
         normals = self.normals.texel_normals(verts) if cfg.shading else None
         mirrored = None
-        if inst.asym is not None:
-            m = self.sym.mirror_shape(verts)
-            mirrored = (m, self.normals.texel_normals(m) if cfg.shading else None)
+        if mirror is not None:
+            mirrored = (mirror, self.normals.texel_normals(mirror) if cfg.shading else None)
         init = inst.tex_free if inst.tex_free is not None else texture_logits(model.tex_mean, model.tex_basis,
                                                                               inst.tex_code)
         return bake_textures(verts, self.faces, mp.best_cameras(), light, normals, init, self.at_size(cfg.size), cfg,

@@ -168,7 +168,7 @@ def test_proportions_scale_the_axes_by_factors_whose_product_is_one():
 
 
 def test_asymmetric_poses_apply_the_basis_with_opposite_signs_on_the_two_halves():
-    from fitter.model import asymmetric_pose, state_verts
+    from fitter.model import asymmetric_pose, state_verts, state_verts_and_mirror
 
     verts, _, sym = _icosphere_symmetry()
     g = torch.Generator().manual_seed(5)
@@ -186,6 +186,10 @@ def test_asymmetric_poses_apply_the_basis_with_opposite_signs_on_the_two_halves(
     # mirroring the instance negates its asymmetric pose, and a zero pose is the symmetric shape
     mirrored = InstanceState(coef=coef, residual=inst.residual, tex_code=inst.tex_code, asym=-asym)
     assert torch.allclose(sym.mirror_shape(full), state_verts(model, mirrored, sym), atol=1e-12)
+    both = state_verts_and_mirror(model, inst, sym)                    # what the flip term and the bake render
+    assert torch.equal(both[0], full) and torch.allclose(both[1], sym.mirror_shape(full), atol=1e-12)
+    assert state_verts_and_mirror(model, InstanceState(coef=coef, residual=inst.residual, tex_code=inst.tex_code),
+                                  sym)[1] is None
     zero = InstanceState(coef=coef, residual=inst.residual, tex_code=inst.tex_code, asym=torch.zeros_like(asym))
     assert torch.equal(state_verts(model, zero, sym), symmetric)
     # the basis acts unchanged away from the plane and fades to nothing on it

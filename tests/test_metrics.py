@@ -395,3 +395,22 @@ def test_edge_stretch_ignores_the_mesh_scale_and_finds_a_spike():
     assert r.max() > 5.0 and np.median(r) == pytest.approx(1.0)
     degree = len(np.unique(f[(f == 0).any(1)])) - 1
     assert (r > 3).sum() == degree                      # the spike's own edges, and no other
+
+
+def test_read_run_edge_stretch_reads_each_instance_mesh_against_the_fitted_template(tmp_path):
+    from deformable.io import save_obj
+    from deformable.template import icosphere
+    from fitter.results.metrics import edge_stretch
+    from fitter.results.outputs import read_run_edge_stretch
+
+    v, f = icosphere(2)
+    assert read_run_edge_stretch(tmp_path, ["a"]) == {}                # no meshes written
+    (tmp_path / "model").mkdir()
+    (tmp_path / "instances").mkdir()
+    save_obj(tmp_path / "model" / "template.obj", v, f)
+    spiked = 1.5 * v
+    spiked[0] *= 3.0
+    save_obj(tmp_path / "instances" / "a.obj", spiked, f)
+    got = read_run_edge_stretch(tmp_path, ["a", "missing"])
+    assert list(got) == ["a"]
+    assert np.allclose(got["a"], edge_stretch(spiked, f, v), atol=1e-5)   # the OBJ's printed precision

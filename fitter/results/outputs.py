@@ -55,8 +55,9 @@ from fitter.state import FitState
 from deformable.symmetry import Symmetry
 from deformable.template import Template
 
-__all__ = ["RunFiles", "read_run_files", "read_run_json", "save_checkpoint", "load_checkpoint",
-           "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state", "gather_state", "fit_fingerprint",
+__all__ = ["RunFiles", "read_run_files", "read_run_json", "read_run_edge_stretch", "save_checkpoint",
+           "load_checkpoint", "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state", "gather_state",
+           "fit_fingerprint",
            "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run", "load_run_model",
            "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file",
            "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes", "write_template_json",
@@ -716,6 +717,28 @@ def read_run_json(run_dir: str | Path, name: str, kind: type | tuple = dict, not
         notes.append(f"{path.name}: unexpected content ({type(data).__name__})")
         return None
     return data
+
+
+def read_run_edge_stretch(run_dir: str | Path, ids: list[str]) -> dict[str, np.ndarray]:
+    """Each instance mesh's edge stretch from the RUN's fitted template (:func:`fitter.results.metrics.edge_stretch`:
+    a spike shows as a few ratios of several).
+
+    Returns:
+        id -> (E,) ratios, for the ids of ``ids`` whose ``instances/<id>.obj`` exists; empty where the RUN wrote no
+        meshes (no ``model/template.obj``).
+    """
+    from fitter.results.metrics import edge_stretch
+
+    run = Path(run_dir)
+    if not (run / "model" / "template.obj").is_file():
+        return {}
+    rest = load_mesh(run / "model" / "template.obj")[0]
+    out = {}
+    for i in ids:
+        if (run / "instances" / f"{i}.obj").is_file():
+            verts, faces = load_mesh(run / "instances" / f"{i}.obj")[:2]
+            out[i] = edge_stretch(verts, faces, rest)
+    return out
 
 
 def read_run_files(run_dir: str | Path) -> RunFiles:
