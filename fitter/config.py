@@ -104,9 +104,7 @@ class FitConfig:
     # sub-pixel (CollectionFitter.init_faces): the same silhouettes within the blur, at a fraction of the cost.
     # A kept or mirror-welded mesh has no such levels and is rendered whole.
     init_level_of_detail: bool = False
-    # Hypotheses kept after the coarse rounds: 6, not the reference's 4, which dropped the only hypothesis near the
-    # truth of 15 of the suite's 1800 instances (two seeds; 6: of 3), for a third more fitting time.
-    prune_to: int = 6
+    prune_to: int = 4
     prune_round: int = 4             # rounds at the coarse resolution before pruning
     prune_init_to: int = 12          # hypotheses kept after the mask-only initialisation (K = all: none pruned)
     # Both prunes (after the initialisation and after the coarse rounds) keep hypotheses at least this far apart

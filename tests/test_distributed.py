@@ -27,7 +27,7 @@ def small_config(**kw) -> FitConfig:
     cfg = FitConfig(init_sizes=(32,), init_steps=(12,), coarse_size=32, size=40, rounds=ROUNDS, prune_round=2,
                     passes_per_round=2, restart_every=1, restart_max_evals=20, restart_size=32, n_modes=2,
                     initial_modes=1, grow_every=2, residual_round=1, restart_polish_steps=4,
-                    side_checks=(0.75,), side_check_steps=20, side_check_align_steps=10, prune_to=4)
+                    side_checks=(0.75,), side_check_steps=20, side_check_align_steps=10)
     for k, v in kw.items():
         setattr(cfg, k, v)
     return cfg

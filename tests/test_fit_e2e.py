@@ -15,7 +15,7 @@ from fitter.synthetic import CameraDistribution, SyntheticConfig, make_collectio
 def small_config(**kw) -> FitConfig:
     cfg = FitConfig(init_sizes=(32,), init_steps=(20,), coarse_size=32, size=48, rounds=5, prune_round=2,
                     passes_per_round=2, restart_every=2, restart_max_evals=30, restart_size=32, n_modes=2,
-                    grow_every=2, prune_to=4)
+                    grow_every=2)
     for k, v in kw.items():
         setattr(cfg, k, v)
     return cfg
