@@ -21,9 +21,9 @@ from dataclasses import dataclass, fields
 
 import torch
 
-__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "asymmetric_pose", "state_verts", "proportion_scales",
-           "with_proportions", "state_shapes", "fold_proportions", "texture_logits", "instance_textures", "grow_basis",
-           "smooth_modes", "split_gradient"]
+__all__ = ["MorphableModel", "InstanceState", "instance_shapes", "asymmetric_pose", "state_verts",
+           "state_verts_and_mirror", "proportion_scales", "with_proportions", "state_shapes", "fold_proportions",
+           "texture_logits", "instance_textures", "grow_basis", "smooth_modes", "split_gradient"]
 
 
 def split_gradient(own: torch.Tensor, shared: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

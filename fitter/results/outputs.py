@@ -57,8 +57,7 @@ from deformable.template import Template
 
 __all__ = ["RunFiles", "read_run_files", "read_run_json", "read_run_edge_stretch", "save_checkpoint",
            "load_checkpoint", "save_sharded_checkpoint", "load_sharded_checkpoint", "slice_state", "gather_state",
-           "fit_fingerprint",
-           "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run", "load_run_model",
+           "fit_fingerprint", "instance_meshes", "iter_instance_meshes", "pixel_cameras", "write_run", "load_run_model",
            "load_run_template", "load_run_frame", "read_run_cameras", "camera_to_file", "camera_from_file",
            "FiniteTracker", "roll_back_non_finite", "finite_json", "write_file_meshes", "write_template_json",
            "load_run_placement"]
